@@ -1,0 +1,371 @@
+"""BRDF sample extraction from a rectified bundle (the seed paper, section 4.2).
+
+Two sample sets come out of one streaming pass over the images:
+
+* **S_d** (diffuse and glitter lobes): each image is box-filtered with a patch size that
+  adapts to theta_h: small patches near the specular peak, where the BRDF changes fast,
+  large ones away from it, where averaging over many flakes tames their sparkle. Each
+  patch average gets the exact wi, wo at its centre from the geometry.
+* **S_s** (gloss lobe): only from images that contain the mirror direction. The highlight
+  is found by the paper's procedure: take the n brightest pixels as seeds in turn, flood
+  fill from the seed with a tolerance relative to its value, and accept the region if
+  its area passes a threshold (a single flake's sparkle is a pixel or two); otherwise
+  the next seed. The distance between the highlight's peak and the reflection point
+  predicted from the geometry measures the calibration: an image whose highlight is too
+  far off is dropped, and named. Accepted highlights are cut into 4 x 4 pixel patches.
+
+Only samples are kept, never the images, so memory is bounded by the sample count.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from carpaint.bundle import Bundle, ImageRef
+from carpaint.frame import directions_from_points, half_diff
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SampleSet:
+    """BRDF samples: directions (N, 3), linear RGB (N, 3) in 1/sr and their source.
+
+    ``weight`` is the number of pixels a sample averages: weighting the fit error by it
+    makes every measured pixel count the same, however finely the adaptive patches cut
+    the image near the specular peak.
+    """
+
+    wi: np.ndarray
+    wo: np.ndarray
+    rgb: np.ndarray
+    camera: np.ndarray  # (N,) camera index in the bundle
+    image: np.ndarray  # (N,) image index in the bundle
+    weight: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.weight is None:
+            object.__setattr__(self, "weight", np.ones(len(self.rgb)))
+
+    @property
+    def size(self) -> int:
+        return len(self.rgb)
+
+    @property
+    def intensity(self) -> np.ndarray:
+        """I = (R + G + B) / 3 (eq. 2)."""
+        return self.rgb.mean(axis=-1)
+
+    @property
+    def theta_h(self) -> np.ndarray:
+        return half_diff(self.wi, self.wo)[0]
+
+    def subset(self, mask_or_index: np.ndarray) -> SampleSet:
+        return SampleSet(*(a[mask_or_index] for a in self._arrays()))
+
+    def _arrays(self):
+        return self.wi, self.wo, self.rgb, self.camera, self.image, self.weight
+
+    @staticmethod
+    def concatenate(sets: list[SampleSet]) -> SampleSet:
+        sets = [s for s in sets if s.size] or sets[:1]
+        if not sets:
+            return SampleSet.empty()
+        return SampleSet(*(np.concatenate(parts) for parts in zip(*(s._arrays() for s in sets), strict=True)))
+
+    @staticmethod
+    def empty() -> SampleSet:
+        z3 = np.zeros((0, 3))
+        zi = np.zeros(0, dtype=int)
+        return SampleSet(z3, z3, z3, zi, zi, np.zeros(0))
+
+
+@dataclass(frozen=True)
+class PatchRule:
+    """S_d patch sizes by theta_h.
+
+    The largest patch is ``1/blocks_per_side`` of the image side; it is halved once
+    for every threshold theta_h is below (``halve_below_deg``, from the outside in), down
+    to 2 pixels.
+    """
+
+    blocks_per_side: int = 4
+    halve_below_deg: tuple[float, ...] = (20.0, 8.0)
+
+    def base_patch(self, width: int) -> int:
+        return max(2, width // self.blocks_per_side)
+
+    def level(self, theta_h_rad: np.ndarray) -> np.ndarray:
+        deg = np.rad2deg(theta_h_rad)
+        return sum((deg < t).astype(int) for t in self.halve_below_deg)
+
+
+@dataclass(frozen=True)
+class HighlightRule:
+    """Parameters of the gloss highlight search (the paper's procedure)."""
+
+    seeds: int = 20  # the n brightest pixels tried as seeds
+    tolerance: float = 0.5  # flood fill keeps pixels >= tolerance * seed value
+    min_area_fraction: float = 0.004  # area threshold, as a fraction of the image
+    min_area_px: int = 4
+    patch_px: int = 4
+    # Calibration: allowed highlight-to-prediction distance, the larger of a fixed
+    # number of pixels and a fraction of the highlight's radius (a broad lobe's peak is
+    # shifted by the cosine and Fresnel factors and the diffuse background).
+    max_offset_px: float = 3.0
+    max_offset_radius_fraction: float = 0.5
+    margin_fraction: float = 0.1  # the predicted point must lie this far inside (of the side)
+
+
+@dataclass(frozen=True)
+class HighlightCheck:
+    """Calibration quality of one image that should contain the mirror direction."""
+
+    camera: str
+    light: str
+    predicted_px: tuple[float, float]
+    found_px: tuple[float, float] | None
+    offset_px: float | None
+    accepted: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class Samples:
+    diffuse: SampleSet  # S_d
+    gloss: SampleSet  # S_s
+    highlights: tuple[HighlightCheck, ...] = ()
+    warnings: tuple[str, ...] = ()
+    excluded_cameras: tuple[str, ...] = field(default=())
+    details: dict = field(default_factory=dict)
+
+
+CLIP_MIN_FRACTION = 0.02
+CLIP_MIN_PIXELS = 8
+
+
+def mask_clipped(image: np.ndarray) -> tuple[np.ndarray, int]:
+    """NaN out pixels sitting exactly at the image's maximum when too many share it.
+
+    A measured BRDF image has a unique brightest pixel or a few; many pixels at exactly
+    the same top value mean the sensor or an upstream step clipped them. Returns the
+    image (masked if clipped) and the number of pixels masked.
+    """
+    finite = np.isfinite(image).all(axis=-1)
+    if not finite.any():
+        return image, 0
+    values = image[finite]  # (n, 3)
+    top = values.max(axis=0)
+    if not (top > 0).all():
+        return image, 0
+    count = (values >= top).sum(axis=0)
+    fraction = count / finite.size
+    # Half-float quantisation ties pixels at the top of an image only where it is flat
+    # near its top; a clipped channel has a plateau well above its typical value, or
+    # covers most of an image that is not flat.
+    plateau = (count >= CLIP_MIN_PIXELS) & (fraction >= CLIP_MIN_FRACTION)
+    if not plateau.any():
+        return image, 0
+    median, bottom = np.median(values, axis=0), values.min(axis=0)
+    clipped = plateau & ((top >= 1.1 * median) | ((fraction >= 0.5) & (bottom < 0.9 * top)))
+    if not clipped.any():
+        return image, 0
+    at_top = (image >= np.where(clipped, top, np.inf)).any(axis=-1)
+    count = int(at_top.sum())
+    image = image.copy()
+    image[at_top] = np.nan
+    return image, count
+
+
+def _patch_means(image: np.ndarray, patch: int, min_valid: float = 0.5):
+    """Box filter: non-overlapping patch means (h, w, 3) and a validity mask (h, w)."""
+    height, width = image.shape[:2]
+    h, w = height // patch, width // patch
+    blocks = image[: h * patch, : w * patch].reshape(h, patch, w, patch, 3)
+    valid = ~np.isnan(blocks).any(axis=-1)
+    count = valid.sum(axis=(1, 3))
+    total = np.where(valid[..., None], blocks, 0.0).sum(axis=(1, 3))
+    ok = count >= min_valid * patch * patch
+    means = total / np.maximum(count, 1)[..., None]
+    return means, ok
+
+
+def _plane_to_pixel(point_m: np.ndarray, size_m, resolution) -> tuple[float, float]:
+    """Continuous (column, row) pixel coordinates of a point on the sample plane."""
+    (sx, sy), (width, height) = size_m, resolution
+    col = (point_m[0] + sx / 2) * width / sx - 0.5
+    row = (sy / 2 - point_m[1]) * height / sy - 0.5
+    return float(col), float(row)
+
+
+def _pixel_to_plane(col: np.ndarray, row: np.ndarray, size_m, resolution) -> np.ndarray:
+    (sx, sy), (width, height) = size_m, resolution
+    x = (np.asarray(col, float) + 0.5) * sx / width - sx / 2
+    y = sy / 2 - (np.asarray(row, float) + 0.5) * sy / height
+    return np.stack([x, y, np.zeros_like(x)], axis=-1)
+
+
+def mirror_point(light_m: np.ndarray, camera_m: np.ndarray) -> np.ndarray:
+    """Where the mirror reflection of the light appears on the plane z = 0 from the camera."""
+    t = camera_m[2] / (camera_m[2] + light_m[2])
+    mirrored = np.array([light_m[0], light_m[1], -light_m[2]])
+    return camera_m + t * (mirrored - camera_m)
+
+
+def diffuse_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray,
+                    rule: PatchRule) -> SampleSet:
+    """S_d samples of one image (adaptive box filter)."""
+    width, height = bundle.resolution
+    base = rule.base_patch(width)
+    light_m, camera_m = bundle.image_positions(ref)
+    levels = len(rule.halve_below_deg)
+    # Level of each base block from theta_h at the block centre.
+    bh, bw = height // base, width // base
+    centres = _pixel_to_plane(*np.meshgrid(np.arange(bw) * base + (base - 1) / 2,
+                                           np.arange(bh) * base + (base - 1) / 2),
+                              bundle.size_m, bundle.resolution)
+    wi_b, wo_b = directions_from_points(light_m, camera_m, centres)
+    block_level = rule.level(half_diff(wi_b, wo_b)[0])
+    parts_rgb, parts_pos, parts_weight = [], [], []
+    for level in range(levels + 1):
+        patch = max(2, base >> level)
+        if not (block_level == level).any():
+            continue
+        means, ok = _patch_means(image, patch)
+        factor = base // patch
+        mine = np.repeat(np.repeat(block_level == level, factor, axis=0), factor, axis=1)
+        mine = mine[: means.shape[0], : means.shape[1]] & ok[: mine.shape[0], : mine.shape[1]]
+        rows, cols = np.nonzero(mine)
+        parts_rgb.append(means[rows, cols])
+        parts_weight.append(np.full(rows.size, float(patch * patch)))
+        parts_pos.append(_pixel_to_plane(cols * patch + (patch - 1) / 2, rows * patch + (patch - 1) / 2,
+                                         bundle.size_m, bundle.resolution))
+    if not parts_rgb:
+        return SampleSet.empty()
+    rgb = np.concatenate(parts_rgb)
+    points = np.concatenate(parts_pos)
+    wi, wo = directions_from_points(light_m, camera_m, points)
+    n = len(rgb)
+    return SampleSet(wi, wo, rgb, np.full(n, ref.camera_index), np.full(n, image_index),
+                     np.concatenate(parts_weight))
+
+
+def find_highlight(intensity: np.ndarray, rule: HighlightRule) -> tuple[np.ndarray, str] | tuple[None, str]:
+    """The paper's highlight search. Returns (region mask, "") or (None, reason)."""
+    finite = np.where(np.isfinite(intensity), intensity, -np.inf)
+    order = np.argsort(finite, axis=None)[::-1][: rule.seeds]
+    min_area = max(rule.min_area_px, int(rule.min_area_fraction * intensity.size))
+    visited = np.zeros(intensity.shape, bool)
+    for flat in order:
+        seed = np.unravel_index(flat, intensity.shape)
+        value = finite[seed]
+        if visited[seed] or not np.isfinite(value) or value <= 0:
+            continue
+        labels, _ = ndimage.label(finite >= rule.tolerance * value)
+        region = labels == labels[seed]
+        visited |= region
+        if region.sum() >= min_area:
+            return region, ""
+    return None, f"no bright region of at least {min_area} px among the {rule.seeds} brightest pixels"
+
+
+def gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray,
+                  rule: HighlightRule) -> tuple[SampleSet, HighlightCheck | None]:
+    """S_s samples of one image, with the calibration check of its highlight."""
+    width, height = bundle.resolution
+    light_m, camera_m = bundle.image_positions(ref)
+    predicted = _plane_to_pixel(mirror_point(light_m, camera_m), bundle.size_m, bundle.resolution)
+    mx, my = rule.margin_fraction * width, rule.margin_fraction * height
+    if not (mx - 0.5 <= predicted[0] <= width - 0.5 - mx and my - 0.5 <= predicted[1] <= height - 0.5 - my):
+        return SampleSet.empty(), None
+    intensity = image.mean(axis=-1)
+    region, reason = find_highlight(intensity, rule)
+
+    def check(found, offset, accepted, why):
+        return HighlightCheck(ref.camera, ref.light, predicted, found, offset, accepted, why)
+
+    if region is None:
+        return SampleSet.empty(), check(None, None, False, reason)
+    smooth = ndimage.uniform_filter(np.where(np.isfinite(intensity), intensity, 0.0), 3)
+    smooth = np.where(region, smooth, -np.inf)
+    peak = smooth >= 0.8 * smooth.max()
+    rows, cols = np.nonzero(peak)
+    weights = smooth[rows, cols]
+    found = (float(np.average(cols, weights=weights)), float(np.average(rows, weights=weights)))
+    offset = float(np.hypot(found[0] - predicted[0], found[1] - predicted[1]))
+    radius_px = np.sqrt(region.sum() / np.pi)
+    if offset > max(rule.max_offset_px, rule.max_offset_radius_fraction * radius_px):
+        return SampleSet.empty(), check(found, offset, False,
+                                        f"highlight {offset:.1f} px from the predicted reflection point")
+    p = rule.patch_px
+    rr, cc = np.nonzero(region)
+    r0, r1 = max(0, rr.min() - p), min(height, rr.max() + 1 + p)
+    c0, c1 = max(0, cc.min() - p), min(width, cc.max() + 1 + p)
+    # Align the patch grid on the found peak so a patch is centred on it.
+    r0 = max(0, r0 - ((r0 - int(round(found[1])) + p // 2) % p))
+    c0 = max(0, c0 - ((c0 - int(round(found[0])) + p // 2) % p))
+    means, ok = _patch_means(image[r0:r1, c0:c1], p)
+    rows, cols = np.nonzero(ok)
+    points = _pixel_to_plane(c0 + cols * p + (p - 1) / 2, r0 + rows * p + (p - 1) / 2,
+                             bundle.size_m, bundle.resolution)
+    wi, wo = directions_from_points(light_m, camera_m, points)
+    n = len(rows)
+    samples = SampleSet(wi, wo, means[rows, cols], np.full(n, ref.camera_index), np.full(n, image_index),
+                        np.full(n, float(p * p)))
+    return samples, check(found, offset, True, "")
+
+
+def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
+            highlight_rule: HighlightRule = HighlightRule(),
+            progress: Callable[[int, int], None] | None = None) -> Samples:
+    """Extract S_d and S_s from every image of ``bundle``, streaming."""
+    diffuse, gloss, checks, clipped = [], [], [], []
+    total = len(bundle.images)
+    for n, (ref, image) in enumerate(bundle.iter_images()):
+        image, masked = mask_clipped(image)
+        if masked:
+            clipped.append(f"{ref.camera}/{ref.light}")
+            if np.isnan(image).all():
+                continue
+        diffuse.append(diffuse_samples(bundle, ref, n, image, patch_rule))
+        samples, check = gloss_samples(bundle, ref, n, image, highlight_rule)
+        if check is not None:
+            checks.append(check)
+            gloss.append(samples)
+        if progress is not None:
+            progress(n + 1, total)
+    warnings, excluded = [], []
+    # A camera whose highlights are consistently off is badly calibrated: drop all of it.
+    by_camera: dict[str, list[HighlightCheck]] = {}
+    for c in checks:
+        if c.offset_px is not None:
+            by_camera.setdefault(c.camera, []).append(c)
+    for camera, camera_checks in by_camera.items():
+        if all(not c.accepted for c in camera_checks):
+            worst = max(c.offset_px for c in camera_checks)
+            excluded.append(camera)
+            warnings.append(f"camera {camera}: highlight {worst:.1f} px from the reflection point "
+                            f"predicted by its position in {len(camera_checks)} image(s); camera excluded "
+                            f"as badly calibrated")
+    for c in checks:
+        if not c.accepted and c.camera not in excluded:
+            warnings.append(f"image {c.camera}/{c.light} dropped from S_s: {c.reason}")
+    s_d = SampleSet.concatenate(diffuse)
+    s_s = SampleSet.concatenate(gloss)
+    if excluded:
+        bad = np.array([bundle.camera_ids.index(c) for c in excluded])
+        s_d = s_d.subset(~np.isin(s_d.camera, bad))
+        s_s = s_s.subset(~np.isin(s_s.camera, bad))
+    if clipped:
+        warnings.append(f"{len(clipped)} of {total} images clipped at their maximum (first: {clipped[0]}); "
+                        f"their clipped pixels were excluded")
+    for w in warnings:
+        log.warning(w)
+    return Samples(diffuse=s_d, gloss=s_s, highlights=tuple(checks), warnings=tuple(warnings),
+                   excluded_cameras=tuple(excluded),
+                   details={"images": total, "clipped_images": len(clipped)})

@@ -1,0 +1,124 @@
+"""The typed result of a fit, its JSON form (FIT.json) and f_hom evaluation."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from carpaint import colour_table
+from carpaint.brdf import CookTorrance
+
+FIT_FORMAT = "paintlab-fit"
+FIT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Everything a fit produced. ``success`` False means: do not trust ``brdf``.
+
+    Attributes
+    ----------
+    brdf : the fitted f_CT (kd, lobes sorted by decreasing m: the last is the gloss).
+    lobe_count : the chosen K.
+    lobe_errors : held-out relative RMS intensity error for every K tried.
+    colour : the chosen colour table; ``colour_errors`` has both tables' held-out errors.
+    residuals : relative RMS error on each training set ("S_d", "S_s").
+    sample_counts : sizes of S_d and S_s.
+    iterations : optimiser iterations summed over all starts and stages.
+    warnings : conditions a technician should know about, each one sentence.
+    """
+
+    success: bool
+    status: str
+    message: str
+    brdf: CookTorrance | None
+    lobe_count: int
+    lobe_errors: dict[int, float]
+    colour: colour_table.ColourTable | None
+    colour_errors: dict[str, float]
+    residuals: dict[str, float]
+    sample_counts: dict[str, int]
+    iterations: int
+    method: str
+    seed: int
+    warnings: tuple[str, ...] = ()
+    details: dict = field(default_factory=dict)
+
+    def f_ct(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+        self._require()
+        return self.brdf(wi, wo)
+
+    def f_hom(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+        """chi * f_CT (eq. 4): (..., 3) RGB in 1/sr for unit directions (..., 3)."""
+        self._require()
+        return self.colour(wi, wo) * self.brdf(wi, wo)[..., None]
+
+    def _require(self) -> None:
+        if self.brdf is None or self.colour is None:
+            raise ValueError(f"this fit failed ({self.message}); it has no model to evaluate")
+
+    def to_json(self) -> dict:
+        return {
+            "format": FIT_FORMAT,
+            "version": FIT_VERSION,
+            "success": self.success,
+            "status": self.status,
+            "message": self.message,
+            "brdf": None if self.brdf is None else self.brdf.to_json(),
+            "lobe_count": self.lobe_count,
+            "lobe_errors": {str(k): v for k, v in self.lobe_errors.items()},
+            "colour_table": None if self.colour is None else self.colour.to_json(),
+            "colour_errors": self.colour_errors,
+            "residuals": self.residuals,
+            "sample_counts": self.sample_counts,
+            "iterations": self.iterations,
+            "method": self.method,
+            "seed": self.seed,
+            "warnings": list(self.warnings),
+            "details": self.details,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict) -> FitResult:
+        if data.get("format") != FIT_FORMAT:
+            raise ValueError(f"not a paintlab fit: field 'format' is {data.get('format')!r}, "
+                             f"expected {FIT_FORMAT!r}")
+        if data.get("version") != FIT_VERSION:
+            raise ValueError(f"unsupported fit version {data.get('version')!r}; expected {FIT_VERSION}")
+        return cls(
+            success=bool(data["success"]),
+            status=data["status"],
+            message=data["message"],
+            brdf=None if data["brdf"] is None else CookTorrance.from_json(data["brdf"]),
+            lobe_count=int(data["lobe_count"]),
+            lobe_errors={int(k): float(v) for k, v in data["lobe_errors"].items()},
+            colour=None if data["colour_table"] is None else colour_table.from_json(data["colour_table"]),
+            colour_errors=data["colour_errors"],
+            residuals=data["residuals"],
+            sample_counts=data["sample_counts"],
+            iterations=int(data["iterations"]),
+            method=data["method"],
+            seed=int(data["seed"]),
+            warnings=tuple(data.get("warnings", ())),
+            details=data.get("details", {}),
+        )
+
+    def save(self, path: str | Path) -> None:
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(self.to_json(), indent=1, allow_nan=True))
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> FitResult:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: cannot read fit ({error})") from None
+        try:
+            return cls.from_json(data)
+        except (KeyError, TypeError) as error:
+            raise ValueError(f"{path}: malformed fit, missing or bad field {error}") from None

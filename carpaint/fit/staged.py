@@ -1,0 +1,368 @@
+"""Fitting the homogeneous model to extracted samples: the seed paper's staged algorithm.
+
+1. J starts for X_d = (kd, lobes 1..K-1) on S_d, with the gloss lobe absent and the
+   samples near the specular peak left out (the gloss lobe would explain them);
+2. K starts for X_s = (ks, m, F0) of the last lobe on S_s, with the best X_d fixed;
+3. alternating correction: X_d on all of S_d with X_s fixed, X_s on S_s with X_d fixed,
+   until the error stops falling;
+4. a final joint refinement of all parameters on (E_d + E_s) / 2, started from step 3.
+   The paper stops at 3; alternating is coordinate descent and stalls where the lobes
+   overlap (a broad gloss lobe whose tail the diffuse term absorbed in step 1), which the
+   joint step, started this close to the optimum, repairs without the instability of a
+   joint fit from scratch.
+
+``strategy="joint"`` fits every parameter at once from J x K random starts on
+(E_d + E_s) / 2: the baseline the paper reports as unstable (``docs/stability.md``).
+
+The number of lobes is chosen with ``lobes="auto"``: every K in 1..3 is fitted and the
+smallest whose held-out error is within ``LOBE_TOLERANCE`` of the best is kept (model
+no more than the data need). The held-out error of K is
+sqrt((E_d + E_s) / 2) over held-out samples of S_d and S_s, with E as in eq. 5 without
+the penalty, so the gloss set weighs as much as the far larger diffuse set.
+
+Every random choice draws from one generator seeded by ``FitOptions.seed``: a fit is
+deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from carpaint import colour_table
+from carpaint.brdf import CookTorrance
+from carpaint.extract import Samples, SampleSet
+from carpaint.fit.objective import RelativeError, scale_vector, unscale
+from carpaint.fit.optimisers import method as optimiser
+from carpaint.fit.result import FitResult
+
+log = logging.getLogger(__name__)
+
+LOBE_CHOICES = (1, 2, 3)
+# K is kept when err_K <= min_K' err_K' * (1 + relative) + absolute.
+LOBE_TOLERANCE = {"relative": 0.05, "absolute": 0.002}
+MIN_GLOSS_SAMPLES = 50
+MAX_HELD_OUT_ERROR = 0.3
+CAMERA_OUTLIER_FACTOR = 3.0
+CAMERA_OUTLIER_MIN_ERROR = 0.05
+MAX_CLIPPED_FRACTION = 0.25
+STRATEGIES = ("staged", "joint")
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of :func:`fit_samples`; validated by :meth:`validate`."""
+
+    lobes: str | int = "auto"
+    method: str = "sr1"
+    strategy: str = "staged"
+    starts_diffuse: int = 4  # J
+    starts_gloss: int = 4  # K (starts)
+    rounds: int = 4
+    max_iterations: int = 400
+    holdout_fraction: float = 0.1
+    max_samples: int = 6000  # S_d is subsampled (stratified in theta_h) above this
+    colour: str = "auto"
+    seed: int = 0
+
+    def validate(self) -> FitOptions:
+        optimiser(self.method)
+        if self.lobes != "auto" and self.lobes not in LOBE_CHOICES:
+            raise ValueError(f"lobes must be 'auto' or one of {LOBE_CHOICES}, got {self.lobes!r}")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"unknown strategy {self.strategy!r}; valid: {', '.join(STRATEGIES)}")
+        for name in ("starts_diffuse", "starts_gloss", "rounds", "max_iterations", "max_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.colour not in ("auto", *colour_table.COLOUR_TABLES):
+            raise ValueError(f"unknown colour table {self.colour!r}; valid: auto, "
+                             f"{', '.join(colour_table.COLOUR_TABLES)}")
+        if not 0 < self.holdout_fraction < 0.5:
+            raise ValueError(f"holdout_fraction must be in (0, 0.5), got {self.holdout_fraction}")
+        return self
+
+
+@dataclass(frozen=True)
+class IntensityFit:
+    x: np.ndarray  # physical parameter vector
+    train_error: dict[str, float]
+    iterations: int
+    success: bool
+    message: str
+
+
+def _log_uniform(rng, lo, hi, size=None):
+    return np.exp(rng.uniform(np.log(lo), np.log(hi), size))
+
+
+def _random_lobe(rng, *, peak: float, m_range: tuple[float, float]) -> np.ndarray:
+    m = _log_uniform(rng, *m_range)
+    f0 = rng.uniform(0.02, 0.5)
+    ks = rng.uniform(0.3, 1.0) * peak * np.pi * m**2 / f0
+    return np.array([ks, m, f0])
+
+
+DIFFUSE_M_RANGE = (0.08, 0.6)
+GLOSS_M_RANGE = (0.01, 0.15)
+
+
+def _best_of(objective: RelativeError, starts: list[np.ndarray], method: str, max_iterations: int):
+    run = optimiser(method)
+    best, iterations = None, 0
+    for x0 in starts:
+        result = run(objective, x0, max_iterations=max_iterations)
+        iterations += result.iterations
+        value = objective.value(result.x)
+        if best is None or value < best[1]:
+            best = (result, value)
+    return best[0], iterations
+
+
+def _rms(objective: RelativeError, x_free: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(objective.residuals(x_free) ** 2))) if objective.size else 0.0
+
+
+def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitOptions,
+                  rng: np.random.Generator, *, warm: np.ndarray | None = None) -> IntensityFit:
+    """Fit f_CT with ``lobe_count`` lobes to the intensities of S_d and S_s.
+
+    ``warm`` is an optional fit with one lobe fewer (physical parameters): one start
+    then is that fit plus a new random lobe, so adding a lobe never makes the fit worse.
+    """
+    scale = float(np.median(s_d.intensity))
+    n = 1 + 3 * lobe_count
+    gloss = np.arange(n - 3, n)
+    diffuse = np.arange(0, n - 3)
+    i_d = s_d.intensity / scale
+    i_s = s_s.intensity / scale
+    p95 = float(np.percentile(i_d, 95))
+    p10 = float(np.percentile(i_d, 10))
+    gloss_peak = float(np.max(i_s))
+
+    # The diffuse lobes start in disjoint strata of log m, so no two start alike (two
+    # alike lobes converge together and one of them dies).
+    strata = np.exp(np.linspace(np.log(DIFFUSE_M_RANGE[0]), np.log(DIFFUSE_M_RANGE[1]), lobe_count))
+
+    def d_start():
+        x = np.zeros(n)
+        x[0] = np.pi * p10 * rng.uniform(0.3, 1.0)
+        for k in range(lobe_count - 1):
+            x[1 + 3 * k: 4 + 3 * k] = _random_lobe(rng, peak=p95 / (lobe_count - 1),
+                                                   m_range=(strata[k], strata[k + 1]))
+        x[gloss] = [0.0, 0.05, 0.04]
+        return x
+
+    def s_start():
+        return _random_lobe(rng, peak=gloss_peak, m_range=GLOSS_M_RANGE)
+
+    warm_start = None
+    if warm is not None:
+        warm_scaled = scale_vector(warm, scale)
+        warm_start = d_start()
+        warm_start[: warm.size - 3] = warm_scaled[:-3]
+        warm_start[gloss] = warm_scaled[-3:]
+
+    iterations = 0
+    both = balanced(s_d, s_s)
+    if options.strategy == "joint":
+        starts = [] if warm_start is None else [warm_start]
+        while len(starts) < options.starts_diffuse * options.starts_gloss:
+            x = d_start()
+            x[gloss] = s_start()
+            starts.append(x)
+        objective = RelativeError.build(both, scale=scale, template=starts[0])
+        starts = [objective.solve_linear(x0) for x0 in starts]
+        best, iterations = _best_of(objective, starts, options.method, options.max_iterations)
+        x = best.x
+        success, message = best.success, best.message
+    else:
+        theta_cut = np.deg2rad(10.0)
+        if s_s.size:
+            theta_cut = np.clip(np.percentile(s_s.theta_h, 90), np.deg2rad(5.0), np.deg2rad(25.0))
+        far = s_d.theta_h > theta_cut
+        far_set = s_d.subset(far) if far.sum() >= 10 * n else s_d
+        # Stage 1: X_d on S_d away from the peak, gloss lobe absent.
+        template = d_start()
+        obj = RelativeError.build(far_set, scale=scale,
+                                  template=template, free=diffuse)
+        starts = [obj.solve_linear(d_start()[diffuse]) for _ in range(options.starts_diffuse)]
+        if warm_start is not None:
+            starts[0] = warm_start[diffuse]
+        best, its = _best_of(obj, starts, options.method, options.max_iterations)
+        iterations += its
+        x = obj.full(best.x)
+        # Stage 2: X_s on S_s with X_d fixed.
+        obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss)
+        starts = [obj_s.solve_linear(s_start()) for _ in range(options.starts_gloss)]
+        if warm_start is not None:
+            starts[0] = warm_start[gloss]
+        best, its = _best_of(obj_s, starts, options.method, options.max_iterations)
+        iterations += its
+        x = obj_s.full(best.x)
+        # Stage 3: correct both by turns.
+        previous = np.inf
+        success, message = best.success, best.message
+        for _ in range(options.rounds):
+            obj_d = RelativeError.build(s_d, scale=scale, template=x, free=diffuse)
+            res = optimiser(options.method)(obj_d, x[diffuse], max_iterations=options.max_iterations)
+            iterations += res.iterations
+            if obj_d.value(res.x) <= obj_d.value(x[diffuse]):
+                x = obj_d.full(res.x)
+            obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss)
+            res = optimiser(options.method)(obj_s, x[gloss], max_iterations=options.max_iterations)
+            iterations += res.iterations
+            if obj_s.value(res.x) <= obj_s.value(x[gloss]):
+                x = obj_s.full(res.x)
+            success, message = res.success, res.message
+            total = obj_d.value(x[diffuse]) + obj_s.value(x[gloss])
+            if previous - total <= 1e-6 * previous:
+                break
+            previous = total
+        # Stage 4: joint refinement from the staged solution.
+        obj = RelativeError.build(both, scale=scale, template=x)
+        res = optimiser(options.method)(obj, x, max_iterations=options.max_iterations)
+        iterations += res.iterations
+        if obj.value(res.x) <= obj.value(x):
+            x, success, message = res.x, res.success, res.message
+    physical = CookTorrance.from_vector(unscale(x, scale)).sorted().vector
+    scaled = scale_vector(physical, scale)
+    errors = {}
+    for name, s in (("S_d", s_d), ("S_s", s_s)):
+        if s.size:
+            obj = RelativeError.build(s, scale=scale, template=scaled)
+            errors[name] = _rms(obj, scaled)
+    return IntensityFit(physical, errors, iterations, success, message)
+
+
+def balanced(s_d: SampleSet, s_s: SampleSet) -> SampleSet:
+    """S_d and S_s as one set whose weights give each set half the total: (E_d + E_s) / 2."""
+    parts = [SampleSet(s.wi, s.wo, s.rgb, s.camera, s.image, s.weight / s.weight.sum())
+             for s in (s_d, s_s) if s.size]
+    return SampleSet.concatenate(parts)
+
+
+def held_out_error(x: np.ndarray, s_d: SampleSet, s_s: SampleSet) -> float:
+    """sqrt((E_d + E_s) / 2) of the physical parameters x on held-out samples."""
+    parts = []
+    for s in (s_d, s_s):
+        if s.size:
+            scale = float(np.median(s.intensity))
+            obj = RelativeError.build(s, scale=scale, template=scale_vector(x, scale))
+            parts.append(float(np.mean(obj.residuals(obj.template) ** 2)))
+    return float(np.sqrt(np.mean(parts)))
+
+
+def _split(size: int, fraction: float, rng) -> np.ndarray:
+    holdout = np.zeros(size, bool)
+    holdout[rng.permutation(size)[: int(round(fraction * size))]] = True
+    return holdout
+
+
+def _subsample(s: SampleSet, limit: int, rng) -> SampleSet:
+    """At most ``limit`` samples, stratified in theta_h so the peak keeps its samples."""
+    if s.size <= limit:
+        return s
+    order = np.argsort(s.theta_h)
+    strata = np.array_split(order, limit)
+    return s.subset(np.sort(np.array([rng.choice(stratum) for stratum in strata])))
+
+
+def _failed(status: str, message: str, options: FitOptions, samples: Samples, warnings=()) -> FitResult:
+    return FitResult(
+        success=False, status=status, message=message, brdf=None, lobe_count=0, lobe_errors={},
+        colour=None, colour_errors={}, residuals={},
+        sample_counts={"S_d": samples.diffuse.size, "S_s": samples.gloss.size}, iterations=0,
+        method=options.method, seed=options.seed, warnings=tuple(samples.warnings) + tuple(warnings),
+    )
+
+
+def _camera_outliers(x: np.ndarray, s_d: SampleSet, camera_ids) -> list[tuple[str, float, float]]:
+    """Cameras whose S_d error is far above the typical camera's: likely mispositioned."""
+    scale = float(np.median(s_d.intensity))
+    obj = RelativeError.build(s_d, scale=scale, template=scale_vector(x, scale))
+    r2 = obj.residuals(obj.template) ** 2
+    cams = np.unique(s_d.camera)
+    rms = np.array([np.sqrt(np.mean(r2[s_d.camera == c])) for c in cams])
+    typical = float(np.median(rms))
+    limit = max(CAMERA_OUTLIER_FACTOR * typical, CAMERA_OUTLIER_MIN_ERROR)
+    return [(camera_ids[c], float(e), typical) for c, e in zip(cams, rms, strict=True) if e > limit]
+
+
+def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *, camera_ids=None,
+                progress: Callable[[str], None] | None = None) -> FitResult:
+    """Fit f_hom (f_CT and chi) to extracted samples. Expected failures return a failed result."""
+    options = options.validate()
+    s_d_all, s_s_all = samples.diffuse, samples.gloss
+    warnings = []
+    if s_d_all.size == 0:
+        return _failed("no-data", "no usable S_d samples: every image is empty or invalid", options, samples)
+    peak = float(np.nanmax(s_d_all.rgb)) if s_d_all.size else 0.0
+    if not np.isfinite(peak) or peak <= 1e-9 or np.median(s_d_all.intensity) <= 1e-9:
+        return _failed("black", f"input is black: brightest sample {peak:.3g} 1/sr, median "
+                                f"{np.median(s_d_all.intensity):.3g}; check exposure and calibration",
+                       options, samples)
+    clipped, images = samples.details.get("clipped_images", 0), samples.details.get("images", 1)
+    if clipped > MAX_CLIPPED_FRACTION * images:
+        return _failed("saturated", f"input is saturated: {clipped} of {images} images are clipped at their "
+                                    f"maximum; re-measure with shorter exposures or merge HDR first",
+                       options, samples)
+    if s_s_all.size == 0:
+        return _failed("no-gloss", "no gloss samples: no image with the mirror direction in view has a "
+                                   "usable highlight, so the gloss lobe cannot be fitted", options, samples)
+    if s_s_all.size < MIN_GLOSS_SAMPLES:
+        warnings.append(f"gloss lobe under-sampled: {s_s_all.size} samples (fewer than {MIN_GLOSS_SAMPLES})")
+    rng = np.random.default_rng(options.seed)
+    hold_d = _split(s_d_all.size, options.holdout_fraction, rng)
+    hold_s = _split(s_s_all.size, options.holdout_fraction, rng) if s_s_all.size >= 20 else np.zeros(
+        s_s_all.size, bool)
+    train_d = _subsample(s_d_all.subset(~hold_d), options.max_samples, rng)
+    train_s = s_s_all.subset(~hold_s)
+    test_d, test_s = s_d_all.subset(hold_d), s_s_all.subset(hold_s) if hold_s.any() else s_s_all
+    choices = LOBE_CHOICES if options.lobes == "auto" else (int(options.lobes),)
+    fits, errors = {}, {}
+    for k in choices:
+        if progress:
+            progress(f"fitting K = {k}")
+        fits[k] = fit_intensity(train_d, train_s, k, options, rng,
+                                warm=fits[k - 1].x if k - 1 in fits else None)
+        errors[k] = held_out_error(fits[k].x, test_d, test_s)
+        log.info("K=%d held-out error %.4f", k, errors[k])
+    best = min(errors.values())
+    limit = best * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
+    chosen = min(k for k in choices if errors[k] <= limit)
+    fit = fits[chosen]
+    if camera_ids is not None and not samples.details.get("outliers_removed"):
+        outliers = _camera_outliers(fit.x, s_d_all, camera_ids)
+        if outliers:
+            bad = [camera_ids.index(c) for c, _, _ in outliers]
+            notes = [f"camera {c}: S_d error {e:.0%} against {t:.0%} for a typical camera; its position "
+                     f"is likely wrong, camera excluded" for c, e, t in outliers]
+            for note in notes:
+                log.warning(note)
+            cleaned = replace(samples, diffuse=s_d_all.subset(~np.isin(s_d_all.camera, bad)),
+                              gloss=s_s_all.subset(~np.isin(s_s_all.camera, bad)),
+                              warnings=tuple(samples.warnings) + tuple(notes),
+                              excluded_cameras=tuple(samples.excluded_cameras) + tuple(c for c, _, _ in outliers),
+                              details={**samples.details, "outliers_removed": True})
+            return fit_samples(cleaned, options, camera_ids=camera_ids, progress=progress)
+    both = SampleSet.concatenate([s_d_all, s_s_all])
+    holdout = np.concatenate([hold_d, hold_s])
+    colour = colour_table.choose(both.wi, both.wo, both.rgb, holdout=holdout, prefer=options.colour)
+    success, status, message = True, "ok", f"fitted K = {chosen}: {fit.message}"
+    if errors[chosen] > MAX_HELD_OUT_ERROR:
+        success, status = False, "poor-fit"
+        message = (f"model does not explain the data: held-out error {errors[chosen]:.0%} "
+                   f"(limit {MAX_HELD_OUT_ERROR:.0%}); check for saturation, noise or calibration")
+    return FitResult(
+        success=success, status=status, message=message,
+        brdf=CookTorrance.from_vector(fit.x), lobe_count=chosen, lobe_errors=errors,
+        colour=colour.table, colour_errors=colour.errors, residuals=fit.train_error,
+        sample_counts={"S_d": s_d_all.size, "S_s": s_s_all.size}, iterations=sum(f.iterations for f in fits.values()),
+        method=options.method, seed=options.seed,
+        warnings=tuple(samples.warnings) + tuple(warnings),
+        details={"strategy": options.strategy, "colour_choice": colour.reason,
+                 "excluded_cameras": list(samples.excluded_cameras)},
+    )

@@ -1,0 +1,62 @@
+"""Shared fixtures: bundles of the virtual paint, rendered once per test session."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import settings
+
+from carpaint import bundle, extract, synth
+from carpaint.virtual_paint import preset
+
+settings.register_profile("paintlab", derandomize=True, max_examples=50, deadline=None, database=None)
+settings.load_profile("paintlab")
+
+
+@pytest.fixture(scope="session")
+def make_bundle(tmp_path_factory):
+    """make_bundle(preset, cameras=40, resolution=32, noise=0.0, flakes=True, seed=1) -> Bundle.
+
+    Bundles are rendered once per session and shared; tests must not modify them.
+    """
+    cache = {}
+
+    def make(name: str, *, cameras: int = 40, resolution: int = 32, noise: float = 0.0,
+             flakes: bool = True, seed: int = 1) -> bundle.Bundle:
+        key = (name, cameras, resolution, noise, flakes, seed)
+        if key not in cache:
+            root = tmp_path_factory.mktemp(f"{name}-{cameras}-{resolution}")
+            synth.synthesize(preset(name), root, geometry=synth.dome(cameras),
+                             resolution=(resolution, resolution), noise=noise, flakes=flakes, seed=seed)
+            cache[key] = bundle.open_bundle(root)
+        return cache[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def make_samples(make_bundle):
+    """make_samples(...same arguments as make_bundle) -> (Bundle, Samples), cached."""
+    cache = {}
+
+    def make(name: str, **kwargs):
+        key = (name, tuple(sorted(kwargs.items())))
+        if key not in cache:
+            b = make_bundle(name, **kwargs)
+            cache[key] = (b, extract.extract(b))
+        return cache[key]
+
+    return make
+
+
+def held_out_pairs(count: int = 20000, *, seed: int = 12345, max_theta_deg: float = 70.0):
+    """Direction pairs that are not in any bundle: uniform over the dome's cap."""
+    rng = np.random.default_rng(seed)
+    from carpaint.frame import uniform_cap_directions
+
+    cap = np.deg2rad(max_theta_deg)
+    return uniform_cap_directions(rng, count, max_theta_rad=cap), uniform_cap_directions(rng, count, max_theta_rad=cap)
+
+
+def relative_rms(values: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(((values - truth) / truth) ** 2)))
