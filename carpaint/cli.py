@@ -126,7 +126,7 @@ def cmd_fit(args) -> int:
     bundle = bundle_io.open_bundle(args.bundle)
     samples = extract.extract(bundle, progress=Progress("extract"))
     t1 = time.perf_counter()
-    result = fit_samples(samples, options, camera_ids=bundle.camera_ids,
+    result = fit_samples(samples, options,
                          progress=lambda text: log.info("%s", text))
     t2 = time.perf_counter()
     result.save(args.output)
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("bundle")
     p.add_argument("-o", "--output", required=True, help="FIT.json to write")
     p.add_argument("--lobes", default="auto", choices=["auto", "1", "2", "3"])
-    p.add_argument("--method", default="sr1", choices=list(FIT_METHODS))
+    p.add_argument("--method", default=FitOptions.method, choices=list(FIT_METHODS))
     p.add_argument("--strategy", default="staged", choices=["staged", "joint"])
     p.add_argument("--starts", type=int, default=FitOptions.starts_diffuse, help="starts per stage")
     p.add_argument("--colour", default="auto", choices=["auto", "half-diff", "scattered"])

@@ -153,7 +153,13 @@ class ScatteredTable:
         # scipy's LinearNDInterpolator falls back to a brute-force search over every
         # simplex for points outside the hull (seconds per thousand points here), so
         # the barycentric interpolation is done on the Delaunay object directly.
-        return spatial.Delaunay(self.points)
+        # Points on a plane or a line (in-plane or retro-reflection-only measurements:
+        # phi_d or theta_d constant) have no 3D triangulation: None, and the nearest
+        # measured point is used everywhere.
+        try:
+            return spatial.Delaunay(self.points)
+        except spatial.QhullError:
+            return None
 
     @cached_property
     def _nearest(self):
@@ -164,15 +170,16 @@ class ScatteredTable:
         shape = coords.shape[:-1]
         flat = coords.reshape(-1, 3)
         out = np.full((len(flat), 3), np.nan)
-        if len(self.points) > 4:
-            tri = self._triangulation
+        tri = self._triangulation if len(self.points) > 4 else None
+        if tri is not None:
             simplex = tri.find_simplex(flat)
             inside = simplex >= 0
             transform = tri.transform[simplex[inside]]
             b = np.einsum("nij,nj->ni", transform[:, :3], flat[inside] - transform[:, 3])
             weights = np.concatenate([b, 1.0 - b.sum(axis=1, keepdims=True)], axis=1)
             out[inside] = np.einsum("ni,nic->nc", weights, self.values[tri.simplices[simplex[inside]]])
-        outside = np.isnan(out).any(axis=-1)
+        # A non-finite direction pair gives NaN, as in HalfDiffTable, not an error for all.
+        outside = np.isnan(out).any(axis=-1) & np.isfinite(flat).all(axis=-1)
         if outside.any():
             _, nearest = self._nearest.query(flat[outside])
             out[outside] = self.values[nearest]

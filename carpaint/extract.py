@@ -20,6 +20,7 @@ Only samples are kept, never the images, so memory is bounded by the sample coun
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -143,10 +144,28 @@ class Samples:
     warnings: tuple[str, ...] = ()
     excluded_cameras: tuple[str, ...] = field(default=())
     details: dict = field(default_factory=dict)
+    camera_ids: tuple[str, ...] = ()  # the bundle's cameras: SampleSet.camera indexes these
+    cameras_m: np.ndarray | None = None  # their positions (C, 3)
 
 
-CLIP_MIN_FRACTION = 0.02
-CLIP_MIN_PIXELS = 8
+CLIP_MIN_FRACTION = 0.003
+CLIP_MIN_PIXELS = 4
+SATURATION_MIN_IMAGES = 3  # images sharing one exact top value before it is called a saturation level
+SATURATION_MIN_FRACTION = 0.05
+
+
+def plateau_tops(image: np.ndarray) -> set[float]:
+    """Top values of the channels that hold at least CLIP_MIN_PIXELS pixels exactly at their top.
+
+    One such image proves nothing (a flat, quantised image has one); many images whose
+    top is the *same* value do: that value is a saturation level (see :func:`extract`).
+    """
+    values = image[np.isfinite(image).all(axis=-1)]
+    if not len(values):
+        return set()
+    top = values.max(axis=0)
+    count = (values >= top).sum(axis=0)
+    return {float(t) for t, n in zip(top, count, strict=True) if n >= CLIP_MIN_PIXELS and t > 0}
 
 
 def mask_clipped(image: np.ndarray) -> tuple[np.ndarray, int]:
@@ -173,6 +192,13 @@ def mask_clipped(image: np.ndarray) -> tuple[np.ndarray, int]:
         return image, 0
     median, bottom = np.median(values, axis=0), values.min(axis=0)
     clipped = plateau & ((top >= 1.1 * median) | ((fraction >= 0.5) & (bottom < 0.9 * top)))
+    # A clipped region is an area. Quantisation also ties a one-pixel-wide line at the
+    # top where a smooth image peaks along its border with iso-lines parallel to it (121
+    # of 1600 ideal images of solid-3-lobe at 32 x 32): keep channels whose top set holds
+    # a 2 x 2 block.
+    for c in np.flatnonzero(clipped):
+        t = finite & (image[..., c] >= top[c])
+        clipped[c] = (t[:-1, :-1] & t[1:, :-1] & t[:-1, 1:] & t[1:, 1:]).any()
     if not clipped.any():
         return image, 0
     at_top = (image >= np.where(clipped, top, np.inf)).any(axis=-1)
@@ -193,6 +219,17 @@ def _patch_means(image: np.ndarray, patch: int, min_valid: float = 0.5):
     ok = count >= min_valid * patch * patch
     means = total / np.maximum(count, 1)[..., None]
     return means, ok
+
+
+def _patch_means_in_blocks(blocks: np.ndarray, factor: int, patch: int, min_valid: float = 0.5):
+    """Means (bh, factor, bw, factor, 3) and validity of the patches of blocks (bh, s, bw, s, 3), s = factor * patch."""
+    bh, _, bw, _, _ = blocks.shape
+    sub = blocks.reshape(bh, factor, patch, bw, factor, patch, 3)
+    valid = ~np.isnan(sub).any(axis=-1)
+    count = valid.sum(axis=(2, 5))
+    total = np.where(valid[..., None], sub, 0.0).sum(axis=(2, 5))
+    ok = count >= min_valid * patch * patch
+    return total / np.maximum(count, 1)[..., None], ok
 
 
 def _plane_to_pixel(point_m: np.ndarray, size_m, resolution) -> tuple[float, float]:
@@ -231,19 +268,23 @@ def diffuse_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.n
                               bundle.size_m, bundle.resolution)
     wi_b, wo_b = directions_from_points(light_m, camera_m, centres)
     block_level = rule.level(half_diff(wi_b, wo_b)[0])
+    blocks = image[: bh * base, : bw * base].reshape(bh, base, bw, base, 3)
     parts_rgb, parts_pos, parts_weight = [], [], []
     for level in range(levels + 1):
         patch = max(2, base >> level)
         if not (block_level == level).any():
             continue
-        means, ok = _patch_means(image, patch)
+        # Tile each base block from its own corner, so a patch never leaves its block
+        # and no pixel is averaged twice; where patch does not divide base (base 5 or
+        # 175, say) the block's last base % patch rows and columns are left out.
         factor = base // patch
-        mine = np.repeat(np.repeat(block_level == level, factor, axis=0), factor, axis=1)
-        mine = mine[: means.shape[0], : means.shape[1]] & ok[: mine.shape[0], : mine.shape[1]]
-        rows, cols = np.nonzero(mine)
-        parts_rgb.append(means[rows, cols])
+        means, ok = _patch_means_in_blocks(blocks[:, : factor * patch, :, : factor * patch], factor, patch)
+        block_row, sub_row, block_col, sub_col = np.nonzero((block_level == level)[:, None, :, None] & ok)
+        rows = block_row * base + sub_row * patch
+        cols = block_col * base + sub_col * patch
+        parts_rgb.append(means[block_row, sub_row, block_col, sub_col])
         parts_weight.append(np.full(rows.size, float(patch * patch)))
-        parts_pos.append(_pixel_to_plane(cols * patch + (patch - 1) / 2, rows * patch + (patch - 1) / 2,
+        parts_pos.append(_pixel_to_plane(cols + (patch - 1) / 2, rows + (patch - 1) / 2,
                                          bundle.size_m, bundle.resolution))
     if not parts_rgb:
         return SampleSet.empty()
@@ -274,6 +315,32 @@ def find_highlight(intensity: np.ndarray, rule: HighlightRule) -> tuple[np.ndarr
     return None, f"no bright region of at least {min_area} px among the {rule.seeds} brightest pixels"
 
 
+def _peak_px(smooth: np.ndarray) -> tuple[float, float]:
+    """Sub-pixel (column, row) of the highlight's peak in a smoothed intensity (-inf outside it).
+
+    A Gaussian (a quadratic in log intensity) is fitted by least squares to the pixels
+    above 80% of the maximum, and its vertex is the peak. The weighted centroid of those
+    pixels, used where the fit is not a maximum (too few pixels, a ridge), is biased
+    towards the image centre when a broad highlight is cut by the image border: on an
+    ideal bundle it put a well calibrated camera's highlight 3.5 px off and excluded it.
+    """
+    top = smooth.max()
+    rows, cols = np.nonzero(smooth >= 0.8 * top)
+    weights = smooth[rows, cols]
+    centroid = (float(np.average(cols, weights=weights)), float(np.average(rows, weights=weights)))
+    if rows.size < 6:
+        return centroid
+    r0, c0 = np.unravel_index(np.argmax(smooth), smooth.shape)
+    x, y = (cols - c0).astype(float), (rows - r0).astype(float)
+    design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+    coef, _, rank, _ = np.linalg.lstsq(design, np.log(weights / top), rcond=None)
+    hessian = np.array([[2 * coef[3], coef[4]], [coef[4], 2 * coef[5]]])
+    if rank < 6 or not (np.linalg.eigvalsh(hessian) < 0).all():
+        return centroid
+    dx, dy = np.linalg.solve(hessian, -coef[1:3])
+    return float(c0 + dx), float(r0 + dy)
+
+
 def gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray,
                   rule: HighlightRule) -> tuple[SampleSet, HighlightCheck | None]:
     """S_s samples of one image, with the calibration check of its highlight."""
@@ -292,11 +359,7 @@ def gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.nda
     if region is None:
         return SampleSet.empty(), check(None, None, False, reason)
     smooth = ndimage.uniform_filter(np.where(np.isfinite(intensity), intensity, 0.0), 3)
-    smooth = np.where(region, smooth, -np.inf)
-    peak = smooth >= 0.8 * smooth.max()
-    rows, cols = np.nonzero(peak)
-    weights = smooth[rows, cols]
-    found = (float(np.average(cols, weights=weights)), float(np.average(rows, weights=weights)))
+    found = _peak_px(np.where(region, smooth, -np.inf))
     offset = float(np.hypot(found[0] - predicted[0], found[1] - predicted[1]))
     radius_px = np.sqrt(region.sum() / np.pi)
     if offset > max(rule.max_offset_px, rule.max_offset_radius_fraction * radius_px):
@@ -325,8 +388,12 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
             progress: Callable[[int, int], None] | None = None) -> Samples:
     """Extract S_d and S_s from every image of ``bundle``, streaming."""
     diffuse, gloss, checks, clipped = [], [], [], []
+    levels: Counter[float] = Counter()
+    brightest = 0.0
     total = len(bundle.images)
     for n, (ref, image) in enumerate(bundle.iter_images()):
+        levels.update(plateau_tops(image))
+        brightest = max(brightest, float(np.nanmax(image)))
         image, masked = mask_clipped(image)
         if masked:
             clipped.append(f"{ref.camera}/{ref.light}")
@@ -361,6 +428,15 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
         bad = np.array([bundle.camera_ids.index(c) for c in excluded])
         s_d = s_d.subset(~np.isin(s_d.camera, bad))
         s_s = s_s.subset(~np.isin(s_s.camera, bad))
+    # A saturation level is a ceiling: many images top out at exactly that value and no
+    # pixel anywhere exceeds it. (Flat, noise-free images can share a top value too, but
+    # brighter images then lie above it.)
+    saturated, level = levels.most_common(1)[0][::-1] if levels else (0, None)
+    if saturated < max(SATURATION_MIN_IMAGES, SATURATION_MIN_FRACTION * total) or level < brightest:
+        saturated, level = 0, None
+    else:
+        warnings.append(f"{saturated} of {total} images top out at exactly {level:.6g}: the sensor or an upstream "
+                        f"step saturated there")
     if clipped:
         warnings.append(f"{len(clipped)} of {total} images clipped at their maximum (first: {clipped[0]}); "
                         f"their clipped pixels were excluded")
@@ -368,4 +444,6 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
         log.warning(w)
     return Samples(diffuse=s_d, gloss=s_s, highlights=tuple(checks), warnings=tuple(warnings),
                    excluded_cameras=tuple(excluded),
-                   details={"images": total, "clipped_images": len(clipped)})
+                   details={"images": total, "clipped_images": len(clipped), "saturated_images": saturated,
+                            "saturation_level": level},
+                   camera_ids=bundle.camera_ids, cameras_m=bundle.cameras_m)

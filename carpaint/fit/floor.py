@@ -39,7 +39,7 @@ def dense_truth_samples(paint: VirtualPaint, *, pairs: int = 20000, gloss_pairs:
     return Samples(diffuse=sample_set(wi, wo), gloss=sample_set(wi_s, wo_s))
 
 
-def model_floor(paint: VirtualPaint, *, starts: int = 12, seed: int = 0, method: str = "sr1") -> FitResult:
+def model_floor(paint: VirtualPaint, *, starts: int = 12, seed: int = 0, method: str = "trf") -> FitResult:
     """The best fit of the model family to ``paint``'s exact truth (many starts, no noise)."""
     samples = dense_truth_samples(paint, seed=seed)
     options = FitOptions(starts_diffuse=starts, starts_gloss=starts, max_samples=samples.diffuse.size,

@@ -82,7 +82,7 @@ def _trust_region_step(hessian: np.ndarray, gradient: np.ndarray, radius: float)
 
 
 def sr1(objective: RelativeError, x0: np.ndarray, *, max_iterations: int = 200,
-        gradient_tolerance: float = 1e-9, value_tolerance: float = 1e-8,
+        gradient_tolerance: float = 1e-9, value_tolerance: float = 1e-10,
         restarts: int = 3) -> OptimiserResult:
     """Trust-region SR1 quasi-Newton minimisation of E(X) + P(X).
 

@@ -83,6 +83,8 @@ class FitResult:
 
     @classmethod
     def from_json(cls, data: dict) -> FitResult:
+        if not isinstance(data, dict):
+            raise ValueError(f"not a paintlab fit: expected a JSON object, got {type(data).__name__}")
         if data.get("format") != FIT_FORMAT:
             raise ValueError(f"not a paintlab fit: field 'format' is {data.get('format')!r}, "
                              f"expected {FIT_FORMAT!r}")
@@ -120,5 +122,7 @@ class FitResult:
             raise ValueError(f"{path}: cannot read fit ({error})") from None
         try:
             return cls.from_json(data)
-        except (KeyError, TypeError) as error:
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
+        except (KeyError, TypeError, AttributeError) as error:
             raise ValueError(f"{path}: malformed fit, missing or bad field {error}") from None

@@ -44,10 +44,12 @@ log = logging.getLogger(__name__)
 LOBE_CHOICES = (1, 2, 3)
 # K is kept when err_K <= min_K' err_K' * (1 + relative) + absolute.
 LOBE_TOLERANCE = {"relative": 0.05, "absolute": 0.002}
-MIN_GLOSS_SAMPLES = 50
+MIN_GLOSS_SAMPLES = 50  # below this the result carries a warning
+MIN_GLOSS_FIT_SAMPLES = 12  # below this the fit is refused
 MAX_HELD_OUT_ERROR = 0.3
 CAMERA_OUTLIER_FACTOR = 3.0
 CAMERA_OUTLIER_MIN_ERROR = 0.05
+CAMERA_NEIGHBOURS = 6
 MAX_CLIPPED_FRACTION = 0.25
 STRATEGIES = ("staged", "joint")
 
@@ -57,7 +59,7 @@ class FitOptions:
     """Options of :func:`fit_samples`; validated by :meth:`validate`."""
 
     lobes: str | int = "auto"
-    method: str = "sr1"
+    method: str = "trf"
     strategy: str = "staged"
     starts_diffuse: int = 4  # J
     starts_gloss: int = 4  # K (starts)
@@ -279,19 +281,33 @@ def _failed(status: str, message: str, options: FitOptions, samples: Samples, wa
     )
 
 
-def _camera_outliers(x: np.ndarray, s_d: SampleSet, camera_ids) -> list[tuple[str, float, float]]:
-    """Cameras whose S_d error is far above the typical camera's: likely mispositioned."""
+def _camera_outliers(x: np.ndarray, samples: Samples) -> list[tuple[str, float, float]]:
+    """Cameras whose S_d error is far above their neighbours': likely mispositioned.
+
+    A camera is compared with the median of its nearest cameras on the dome, not with all
+    of them: where the model fits a region of directions less well (grazing views, say)
+    all cameras there share the larger error.
+    """
+    s_d = samples.diffuse
     scale = float(np.median(s_d.intensity))
     obj = RelativeError.build(s_d, scale=scale, template=scale_vector(x, scale))
     r2 = obj.residuals(obj.template) ** 2
     cams = np.unique(s_d.camera)
+    if cams.size < CAMERA_NEIGHBOURS + 1:
+        return []
     rms = np.array([np.sqrt(np.mean(r2[s_d.camera == c])) for c in cams])
-    typical = float(np.median(rms))
-    limit = max(CAMERA_OUTLIER_FACTOR * typical, CAMERA_OUTLIER_MIN_ERROR)
-    return [(camera_ids[c], float(e), typical) for c, e in zip(cams, rms, strict=True) if e > limit]
+    positions = samples.cameras_m[cams]
+    distance = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    neighbours = np.argsort(distance, axis=1)[:, 1: CAMERA_NEIGHBOURS + 1]
+    # A mispositioned camera stands alone; a patch of neighbouring cameras that all fit
+    # badly is the model missing part of the BRDF there, not a calibration fault. So the
+    # reference is the second-worst neighbour: one other bad camera nearby is tolerated.
+    reference = np.sort(rms[neighbours], axis=1)[:, -2]
+    flagged = rms > np.maximum(CAMERA_OUTLIER_FACTOR * reference, CAMERA_OUTLIER_MIN_ERROR)
+    return [(samples.camera_ids[cams[n]], float(rms[n]), float(reference[n])) for n in np.nonzero(flagged)[0]]
 
 
-def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *, camera_ids=None,
+def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
                 progress: Callable[[str], None] | None = None) -> FitResult:
     """Fit f_hom (f_CT and chi) to extracted samples. Expected failures return a failed result."""
     options = options.validate()
@@ -304,14 +320,20 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *, camera_
         return _failed("black", f"input is black: brightest sample {peak:.3g} 1/sr, median "
                                 f"{np.median(s_d_all.intensity):.3g}; check exposure and calibration",
                        options, samples)
-    clipped, images = samples.details.get("clipped_images", 0), samples.details.get("images", 1)
+    details = samples.details
+    clipped = max(details.get("clipped_images", 0), details.get("saturated_images", 0))
+    images = details.get("images", 1)
     if clipped > MAX_CLIPPED_FRACTION * images:
-        return _failed("saturated", f"input is saturated: {clipped} of {images} images are clipped at their "
-                                    f"maximum; re-measure with shorter exposures or merge HDR first",
-                       options, samples)
+        level = details.get("saturation_level")
+        at = f" at {level:.6g}" if level is not None else ""
+        return _failed("saturated", f"input is saturated: {clipped} of {images} images are clipped{at}; "
+                                    f"re-measure with shorter exposures or merge HDR first", options, samples)
     if s_s_all.size == 0:
         return _failed("no-gloss", "no gloss samples: no image with the mirror direction in view has a "
                                    "usable highlight, so the gloss lobe cannot be fitted", options, samples)
+    if s_s_all.size < MIN_GLOSS_FIT_SAMPLES:
+        return _failed("few-gloss", f"gloss lobe under-sampled: {s_s_all.size} S_s samples, at least "
+                                    f"{MIN_GLOSS_FIT_SAMPLES} are needed to fit its three parameters", options, samples)
     if s_s_all.size < MIN_GLOSS_SAMPLES:
         warnings.append(f"gloss lobe under-sampled: {s_s_all.size} samples (fewer than {MIN_GLOSS_SAMPLES})")
     rng = np.random.default_rng(options.seed)
@@ -334,12 +356,12 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *, camera_
     limit = best * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
     chosen = min(k for k in choices if errors[k] <= limit)
     fit = fits[chosen]
-    if camera_ids is not None and not samples.details.get("outliers_removed"):
-        outliers = _camera_outliers(fit.x, s_d_all, camera_ids)
+    if samples.cameras_m is not None and not samples.details.get("outliers_removed"):
+        outliers = _camera_outliers(fit.x, samples)
         if outliers:
-            bad = [camera_ids.index(c) for c, _, _ in outliers]
-            notes = [f"camera {c}: S_d error {e:.0%} against {t:.0%} for a typical camera; its position "
-                     f"is likely wrong, camera excluded" for c, e, t in outliers]
+            bad = [samples.camera_ids.index(c) for c, _, _ in outliers]
+            notes = [f"camera {c}: S_d error {e:.0%} against at most {t:.0%} for its neighbours on the dome; its "
+                     f"position is likely wrong, camera excluded" for c, e, t in outliers]
             for note in notes:
                 log.warning(note)
             cleaned = replace(samples, diffuse=s_d_all.subset(~np.isin(s_d_all.camera, bad)),
@@ -347,7 +369,7 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *, camera_
                               warnings=tuple(samples.warnings) + tuple(notes),
                               excluded_cameras=tuple(samples.excluded_cameras) + tuple(c for c, _, _ in outliers),
                               details={**samples.details, "outliers_removed": True})
-            return fit_samples(cleaned, options, camera_ids=camera_ids, progress=progress)
+            return fit_samples(cleaned, options, progress=progress)
     both = SampleSet.concatenate([s_d_all, s_s_all])
     holdout = np.concatenate([hold_d, hold_s])
     colour = colour_table.choose(both.wi, both.wo, both.rgb, holdout=holdout, prefer=options.colour)

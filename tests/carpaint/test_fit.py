@@ -87,7 +87,7 @@ class TestOptimisers:
 @pytest.mark.parametrize(("name", "expected"), [("solid-1-lobe", 1), ("solid-3-lobe", 3)])
 def test_lobes_auto_picks_what_the_paint_needs(make_samples, name, expected):
     b, samples = make_samples(name, flakes=False)
-    result = fit_samples(samples, FitOptions(), camera_ids=b.camera_ids)
+    result = fit_samples(samples, FitOptions())
     assert result.success, result.message
     assert result.lobe_count == expected, result.lobe_errors
 
@@ -95,7 +95,7 @@ def test_lobes_auto_picks_what_the_paint_needs(make_samples, name, expected):
 @pytest.mark.parametrize("name", ["solid-1-lobe", "solid-3-lobe"])
 def test_in_family_noise_free_within_two_percent(make_samples, name):
     b, samples = make_samples(name, flakes=False)
-    result = fit_samples(samples, FitOptions(), camera_ids=b.camera_ids)
+    result = fit_samples(samples, FitOptions())
     wi, wo = held_out_pairs()
     truth = preset(name).without_flakes().mean_brdf(wi, wo)
     assert relative_rms(result.f_hom(wi, wo), truth) < 0.02
@@ -106,7 +106,7 @@ def test_presets_with_flakes_and_noise(make_samples, name):
     """Below 6%, or within 1.25x of the model family's floor, and the gloss m within 10%."""
     b, samples = make_samples(name, cameras=60, noise=0.02)
     paint = preset(name)
-    result = fit_samples(samples, FitOptions(), camera_ids=b.camera_ids)
+    result = fit_samples(samples, FitOptions())
     assert result.success, result.message
     wi, wo = held_out_pairs()
     truth = paint.mean_brdf(wi, wo)

@@ -1,0 +1,125 @@
+"""The stability study: joint against staged fitting, for every optimiser, over 20 seeds.
+
+    .venv/bin/python bench/stability.py [--seeds 20]
+
+Fits two flake presets (40 x 40 images, 32 x 32 px, 2% noise) with K = 3 from every
+seed, for each optimiser, fitting all lobes at once ("joint") and with the paper's
+staged algorithm, and counts how often the gloss lobe comes back (m within 10% of the
+truth). Writes ``bench/results/stability.json`` and regenerates ``docs/stability.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from carpaint import bundle, extract, synth
+from carpaint.fit import FIT_METHODS, FitOptions
+from carpaint.fit.stability import gloss_recovery, recovery_rates
+from carpaint.virtual_paint import preset
+
+PAINTS = ("dark-blue-metallic", "silver-metallic")
+
+STRESS_CASES = """\
+## Stress cases
+
+Each case either succeeds within tolerance or fails with a message that names the
+cause (`tests/carpaint/test_fit_stability.py`; in-family 3-lobe paint, 40 x 40 images,
+tolerance 2% relative RMS of f_hom against truth and gloss m within 10%).
+
+| case | what happens | test |
+|---|---|---|
+| no gloss samples | fails: `no-gloss`, "no image with the mirror direction in view has a usable highlight" | `test_very_few_gloss_samples[0]` |
+| 5 gloss samples | fails: `few-gloss`, "gloss lobe under-sampled: 5 S_s samples, at least 12 are needed" | `test_very_few_gloss_samples[5]` |
+| 30 gloss samples | succeeds within tolerance, warning "gloss lobe under-sampled" | `test_very_few_gloss_samples[30]` |
+| 20% noise per pixel | succeeds within 3% (patch averaging) | `test_strong_noise` |
+| all-black images | fails: `black`, "input is black: brightest sample 0 1/sr" | `test_all_black_input` |
+| nine images in ten clipped | fails: `saturated`, "input is saturated: N of M images are clipped" | `test_saturated_input_is_refused` |
+| the highlight images clipped | clipped pixels excluded with a warning; succeeds within tolerance | `test_a_few_clipped_highlights_are_masked_not_fitted` |
+| a camera 5 cm off, highlight in view | its highlight lands 8 px from the prediction: camera excluded by name; succeeds | `test_camera_position_far_off[with-highlight]` |
+| a camera 5 cm off, no highlight | its S_d error stands out from its dome neighbours': camera excluded by name; succeeds | `test_camera_position_far_off[without-highlight]` |
+"""
+
+
+def render(records, rates, seeds: int, seconds: float) -> str:
+    lines = [
+        "# Stability of the fit",
+        "",
+        "The seed paper reports that fitting all Cook-Torrance lobes at once is numerically",
+        "unstable, and fits in stages (`docs/fitting.md`, section 4). Measured here: "
+        f"{seeds} seeds (random starts and hold-out split) per configuration, K = 3, default options",
+        "otherwise, 40 x 40 images at 32 x 32 px with 2% noise. *Recovered* means the gloss lobe's",
+        "m came within 10% of the truth. Regenerate with `.venv/bin/python bench/stability.py`",
+        f"({seconds / 60:.0f} min on this 2-core machine).",
+        "",
+        "## Gloss-lobe recovery, joint against staged",
+        "",
+        "| paint | optimiser | joint | staged | joint: median held-out error | staged: median held-out error |",
+        "|---|---|---|---|---|---|",
+    ]
+    for paint in PAINTS:
+        for method in FIT_METHODS:
+            cells = []
+            errors = []
+            for strategy in ("joint", "staged"):
+                rate = rates[paint][(method, strategy)]
+                cells.append(f"{rate:.0%}")
+                e = [r.held_out_error for r in records[paint]
+                     if r.method == method and r.strategy == strategy and r.held_out_error is not None]
+                errors.append(f"{np.median(e):.3f}" if e else "-")
+            lines.append(f"| {paint} | {method} | {cells[0]} | {cells[1]} | {errors[0]} | {errors[1]} |")
+    lines += [
+        "",
+        "Reading it: the paper's claim holds for its own optimiser, SR1 with the penalty of",
+        "eq. 8, which from a joint start often lets the broad lobes take the gloss",
+        "samples and ends with a wrong gloss m. The bounded least-squares (TRF) and L-BFGS-B",
+        "fits are less sensitive, in part because every start here, joint ones included,",
+        "solves kd and ks linearly first (`docs/fitting.md`). The staged algorithm is the",
+        "default for all three.",
+        "",
+        STRESS_CASES,
+    ]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--out", default="bench/results")
+    parser.add_argument("--doc", default="docs/stability.md")
+    args = parser.parse_args()
+    workdir = Path(tempfile.mkdtemp(prefix="paintlab-stability-"))
+    start = time.perf_counter()
+    records, rates = {}, {}
+    for paint_name in PAINTS:
+        paint = preset(paint_name)
+        root = workdir / paint_name
+        synth.synthesize(paint, root, geometry=synth.dome(40), resolution=(32, 32), noise=0.02, seed=1)
+        samples = extract.extract(bundle.open_bundle(root))
+        records[paint_name] = gloss_recovery(samples, paint.base.lobes[-1][1], seeds=range(args.seeds),
+                                             methods=tuple(FIT_METHODS), options=FitOptions(lobes=3))
+        rates[paint_name] = recovery_rates(records[paint_name])
+        for key, rate in rates[paint_name].items():
+            print(f"{paint_name} {key[0]:7s} {key[1]:7s} recovered {rate:.0%}", flush=True)
+    seconds = time.perf_counter() - start
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "stability.json").write_text(json.dumps({
+        "seeds": args.seeds, "seconds": seconds,
+        "rates": {p: {f"{m}/{s}": v for (m, s), v in r.items()} for p, r in rates.items()},
+        "records": {p: [asdict(r) for r in rs] for p, rs in records.items()},
+    }, indent=1))
+    Path(args.doc).write_text(render(records, rates, args.seeds, seconds))
+    print(f"wrote {out / 'stability.json'} and {args.doc}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
