@@ -158,7 +158,8 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extensions=()) -> argparse.ArgumentParser:
+    """The parser of the carpaint commands, plus those that ``extensions`` add to the subparsers."""
     parser = argparse.ArgumentParser(prog="paintlab", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -190,11 +191,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dirs", help="DIRS.npy, float (N, 2, 3): [:, 0] = wi, [:, 1] = wo")
     p.add_argument("-o", "--output", required=True, help="VALUES.npy, float (N, 3) RGB in 1/sr")
     p.set_defaults(run=cmd_eval)
+    for extend in extensions:
+        extend(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: list[str] | None = None, *, extensions=(), errors: tuple[type[Exception], ...] = ()) -> int:
+    """Run a command; ``extensions`` add subcommands, ``errors`` are more user-facing exceptions."""
+    parser = build_parser(extensions)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -203,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return args.run(args)
-    except (CommandError, bundle_io.BundleError, ValueError, OSError) as error:
+    except (CommandError, bundle_io.BundleError, ValueError, OSError, *errors) as error:
         print(f"paintlab {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

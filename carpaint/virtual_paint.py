@@ -171,13 +171,20 @@ class FlakeTexture:
 
     def brdf(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
         """Flake BRDF per texel for per-texel directions wi, wo of shape (H, W, 3)."""
+        return self._evaluate(self.slopes, self.weight_rgb, wi, wo)
+
+    def brdf_at(self, rows: np.ndarray, cols: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+        """Flake BRDF of texels (rows, cols) (N,) for their own directions wi, wo (N, 3)."""
+        return self._evaluate(self.slopes[rows, cols], self.weight_rgb[rows, cols], wi, wo)
+
+    def _evaluate(self, slopes: np.ndarray, weight_rgb: np.ndarray, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
         h_in, prefactor = self.layer.optics(wi, wo)
         cos_h = np.clip(h_in[..., 2], 1e-9, 1.0)
         slope_h = h_in[..., :2] / cos_h[..., None]
         s = self.layer.lobe_width
-        d2 = np.sum((slope_h[:, :, None, :] - self.slopes) ** 2, axis=-1)
+        d2 = np.sum((slope_h[..., None, :] - slopes) ** 2, axis=-1)
         kernel = np.exp(-d2 / s**2) / (np.pi * s**2 * cos_h[..., None] ** 4)
-        d_rgb = np.einsum("hwf,hwfc->hwc", kernel, self.weight_rgb)
+        d_rgb = np.einsum("...f,...fc->...c", kernel, weight_rgb)
         return d_rgb * prefactor
 
 

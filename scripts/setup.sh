@@ -20,3 +20,8 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     .venv/bin/python -m pip install --quiet -e '.[test]'
     touch "$stamp"
 fi
+# mbpoll (libmodbus's Modbus master) for the wire tests; they skip without it. Installed only as root with apt.
+if ! command -v mbpoll >/dev/null; then
+    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing mbpoll" >&2 \
+        && (apt-get install -y -qq mbpoll || (apt-get update -qq && apt-get install -y -qq mbpoll)); } || true
+fi

@@ -1,0 +1,1 @@
+"""The rig daemon: drives the dome controller over Modbus and sequences the captures."""

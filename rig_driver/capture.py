@@ -1,0 +1,152 @@
+"""The raw capture directory: frames, the durable journal, and the manifest (docs/capture-format.md).
+
+    CAPTURE/
+      journal.jsonl            append-only, fsync'd per record: the truth after a crash
+      manifest.json            rebuilt from the journal, written atomically
+      truth/                   simulated dome only: poses, intrinsics, response curves, paint
+      frames/<step-key>.npz    every camera's frame of the step: uint16 (H, W, 3) arrays named
+                               by camera id, 12-bit values, RGB; written atomically, fsync'd
+
+A step is complete when its ``step`` record is in the journal. A step's frames are
+written before the record, to a temporary name that is fsync'd and renamed, so after a
+crash a step is either complete (every frame present, checksums recorded) or redone
+from scratch under the same file name: no frame is lost, duplicated or mislabelled.
+One file per step rather than per frame: 151 fsyncs per flash event would cost more
+than the event itself (docs/capture-format.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rig_driver.plan import Plan, Step
+
+FORMAT = "paintlab-capture"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One camera's image of one step, with what the camera reported about it."""
+
+    camera: str
+    pixels: np.ndarray  # (H, W, 3) uint16, 12-bit values
+    metadata: dict  # trigger sequence, exposure_us, iso, timestamp, sensor shape
+
+
+_JOURNAL_LOCK = threading.Lock()  # the engine's writer thread and its event loop both append
+
+
+def _fsync_append(path: Path, record: dict) -> None:
+    line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+    with _JOURNAL_LOCK, open(path, "ab") as f:
+        f.write(line)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class CaptureStore:
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        self.journal_path = self.root / "journal.jsonl"
+
+    # --------------------------------------------------------------- journal
+    def records(self) -> list[dict]:
+        """Journal records; a torn last line (crash mid-write) is ignored."""
+        if not self.journal_path.exists():
+            return []
+        records = []
+        for line in self.journal_path.read_text(encoding="utf-8").splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+        return records
+
+    def begin(self, plan: Plan, *, cameras: list[str], rig: dict) -> dict:
+        """Start a run, or return the existing one's header (same plan required)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / "frames").mkdir(exist_ok=True)
+        records = self.records()
+        if records:
+            header = records[0]
+            if header.get("plan") != plan.to_json():
+                raise ValueError(f"{self.root} holds a different plan ({header['plan']['name']}); "
+                                 f"use a new capture directory")
+            return header
+        header = {"type": "run", "format": FORMAT, "version": VERSION, "plan": plan.to_json(),
+                  "cameras": cameras, "rig": rig, "started": time.time()}
+        _fsync_append(self.journal_path, header)
+        return header
+
+    def completed_steps(self) -> dict[int, dict]:
+        return {r["step"]["index"]: r for r in self.records() if r.get("type") == "step"}
+
+    def log(self, kind: str, **fields) -> None:
+        _fsync_append(self.journal_path, {"type": kind, "time": time.time(), **fields})
+
+    # --------------------------------------------------------------- frames
+    def step_path(self, step: Step) -> Path:
+        return self.root / "frames" / f"{step.key}.npz"
+
+    def write_step(self, step: Step, frames: list[Frame], *, controller: dict, attempts: int) -> dict:
+        """Write every frame of a step, then journal the step (the commit point)."""
+        buffer = io.BytesIO()
+        np.savez(buffer, **{frame.camera: np.ascontiguousarray(frame.pixels) for frame in frames})
+        data = buffer.getvalue()
+        path = self.step_path(step)
+        _atomic_write(path, data)
+        entries = [{"camera": frame.camera, **frame.metadata} for frame in frames]
+        record = {"type": "step", "time": time.time(), "step": step.to_json(),
+                  "file": str(path.relative_to(self.root)), "sha256": hashlib.sha256(data).hexdigest(),
+                  "frames": entries, "controller": controller, "attempts": attempts}
+        _fsync_append(self.journal_path, record)
+        return record
+
+    def read_frames(self, record: dict) -> dict[str, np.ndarray]:
+        """Every frame of a journalled step, after checking the file's checksum."""
+        path = self.root / record["file"]
+        data = path.read_bytes()
+        if hashlib.sha256(data).hexdigest() != record["sha256"]:
+            raise OSError(f"{path}: checksum mismatch (file damaged after it was written)")
+        with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+            return {camera: archive[camera] for camera in archive.files}
+
+    # --------------------------------------------------------------- manifest
+    def write_manifest(self, *, status: str) -> Path:
+        records = self.records()
+        if not records:
+            raise ValueError(f"{self.root}: no journal, nothing to describe")
+        header = records[0]
+        steps = [r for r in records if r.get("type") == "step"]
+        manifest = {
+            "format": FORMAT, "version": VERSION, "status": status,
+            "plan": header["plan"]["name"], "cameras": header["cameras"], "rig": header["rig"],
+            "started": header["started"], "finished": time.time(),
+            "steps_planned": len(header["plan"]["steps"]), "steps_completed": len(steps),
+            "steps": [{**r["step"], "time": r["time"], "file": r["file"], "sha256": r["sha256"],
+                       "controller": r["controller"], "attempts": r["attempts"], "frames": r["frames"]}
+                      for r in sorted(steps, key=lambda r: r["step"]["index"])],
+            "events": [r for r in records[1:] if r.get("type") != "step"],
+        }
+        path = self.root / "manifest.json"
+        _atomic_write(path, json.dumps(manifest, indent=1).encode())
+        return path

@@ -1,0 +1,151 @@
+"""``paintlab rig sim | run | daemon``: the simulated dome, one capture run, the daemon."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from rig_driver import plan as plans
+from rig_driver.cameras import SpoolCameraArray
+from rig_driver.capture import CaptureStore
+from rig_driver.controller import ControllerClient, ControllerError
+from rig_driver.daemon import RigDaemon
+from rig_driver.engine import Engine
+from rig_driver.modbus import LinkError, ModbusLink
+from rig_driver.sim.cameras import VirtualCameraArray
+from rig_driver.sim.controller import SimulatedController, TimingModel
+from rig_driver.sim.server import rtu_server, tcp_server
+
+log = logging.getLogger("paintlab.rig")
+USER_ERRORS = (ControllerError, LinkError)
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def _frame_size(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    if not (w.isdigit() and h.isdigit()):
+        raise ValueError(f"expected WxH, got {text!r}")
+    return int(w), int(h)
+
+
+async def _sim(args) -> int:
+    cameras = VirtualCameraArray(cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
+                                 seed=args.seed, spool=args.spool)
+    controller = SimulatedController(light_count=args.cameras, timing=TimingModel(scale=args.timing_scale),
+                                     on_trigger=cameras.on_trigger)
+    if args.rtu:
+        server = rtu_server(controller, args.rtu, args.baudrate)
+        where = f"rtu://{args.rtu}?baudrate={args.baudrate}"
+    else:
+        host, port = _host_port(args.tcp)
+        server = tcp_server(controller, host, port)
+        where = f"tcp://{host}:{port}"
+    if args.truth:
+        Path(args.truth).mkdir(parents=True, exist_ok=True)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    task = asyncio.create_task(server.serve_forever())
+    print(f"simulated dome: {args.cameras} cameras, controller at {where}, frames to {args.spool}", flush=True)
+    await stop.wait()
+    if args.truth:
+        (Path(args.truth) / "simulator-truth.json").write_text(json.dumps(cameras.truth(), indent=1))
+    await server.shutdown()
+    task.cancel()
+    return 0
+
+
+def _plan(args) -> plans.Plan:
+    if args.plan == "measurement":
+        lights = range(args.lights if args.lights is not None else args.cameras)
+        return plans.measurement(lights)
+    return plans.PLANS[args.plan]()
+
+
+def _controller(args) -> ControllerClient:
+    return ControllerClient(ModbusLink.from_url(args.controller, timeout_s=args.timeout))
+
+
+def _cameras(args) -> SpoolCameraArray:
+    return SpoolCameraArray(args.spool, tuple(f"c{n:03d}" for n in range(args.cameras)))
+
+
+async def _run(args) -> int:
+    engine = Engine(_controller(args), _cameras(args), CaptureStore(args.capture), _plan(args),
+                    rig={"controller": args.controller},
+                    emit=lambda event: print(json.dumps(event), file=sys.stderr, flush=True) if args.events else None)
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, engine.abort)
+    report = await engine.run()
+    print(f"capture {args.capture}: {report.status} - {report.message} ({report.steps_this_run} steps this run, "
+          f"{report.retries} retries, {report.suspensions} suspensions, {report.seconds:.1f} s)")
+    return 0 if report.status == "complete" else 1
+
+
+async def _daemon(args) -> int:
+    daemon = RigDaemon(_controller(args), _cameras(args), Path(args.captures), rig={"controller": args.controller})
+    host, port = _host_port(args.listen)
+    server = await daemon.serve(host, port)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    print(f"rig daemon listening on {host}:{port} (JSON lines), controller {args.controller}", flush=True)
+    await stop.wait()
+    if daemon.engine is not None:
+        daemon.engine.abort()
+        if daemon.run_task:
+            await daemon.run_task
+    server.close()
+    return 0
+
+
+def add_commands(sub) -> None:
+    rig = sub.add_parser("rig", help="drive the dome, or simulate it").add_subparsers(dest="rig_command",
+                                                                                      metavar="RIG_COMMAND")
+
+    def common(p):
+        p.add_argument("--controller", required=True, help="tcp://host:port or rtu:///dev/ttyX?baudrate=115200")
+        p.add_argument("--spool", required=True, help="where the cameras deliver frames")
+        p.add_argument("--cameras", type=int, default=151)
+        p.add_argument("--timeout", type=float, default=0.5, help="Modbus reply timeout [s]")
+
+    p = rig.add_parser("sim", help="the simulated dome: controller over Modbus, virtual camera array")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--tcp", help="HOST:PORT to serve Modbus TCP on")
+    where.add_argument("--rtu", help="serial device (a pty) to serve Modbus RTU on")
+    p.add_argument("--baudrate", type=int, default=115200)
+    p.add_argument("--spool", required=True, help="directory the virtual cameras deliver frames into")
+    p.add_argument("--cameras", type=int, default=151)
+    p.add_argument("--frame", default="48x36", help="sensor size WxH")
+    p.add_argument("--paint", default="silver-metallic")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--timing-scale", type=float, default=1.0, help="0 for no hardware delays")
+    p.add_argument("--truth", help="directory to write the simulator's ground truth into on exit")
+    p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
+
+    p = rig.add_parser("run", help="run one capture plan (resumes a capture that has a journal)")
+    common(p)
+    p.add_argument("--capture", required=True, help="capture directory")
+    p.add_argument("--plan", default="measurement", choices=list(plans.PLANS))
+    p.add_argument("--lights", type=int, help="measure lights 0..N-1 (default: all)")
+    p.add_argument("--events", action="store_true", help="print engine events as JSON lines on stderr")
+    p.set_defaults(run=lambda args: asyncio.run(_run(args)))
+
+    p = rig.add_parser("daemon", help="the engine as a service (JSON lines over TCP)")
+    common(p)
+    p.add_argument("--captures", required=True, help="directory for capture directories")
+    p.add_argument("--listen", default="127.0.0.1:7020", help="HOST:PORT for commands and events")
+    p.set_defaults(run=lambda args: asyncio.run(_daemon(args)))

@@ -1,0 +1,145 @@
+"""The dome controller client: commands with sequence numbers, status, waiting.
+
+Built on :class:`rig_driver.modbus.ModbusLink` and the register map; transport agnostic.
+The rule that makes retries safe: every command carries a sequence number and the
+controller executes a sequence number at most once. When a command write times out
+the client reads ACCEPTED_SEQUENCE: if the controller has it, the command is done; if
+not, the *same* write is sent again, which cannot fire twice. The transport itself
+never retries.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+
+from rig_driver.modbus import LinkError, LinkTimeout, ModbusLink, Rejected
+from rig_driver.registers import (
+    INPUT_COUNT,
+    Command,
+    FlashQuantity,
+    Holding,
+    State,
+    Status,
+    StepRequest,
+    next_sequence,
+)
+
+log = logging.getLogger(__name__)
+
+BUSY = 6
+
+
+class ControllerError(Exception):
+    """The controller refused a command or stopped answering; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    attempts: int = 6
+    busy_backoff_s: float = 0.02
+    poll_interval_s: float = 0.002
+
+
+class ControllerClient:
+    def __init__(self, link: ModbusLink, *, retry: RetryPolicy = RetryPolicy(), first_sequence: int = 1):
+        self.link = link
+        self.retry = retry
+        self.sequence = first_sequence - 1
+        self._watchdog = 0
+
+    async def connect(self) -> Status:
+        await self.link.connect()
+        status = await self.status()
+        # Never reuse a sequence number the controller has already seen.
+        self.sequence = max(self.sequence, status.accepted_sequence)
+        return status
+
+    def close(self) -> None:
+        self.link.close()
+
+    async def status(self) -> Status:
+        last: Exception | None = None
+        for _ in range(self.retry.attempts):
+            try:
+                return Status.from_registers(await self.link.read_input(0, INPUT_COUNT))
+            except (LinkTimeout, LinkError) as error:  # reads are safe to repeat
+                last = error
+        raise ControllerError(f"controller not answering: {last}")
+
+    async def heartbeat(self) -> None:
+        self._watchdog = (self._watchdog + 1) & 0xFFFF
+        try:
+            await self.link.write(Holding.WATCHDOG, [self._watchdog])
+        except (LinkError, Rejected) as error:
+            log.warning("heartbeat failed: %s", error)
+
+    async def command(self, command: Command, **fields) -> int:
+        """Send one command; returns its sequence number once the controller accepted it."""
+        self.sequence = next_sequence(self.sequence)
+        request = StepRequest(command, self.sequence, **fields)
+        registers = request.registers()
+        for attempt in range(1, self.retry.attempts + 1):
+            try:
+                await self.link.write(Holding.COMMAND, registers)
+                return request.sequence
+            except LinkTimeout as error:
+                log.warning("%s #%d: %s; checking whether it arrived", command.name, request.sequence, error)
+                try:
+                    status = await self.status()
+                except ControllerError:
+                    continue
+                if status.accepted_sequence == request.sequence:
+                    return request.sequence
+            except Rejected as error:
+                if error.code == BUSY and attempt < self.retry.attempts:
+                    await asyncio.sleep(self.retry.busy_backoff_s * attempt)
+                    continue
+                status = await self.status()
+                raise ControllerError(f"{command.name} #{request.sequence} refused: {error} "
+                                      f"(state {status.state.name}, fault {status.fault.name}, "
+                                      f"interlocks {status.to_json()['interlocks']})") from None
+            except LinkError as error:
+                log.warning("%s #%d: %s", command.name, request.sequence, error)
+                await asyncio.sleep(self.retry.busy_backoff_s * attempt)
+        raise ControllerError(f"{command.name} #{request.sequence}: no confirmed delivery after "
+                              f"{self.retry.attempts} attempts")
+
+    async def wait_until(self, predicate, *, timeout_s: float, what: str) -> Status:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            status = await self.status()
+            if predicate(status):
+                return status
+            if status.state == State.FAULT:
+                raise ControllerError(f"waiting for {what}: controller in FAULT ({status.fault.name})")
+            if time.monotonic() > deadline:
+                raise ControllerError(f"waiting for {what}: timed out after {timeout_s:.1f} s "
+                                      f"(state {status.state.name})")
+            await asyncio.sleep(self.retry.poll_interval_s)
+
+    async def arm(self, *, light: int, flash_quantity: FlashQuantity, iso: int, exposure_us: int,
+                  timeout_s: float = 10.0) -> int:
+        sequence = await self.command(Command.ARM, light=light, flash_quantity=flash_quantity, iso=iso,
+                                      exposure_us=exposure_us)
+        await self.wait_until(lambda s: s.state == State.ARMED and s.charge_percent >= 100, timeout_s=timeout_s,
+                              what="ARMED and flash charged")
+        return sequence
+
+    async def fire(self, *, flash: bool = True, timeout_s: float = 10.0) -> int:
+        """Trigger (flash and cameras, or cameras only) and wait until readout completed."""
+        sequence = await self.command(Command.FIRE if flash else Command.EXPOSE)
+        await self.wait_until(lambda s: s.completed_sequence == sequence, timeout_s=timeout_s,
+                              what=f"completion of #{sequence}")
+        return sequence
+
+    async def abort(self) -> None:
+        await self.command(Command.ABORT)
+
+    async def reset(self) -> None:
+        await self.command(Command.RESET)
+
+    async def led_board(self, on: bool) -> None:
+        await self.command(Command.LED_BOARD_ON if on else Command.LED_BOARD_OFF)

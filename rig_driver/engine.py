@@ -1,0 +1,299 @@
+"""The engine that runs a capture plan on the dome: one owner of pause, resume, abort,
+interlock suspension, step retry, crash recovery and cleanup.
+
+Like bluesky's RunEngine it runs a plan step by step with deferred pause (at step
+boundaries), suspension while an interlock is open, and ``finally`` cleanup that leaves
+the rig safe (flashes disarmed, LED board off). Unlike it, it resumes after a crash:
+the capture journal says which steps are complete, and the run continues at the first
+incomplete one.
+
+Each step: arm the cameras; ARM the controller (light, flash quantity, ISO, exposure);
+wait for the flash to charge; FIRE (or EXPOSE without flash); wait for readout; collect
+every camera's frame; check the frames (present, not dark from a misfire, not a
+duplicate of the camera's previous frame, not truncated); write them and journal the
+step. A step that fails its checks is retried with a new trigger.
+
+Frames are written by one writer thread while the next step is captured (at most
+``MAX_PENDING_WRITES`` steps in flight, so memory stays bounded): a step counts as done,
+and its progress event goes out, when its journal record is durable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import hashlib
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rig_driver.cameras import CameraArray
+from rig_driver.capture import CaptureStore, Frame
+from rig_driver.controller import ControllerClient, ControllerError
+from rig_driver.plan import Plan, Step
+from rig_driver.registers import Fault, Interlock, State
+
+log = logging.getLogger(__name__)
+
+MAX_PENDING_WRITES = 2  # steps whose frames are being written while the next one is captured
+MISFIRE_DN = 12  # a flash step whose brightest pixels (99.9th percentile, all cameras) stay below this is dark
+SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.WATCHDOG}
+
+
+class StepProblem(Exception):
+    """A step's frames failed a check; the step is retried."""
+
+
+class RunAborted(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    max_attempts: int = 3
+    frame_timeout_s: float = 10.0
+    command_timeout_s: float = 15.0
+    heartbeat_s: float = 0.5
+    suspend_poll_s: float = 0.05
+    suspend_timeout_s: float = 3600.0
+
+
+@dataclass
+class RunReport:
+    status: str  # "complete", "aborted", "failed"
+    steps_total: int
+    steps_done: int
+    steps_this_run: int
+    retries: int
+    suspensions: int
+    message: str = ""
+    problems: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    overhead_s: list[float] = field(default_factory=list)  # per step: time not spent waiting on hardware
+
+
+class Engine:
+    def __init__(self, controller: ControllerClient, cameras: CameraArray, store: CaptureStore, plan: Plan, *,
+                 rig: dict | None = None, options: EngineOptions = EngineOptions(),
+                 emit: Callable[[dict], None] | None = None):
+        self.controller = controller
+        self.cameras = cameras
+        self.store = store
+        self.plan = plan
+        self.rig = rig or {}
+        self.options = options
+        self.emit = emit or (lambda event: None)
+        self.state = "idle"
+        self._pause = asyncio.Event()
+        self._resume = asyncio.Event()
+        self._abort = False
+        self._last_hash: dict[str, str] = {}
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture-writer")
+        self._pending: deque = deque()
+
+    # ------------------------------------------------------------------ control
+    def request_pause(self) -> None:
+        """Pause at the next step boundary (deferred pause)."""
+        self._resume.clear()
+        self._pause.set()
+
+    def resume(self) -> None:
+        self._pause.clear()
+        self._resume.set()
+
+    def abort(self) -> None:
+        self._abort = True
+        self._resume.set()
+
+    def _set_state(self, state: str, **extra) -> None:
+        self.state = state
+        self.emit({"event": "state", "state": state, **extra})
+
+    async def _checkpoint(self) -> None:
+        if self._abort:
+            raise RunAborted("aborted by request")
+        if self._pause.is_set():
+            await self._drain()  # paused means every captured step is on disk
+            self._set_state("paused")
+            await self._resume.wait()
+            if self._abort:
+                raise RunAborted("aborted by request")
+            self._set_state("running")
+
+    # ------------------------------------------------------------------ running
+    async def run(self) -> RunReport:
+        started = time.monotonic()
+        self.store.begin(self.plan, cameras=list(self.cameras.camera_ids), rig=self.rig)
+        done = self.store.completed_steps()
+        report = RunReport("failed", len(self.plan.steps), len(done), 0, 0, 0)
+        if done:
+            self.store.log("resume", completed=len(done))
+            log.info("resuming %s: %d of %d steps already complete", self.store.root, len(done), report.steps_total)
+        heartbeat = None
+        try:
+            status = await self.controller.connect()
+            heartbeat = asyncio.create_task(self._heartbeat())
+            await self._make_ready(status, report)
+            self._set_state("running", done=len(done), total=report.steps_total)
+            for step in self.plan.steps:
+                if step.index in done:
+                    continue
+                await self._checkpoint()
+                await self._run_step(step, report)
+            await self._drain()
+            report.status, report.message = "complete", f"{report.steps_total} steps complete"
+        except RunAborted as error:
+            report.status, report.message = "aborted", str(error)
+        except (ControllerError, StepProblem, OSError) as error:
+            report.status, report.message = "failed", str(error)
+            log.error("run failed: %s", error)
+        finally:
+            if heartbeat:
+                heartbeat.cancel()
+            await self._make_safe()
+            try:
+                await self._drain()
+            except OSError as error:  # the frames of the last steps could not be written
+                report.status, report.message = "failed", str(error)
+            report.seconds = time.monotonic() - started
+            self.store.log("end", status=report.status, message=report.message)
+            self.store.write_manifest(status=report.status)
+            self._set_state(report.status, message=report.message, done=report.steps_done, total=report.steps_total)
+        return report
+
+    async def _commit(self, step: Step, frames: list[Frame], controller: dict, attempt: int,
+                      report: RunReport) -> None:
+        write = functools.partial(self.store.write_step, step, frames, controller=controller, attempts=attempt)
+        future = asyncio.get_running_loop().run_in_executor(self._writer, write)
+        self._pending.append((future, step, attempt, report))
+        while len(self._pending) > MAX_PENDING_WRITES:
+            await self._drain_one()
+
+    async def _drain_one(self) -> None:
+        future, step, attempt, report = self._pending.popleft()
+        record = await future
+        report.steps_done += 1
+        report.steps_this_run += 1
+        self.emit({"event": "progress", "step": step.index, "key": step.key, "loop": step.loop, "light": step.light,
+                   "done": report.steps_done, "total": report.steps_total, "frames": len(record["frames"]),
+                   "attempts": attempt})
+
+    async def _drain(self) -> None:
+        while self._pending:
+            await self._drain_one()
+
+    async def _heartbeat(self) -> None:
+        while True:
+            await asyncio.sleep(self.options.heartbeat_s)
+            await self.controller.heartbeat()
+
+    async def _make_ready(self, status, report: RunReport) -> None:
+        """Bring the controller to IDLE: abort leftovers of a crashed run, wait out interlocks."""
+        if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
+            await self.controller.abort()
+        if status.state == State.FAULT or status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+            await self._suspend(report, status)
+
+    async def _make_safe(self) -> None:
+        try:
+            await self.controller.abort()  # disarms the flash and switches the LED board off
+        except ControllerError as error:
+            log.error("could not make the rig safe: %s", error)
+            self.store.log("unsafe", message=str(error))
+
+    async def _suspend(self, report: RunReport, status) -> None:
+        """Wait until the interlocks clear, then reset the fault (suspender)."""
+        report.suspensions += 1
+        reason = status.fault.name if status.fault != Fault.NONE else ",".join(status.to_json()["interlocks"])
+        self._set_state("suspended", reason=reason)
+        self.store.log("suspended", reason=reason)
+        deadline = time.monotonic() + self.options.suspend_timeout_s
+        while True:
+            if self._abort:
+                raise RunAborted(f"aborted while suspended ({reason})")
+            status = await self.controller.status()
+            if not status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+                break
+            if time.monotonic() > deadline:
+                raise ControllerError(f"interlock {reason} did not clear within {self.options.suspend_timeout_s} s")
+            await asyncio.sleep(self.options.suspend_poll_s)
+        if status.state == State.FAULT:
+            await self.controller.reset()
+        self.store.log("resumed", reason=reason)
+        self._set_state("running")
+
+    async def _run_step(self, step: Step, report: RunReport) -> None:
+        attempt = 0
+        while True:
+            attempt += 1
+            t0 = time.monotonic()
+            try:
+                frames, hardware_s, controller = await self._trigger(step)
+                self._check(step, frames)
+            except ControllerError as error:
+                status = await self.controller.status()
+                if status.state == State.FAULT and status.fault in SUSPENDING_FAULTS:
+                    await self._suspend(report, status)
+                    attempt -= 1  # an interlock is not the step's fault
+                    continue
+                problem = f"step {step.key}, attempt {attempt}: {error}"
+            except StepProblem as error:
+                problem = f"step {step.key}, attempt {attempt}: {error}"
+            else:
+                for camera, frame in frames.items():
+                    self._last_hash[camera] = frame.metadata["pixel_sha256"]
+                ordered = [frames[c] for c in self.cameras.camera_ids]
+                report.overhead_s.append(time.monotonic() - t0 - hardware_s)
+                await self._commit(step, ordered, controller, attempt, report)
+                return
+            report.problems.append(problem)
+            log.warning("%s", problem)
+            self.store.log("retry", step=step.key, attempt=attempt, problem=problem)
+            self.emit({"event": "fault", "step": step.index, "key": step.key, "problem": problem})
+            report.retries += 1
+            try:
+                await self.controller.abort()
+            except ControllerError:
+                pass
+            if attempt >= self.options.max_attempts:
+                raise StepProblem(f"{problem}; giving up after {attempt} attempts")
+            await self._checkpoint()
+
+    async def _trigger(self, step: Step) -> tuple[dict[str, Frame], float, dict]:
+        """One trigger of the dome; returns frames, the time spent waiting on hardware, and status."""
+        hardware_s = 0.0
+        await self.cameras.arm(step)
+        if step.kind in ("led-board", "exposure-series"):
+            await self.controller.led_board(True)
+        t = time.monotonic()
+        await self.controller.arm(light=step.light, flash_quantity=step.flash_quantity, iso=step.iso,
+                                  exposure_us=step.exposure_us, timeout_s=self.options.command_timeout_s)
+        sequence = await self.controller.fire(flash=step.flash, timeout_s=self.options.command_timeout_s)
+        frames = await self.cameras.collect(step, sequence, self.options.frame_timeout_s)
+        hardware_s += time.monotonic() - t
+        status = await self.controller.status()
+        for frame in frames.values():
+            frame.metadata["pixel_sha256"] = hashlib.sha256(frame.pixels.tobytes()).hexdigest()
+        return frames, hardware_s, {**status.to_json(), "sequence": sequence}
+
+    def _check(self, step: Step, frames: dict[str, Frame]) -> None:
+        missing = [c for c in self.cameras.camera_ids if c not in frames]
+        if missing:
+            raise StepProblem(f"{len(missing)} camera(s) delivered no frame: {', '.join(missing[:5])}")
+        for camera, frame in frames.items():
+            shape = frame.metadata.get("shape")
+            if frame.pixels.dtype != np.uint16 or frame.pixels.ndim != 3 or (
+                    shape is not None and list(frame.pixels.shape) != list(shape)):
+                raise StepProblem(f"camera {camera}: truncated frame {frame.pixels.shape}, expected {shape}")
+            if self._last_hash.get(camera) == frame.metadata["pixel_sha256"]:
+                raise StepProblem(f"camera {camera}: frame identical to its previous one (stale buffer)")
+        if step.flash:
+            bright = max(float(np.percentile(f.pixels, 99.9)) for f in frames.values())
+            if bright < MISFIRE_DN:
+                raise StepProblem(f"dark frames: brightest pixels {bright:.0f} DN in every camera; the flash "
+                                  f"misfired")

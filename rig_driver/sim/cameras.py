@@ -1,0 +1,236 @@
+"""The virtual camera array: renders what each camera of the dome would capture.
+
+Every camera has its own intrinsics (focal length, principal point, radial distortion
+k1, k2) and a pose perturbed from nominal by millimetres and tenths of a degree, a
+per-channel nonlinear response curve, shot and read noise, 12-bit quantisation and
+saturation. Each frame renders, with finite-distance flash and view, the virtual
+paint (homogeneous part plus its flake texture), the four reflectance standards beside
+the sample and, when lit, the 11 x 11 LED calibration board; the flash energy varies a
+little from shot to shot. The truth (poses, intrinsics, responses, flash energies,
+paint) is written next to the capture for tests (:meth:`VirtualCameraArray.truth`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from carpaint.frame import directions_from_points, normalize
+from carpaint.synth import dome
+from carpaint.virtual_paint import VirtualPaint, preset
+from rig_driver.sim.controller import FireEvent
+
+FLASH_ENERGY = (1.0 / 64, 1.0 / 8, 1.0)  # FQ0, FQ1, FQ2 relative to FQ2
+ISO_GAIN = {50: 1.0, 400: 8.0}
+STANDARDS_ALBEDO = (0.023, 0.20, 0.50, 0.969)
+STANDARD_SIZE_M = 0.02
+STANDARDS_Y_M = -0.07
+BOARD_PITCH_M = 0.008
+BOARD_LED_RADIUS_M = 0.0008
+FULL_WELL_DN = 4095
+
+
+@dataclass(frozen=True)
+class VirtualCamera:
+    id: str
+    position_m: np.ndarray  # true centre
+    rotation: np.ndarray  # world -> camera (3, 3)
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    k1: float
+    k2: float
+    width: int
+    height: int
+    response_gamma: np.ndarray  # (3,) DN = 4095 (x / x_sat) ** gamma
+    sensitivity: float
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel-centre ray directions in the world (H, W, 3), inverting the distortion."""
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        xd, yd = (u - self.cx) / self.fx, (v - self.cy) / self.fy
+        x, y = xd.copy(), yd.copy()
+        for _ in range(8):
+            r2 = x * x + y * y
+            factor = 1 + self.k1 * r2 + self.k2 * r2 * r2
+            x, y = xd / factor, yd / factor
+        d_cam = np.stack([x, y, np.ones_like(x)], axis=-1)
+        return normalize(d_cam @ self.rotation), np.broadcast_to(self.position_m, d_cam.shape)
+
+
+def _look_at(position: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation of a camera at ``position`` looking at the origin (rows: x, y, z)."""
+    up_hint = np.array([0.0, 1.0, 0.0])
+    forward = normalize(-position)
+    if abs(forward @ up_hint) > 0.99:
+        up_hint = np.array([1.0, 0.0, 0.0])
+    right = normalize(np.cross(forward, up_hint))
+    down = np.cross(forward, right)
+    return np.stack([right, down, forward])  # rows: camera x, y, z in world
+
+
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    angle = np.linalg.norm(axis_angle)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = axis_angle / angle
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+
+
+class VirtualCameraArray:
+    """Renders frames for controller triggers and delivers them into a spool directory."""
+
+    def __init__(self, *, cameras: int = 151, frame_size: tuple[int, int] = (48, 36), paint: str | VirtualPaint =
+                 "silver-metallic", texture_resolution: int = 128, seed: int = 0, spool: str | Path | None = None,
+                 pose_sigma_m: float = 0.002, angle_sigma_deg: float = 0.2, noise: bool = True):
+        rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed + 1)
+        self.paint = preset(paint) if isinstance(paint, str) else paint
+        self.texture = self.paint.texture((texture_resolution, texture_resolution), seed)
+        self.texture_resolution = texture_resolution
+        self.geometry = dome(cameras)
+        self.noise = noise
+        self.spool = Path(spool) if spool is not None else None
+        width, height = frame_size
+        half_field_m = 0.095
+        self.cameras = []
+        for cid, nominal in zip(self.geometry.camera_ids, self.geometry.cameras_m, strict=True):
+            position = nominal + rng.normal(0, pose_sigma_m, 3)
+            rotation = _rotation(np.deg2rad(rng.normal(0, angle_sigma_deg, 3))) @ _look_at(nominal).T
+            f = (width / 2) / (half_field_m / np.linalg.norm(nominal)) * rng.uniform(0.98, 1.02)
+            self.cameras.append(VirtualCamera(
+                id=cid, position_m=position, rotation=rotation.T, fx=f, fy=f * rng.uniform(0.995, 1.005),
+                cx=width / 2 + rng.normal(0, 0.01 * width), cy=height / 2 + rng.normal(0, 0.01 * height),
+                k1=rng.uniform(-0.15, 0.05), k2=rng.uniform(-0.02, 0.02), width=width, height=height,
+                response_gamma=rng.uniform(0.85, 1.15, 3), sensitivity=rng.uniform(0.9, 1.1)))
+        self.lights_m = self.geometry.lights_m
+        self._views = [self._view(c) for c in self.cameras]
+        self.flash_energies: dict[int, float] = {}
+        # FQ2 at ISO 50 puts the white standard at about 60% of full well (the gloss
+        # peak saturates there and is caught by the dimmer loops).
+        self.exposure_scale = 2.0
+        self.faults: dict[str, set] = {"missing": set(), "truncated": set()}  # {(sequence, camera)}
+
+    @property
+    def camera_ids(self) -> tuple[str, ...]:
+        return tuple(c.id for c in self.cameras)
+
+    # ----------------------------------------------------------------- rendering
+    def _view(self, cam: VirtualCamera) -> dict:
+        """What a camera sees, independent of the light: computed once per camera."""
+        directions, _ = cam.rays()
+        d = directions.reshape(-1, 3)
+        t = -cam.position_m[2] / np.minimum(d[:, 2], -1e-9)
+        points = cam.position_m + t[:, None] * d
+        x, y = points[:, 0], points[:, 1]
+        standard = np.full(len(points), -1)
+        for n in range(len(STANDARDS_ALBEDO)):
+            inside = (np.abs(x - (-0.045 + 0.03 * n)) < STANDARD_SIZE_M / 2) & (
+                np.abs(y - STANDARDS_Y_M) < STANDARD_SIZE_M / 2)
+            standard[inside] = n
+        on_sample = (np.abs(x) < 0.05) & (np.abs(y) < 0.05)
+        res = self.texture_resolution
+        gx, gy = np.round(x / BOARD_PITCH_M), np.round(y / BOARD_PITCH_M)
+        d2 = (x - gx * BOARD_PITCH_M) ** 2 + (y - gy * BOARD_PITCH_M) ** 2
+        return {
+            "points": points, "wo": normalize(cam.position_m - points), "on_sample": on_sample,
+            "standard": standard,
+            "rows": np.clip(((0.05 - y[on_sample]) / 0.1 * res).astype(int), 0, res - 1),
+            "cols": np.clip(((x[on_sample] + 0.05) / 0.1 * res).astype(int), 0, res - 1),
+            "board": np.exp(-d2 / BOARD_LED_RADIUS_M**2) * ((np.abs(gx) <= 5) & (np.abs(gy) <= 5)) * 50.0,
+        }
+
+    def _develop(self, signal: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+        """Sensor: shot and read noise, the response curve, 12-bit quantisation and saturation."""
+        signal = np.clip(signal, 0.0, None)  # fraction of full well before the response
+        if self.noise:
+            electrons = signal * 20000.0  # full well, e-
+            electrons = electrons + self.rng.normal(0, 1, electrons.shape) * np.sqrt(electrons + 9.0)
+            signal = np.clip(electrons / 20000.0, 0.0, None)
+        dn = FULL_WELL_DN * np.clip(signal, 0.0, 1.0) ** gamma
+        if self.noise:
+            dn = dn + self.rng.normal(0, 1.5, dn.shape)
+        return np.clip(np.round(dn), 0, FULL_WELL_DN).astype(np.uint16)
+
+    def _scene_radiance(self, view: dict, event: FireEvent, energy: float) -> np.ndarray:
+        """Radiance (N, 3) leaving a camera's pixel footprints towards it, relative units."""
+        points, wo, on_sample, standard = view["points"], view["wo"], view["on_sample"], view["standard"]
+        if event.flash:
+            light = self.lights_m[event.light]
+            wi, _ = directions_from_points(light, light, points)
+            distance2 = np.sum((light - points) ** 2, axis=-1)
+            irradiance = energy * np.clip(wi[:, 2], 0, None) / distance2 * 0.4
+            brdf = np.full((len(points), 3), 0.005 / np.pi)  # black velvet around the sample
+            if on_sample.any():
+                s_wi, s_wo = wi[on_sample], wo[on_sample]
+                value = self.paint.homogeneous(s_wi, s_wo)
+                if self.texture is not None:
+                    value = value + self.texture.brdf_at(view["rows"], view["cols"], s_wi, s_wo)
+                brdf[on_sample] = value
+            for n, albedo in enumerate(STANDARDS_ALBEDO):
+                brdf[standard == n] = albedo / np.pi
+            return brdf * irradiance[:, None]
+        ambient = 0.02  # the board's own glow lights the scene a little
+        radiance = np.full((len(points), 3), ambient * 0.005 / np.pi)
+        for n, albedo in enumerate(STANDARDS_ALBEDO):
+            radiance[standard == n] = ambient * albedo / np.pi
+        if event.led_board:
+            radiance = radiance + view["board"][:, None]
+        return radiance
+
+    def render(self, camera_index: int, event: FireEvent, energy: float) -> np.ndarray:
+        """One 12-bit frame (H, W, 3) uint16."""
+        cam = self.cameras[camera_index]
+        radiance = self._scene_radiance(self._views[camera_index], event, energy)
+        exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * cam.sensitivity * self.exposure_scale
+        return self._develop(radiance * exposure, cam.response_gamma).reshape(cam.height, cam.width, 3)
+
+    # ----------------------------------------------------------------- delivery
+    async def on_trigger(self, event: FireEvent) -> None:
+        """Called by the simulated controller at each trigger: render and spool every frame."""
+        energy = 0.0 if event.misfire else FLASH_ENERGY[int(event.flash_quantity)] * float(
+            self.rng.normal(1.0, 0.02))
+        self.flash_energies[event.sequence] = energy
+        if self.spool is None:
+            return
+        directory = self.spool / str(event.sequence)
+        directory.mkdir(parents=True, exist_ok=True)
+        meta = {}
+        for n, cam in enumerate(self.cameras):
+            if (event.sequence, cam.id) in self.faults["missing"]:
+                continue
+            frame = self.render(n, event, energy)
+            path = directory / f"{cam.id}.npy"
+            tmp = directory / f".{cam.id}.tmp.npy"
+            np.save(tmp, frame)
+            if (event.sequence, cam.id) in self.faults["truncated"]:
+                with open(tmp, "r+b") as f:
+                    f.truncate(os.path.getsize(tmp) // 2)
+            os.replace(tmp, path)
+            meta[cam.id] = {"exposure_us": event.exposure_us, "iso": event.iso, "timestamp": event.time_s,
+                            "flash_quantity": int(event.flash_quantity), "light": event.light, "flash": event.flash,
+                            "shape": list(frame.shape)}
+        (directory / "complete.json.tmp").write_text(json.dumps({"frames": meta}))
+        os.replace(directory / "complete.json.tmp", directory / "complete.json")
+
+    def truth(self) -> dict:
+        """The simulator's ground truth, for tests of calibration and processing."""
+        return {
+            "paint": self.paint.name,
+            "lights_m": self.lights_m.tolist(),
+            "flash_energy_relative": list(FLASH_ENERGY),
+            "iso_gain": {str(k): v for k, v in ISO_GAIN.items()},
+            "standards_albedo": list(STANDARDS_ALBEDO),
+            "cameras": [{"id": c.id, "position_m": c.position_m.tolist(),
+                         "rotation_world_to_camera": c.rotation.tolist(), "fx": c.fx, "fy": c.fy, "cx": c.cx,
+                         "cy": c.cy, "k1": c.k1, "k2": c.k2, "size": [c.width, c.height],
+                         "response_gamma": c.response_gamma.tolist(),
+                         "sensitivity": c.sensitivity} for c in self.cameras],
+            "flash_energies_by_sequence": {str(k): v for k, v in self.flash_energies.items()},
+        }

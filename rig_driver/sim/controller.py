@@ -1,0 +1,270 @@
+"""The simulated dome controller: the state machine of docs/rig-protocol.md with timing.
+
+It owns the registers; :mod:`rig_driver.sim.server` puts them behind real Modbus TCP or
+RTU. Timing follows a model of the real hardware (flash recharge by flash quantity,
+exposure, camera readout) multiplied by ``TimingModel.scale``: 1 for realistic runs,
+0 for fast tests. Faults are injected through :class:`FaultPlan`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+
+from rig_driver.registers import (
+    HOLDING_COUNT,
+    INPUT_COUNT,
+    ISO_VALUES,
+    PROTOCOL_VERSION,
+    Command,
+    Fault,
+    FlashQuantity,
+    Holding,
+    Input,
+    Interlock,
+    State,
+    join_u32,
+    split_u32,
+)
+
+log = logging.getLogger(__name__)
+
+# Modbus exception codes the controller answers with (docs/rig-protocol.md).
+ILLEGAL_ADDRESS = 2
+ILLEGAL_VALUE = 3
+DEVICE_FAILURE = 4
+DEVICE_BUSY = 6
+
+
+@dataclass(frozen=True)
+class TimingModel:
+    """Seconds each hardware action takes, before ``scale``."""
+
+    charge_s: tuple[float, float, float] = (0.25, 0.6, 1.4)  # recharge after a flash, by FQ0..FQ2
+    arm_s: float = 0.02
+    flash_s: float = 0.002
+    readout_s: float = 0.15  # slowest camera's readout and transfer
+    watchdog_s: float = 3.0  # not scaled: a host that stops talking is a host that stopped
+    scale: float = 1.0
+
+    def seconds(self, value: float) -> float:
+        return value * self.scale
+
+    def event_seconds(self, flash_quantity: int, exposure_us: int) -> float:
+        """Time of one flash event from ARM to completion, at this scale."""
+        return self.seconds(self.arm_s + self.charge_s[flash_quantity] + exposure_us / 1e6 + self.flash_s
+                            + self.readout_s)
+
+
+@dataclass(frozen=True)
+class FireEvent:
+    """What the camera array sees when the controller triggers it."""
+
+    sequence: int
+    light: int
+    flash_quantity: FlashQuantity
+    iso: int
+    exposure_us: int
+    flash: bool  # False for EXPOSE (LED board, dark frames)
+    led_board: bool
+    misfire: bool  # the flash did not fire although commanded: dark frames
+    time_s: float
+
+
+@dataclass
+class FaultPlan:
+    """Faults to inject, each keyed by the sequence number or call count that triggers it."""
+
+    busy_writes: set[int] = field(default_factory=set)  # n-th command writes answered DEVICE_BUSY
+    misfire_sequences: set[int] = field(default_factory=set)  # FIRE sequences whose flash does not fire
+    interlock_after_fires: dict[int, Interlock] = field(default_factory=dict)  # trip after n fires
+    interlock_clear_after_s: float = 0.2  # and clear again after this long (0: stay)
+    reply_delay_s: float = 0.0  # every reply delayed by this much
+    drop_replies: set[int] = field(default_factory=set)  # n-th request gets no reply (sleeps past timeout)
+
+
+class SimulatedController:
+    """The dome controller's behaviour, driven by register writes."""
+
+    def __init__(self, *, light_count: int = 151, timing: TimingModel = TimingModel(),
+                 faults: FaultPlan | None = None,
+                 on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None):
+        self.light_count = light_count
+        self.timing = timing
+        self.faults = faults or FaultPlan()
+        self.on_trigger = on_trigger
+        self.holding = [0] * HOLDING_COUNT
+        self.state = State.IDLE
+        self.fault = Fault.NONE
+        self.accepted_sequence = 0
+        self.completed_sequence = 0
+        self.interlocks = Interlock.NONE
+        self.charged_at = 0.0  # monotonic time the capacitor is full again
+        self.temperature_c = 31.5
+        self.flash_count = 0
+        self.active_light = 0
+        self.led_board = False
+        self.fires = 0
+        self.command_writes = 0
+        self.requests = 0
+        self.last_watchdog = time.monotonic()
+        self._watchdog_value = 0
+        self._task: asyncio.Task | None = None
+        self._armed: dict | None = None
+
+    # ------------------------------------------------------------------ registers
+    def input_registers(self) -> list[int]:
+        regs = [0] * INPUT_COUNT
+        self._check_watchdog()
+        charged = time.monotonic() >= self.charged_at
+        interlocks = self.interlocks | (Interlock.NONE if charged else Interlock.CAPACITOR_NOT_CHARGED)
+        regs[Input.STATE] = int(self.state)
+        regs[Input.FAULT] = int(self.fault)
+        regs[Input.ACCEPTED_SEQUENCE] = self.accepted_sequence
+        regs[Input.COMPLETED_SEQUENCE] = self.completed_sequence
+        regs[Input.INTERLOCKS] = int(interlocks)
+        regs[Input.CHARGE_PERCENT] = 100 if charged else 50
+        regs[Input.TEMPERATURE_DECI_C] = int(round(self.temperature_c * 10))
+        regs[Input.FLASH_COUNT_HI], regs[Input.FLASH_COUNT_LO] = split_u32(self.flash_count % 2**32)
+        regs[Input.ACTIVE_LIGHT] = self.active_light
+        regs[Input.LED_BOARD] = int(self.led_board)
+        regs[Input.LIGHT_COUNT] = self.light_count
+        regs[Input.PROTOCOL_VERSION] = PROTOCOL_VERSION
+        regs[Input.WATCHDOG_ECHO] = self._watchdog_value
+        return regs
+
+    def write_holding(self, address: int, values: list[int]) -> int | None:
+        """Apply a host write; returns a Modbus exception code, or None when accepted."""
+        if address < 0 or address + len(values) > HOLDING_COUNT:
+            return ILLEGAL_ADDRESS
+        new = list(self.holding)
+        new[address: address + len(values)] = values
+        if address <= Holding.WATCHDOG < address + len(values):
+            self._watchdog_value = new[Holding.WATCHDOG]
+            self.last_watchdog = time.monotonic()
+        touches_command = address <= Holding.SEQUENCE < address + len(values)
+        if not touches_command:
+            self.holding = new
+            return None
+        self.command_writes += 1
+        if self.command_writes in self.faults.busy_writes:
+            return DEVICE_BUSY
+        sequence = new[Holding.SEQUENCE]
+        if sequence == 0:
+            return ILLEGAL_VALUE
+        if sequence == self.accepted_sequence:
+            self.holding = new  # a retransmission of the command already accepted: no effect
+            return None
+        error = self._accept(Command(new[Holding.COMMAND]) if new[Holding.COMMAND] in Command._value2member_map_
+                             else None, new)
+        if error is None:
+            self.holding = new
+            self.accepted_sequence = sequence
+        return error
+
+    # ------------------------------------------------------------------ behaviour
+    def _accept(self, command: Command | None, regs: list[int]) -> int | None:
+        if command is None:
+            return ILLEGAL_VALUE
+        busy = self.state in (State.FIRING, State.READING_OUT)
+        if command == Command.ABORT:
+            if self._task:
+                self._task.cancel()
+            self._disarm()
+            self.led_board = False
+            if self.state != State.FAULT:
+                self.state = State.IDLE
+            return None
+        if command == Command.RESET:
+            if self.state != State.FAULT:
+                return None
+            if self.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+                return DEVICE_FAILURE
+            self.state, self.fault = State.IDLE, Fault.NONE
+            return None
+        if self.state == State.FAULT:
+            return DEVICE_FAILURE
+        if busy:
+            return DEVICE_BUSY
+        if command in (Command.LED_BOARD_ON, Command.LED_BOARD_OFF):
+            self.led_board = command == Command.LED_BOARD_ON
+            return None
+        if command == Command.ARM:
+            light, fq, iso = regs[Holding.LIGHT], regs[Holding.FLASH_QUANTITY], regs[Holding.ISO]
+            exposure = join_u32(regs[Holding.EXPOSURE_US_HI], regs[Holding.EXPOSURE_US_LO])
+            if not 0 <= light < self.light_count or fq not in (0, 1, 2) or iso not in ISO_VALUES:
+                return ILLEGAL_VALUE
+            if not 10 <= exposure <= 10_000_000:
+                return ILLEGAL_VALUE
+            if self.interlocks:
+                return DEVICE_FAILURE
+            self._armed = {"light": light, "fq": FlashQuantity(fq), "iso": iso, "exposure_us": exposure}
+            self.state = State.ARMED
+            return None
+        if command in (Command.FIRE, Command.EXPOSE):
+            if self.state != State.ARMED:
+                return DEVICE_FAILURE
+            flash = command == Command.FIRE
+            if flash and time.monotonic() < self.charged_at - 1e-9:
+                return DEVICE_BUSY  # capacitor still charging: the host waits and re-sends
+            self.state = State.FIRING
+            self._task = asyncio.get_running_loop().create_task(self._fire(regs[Holding.SEQUENCE], flash))
+            return None
+        return ILLEGAL_VALUE
+
+    async def _fire(self, sequence: int, flash: bool) -> None:
+        armed = self._armed
+        t = self.timing
+        try:
+            await asyncio.sleep(t.seconds(t.flash_s) + armed["exposure_us"] / 1e6 * t.scale)
+            misfire = flash and sequence in self.faults.misfire_sequences
+            event = FireEvent(sequence, armed["light"], armed["fq"], armed["iso"], armed["exposure_us"], flash,
+                              self.led_board, misfire, time.time())
+            if flash:
+                self.flash_count += 1
+                self.fires += 1
+                self.active_light = armed["light"]
+                self.charged_at = time.monotonic() + t.seconds(t.charge_s[armed["fq"]])
+            self.state = State.READING_OUT
+            if self.on_trigger is not None:
+                await self.on_trigger(event)
+            await asyncio.sleep(t.seconds(t.readout_s))
+            self.completed_sequence = sequence
+            self._disarm()
+            self.state = State.IDLE
+            trip = self.faults.interlock_after_fires.pop(self.fires, None) if flash else None
+            if trip:
+                self.trip(trip)
+        except asyncio.CancelledError:
+            self._disarm()
+            raise
+
+    def trip(self, interlock: Interlock) -> None:
+        """An interlock opens: disarm and fault; clears after the plan's delay (if any)."""
+        self.interlocks |= interlock
+        self._disarm()
+        if self._task and not self._task.done():
+            self._task.cancel()
+        self.state = State.FAULT
+        self.fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
+            interlock, Fault.NOT_CHARGED)
+        log.warning("interlock %s tripped", interlock.name)
+        delay = self.faults.interlock_clear_after_s
+        if delay > 0:
+            asyncio.get_running_loop().call_later(delay, self.clear, interlock)
+
+    def clear(self, interlock: Interlock) -> None:
+        self.interlocks &= ~interlock
+        log.info("interlock %s cleared", interlock.name)
+
+    def _disarm(self) -> None:
+        self._armed = None
+        self.led_board = False if self.state == State.FAULT else self.led_board
+
+    def _check_watchdog(self) -> None:
+        if self.state in (State.ARMED,) and time.monotonic() - self.last_watchdog > self.timing.watchdog_s:
+            self._disarm()
+            self.state, self.fault = State.FAULT, Fault.WATCHDOG

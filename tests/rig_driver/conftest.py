@@ -1,0 +1,56 @@
+"""Fixtures for the rig driver's wire tests: a free TCP port and a socat pty pair."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import socket
+import subprocess
+import time
+
+import pytest
+
+PTY_LINE = re.compile(r"PTY is (/dev/pts/\d+)")
+
+
+@pytest.fixture
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bound to port 0, then released)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
+def pty_pair(tmp_path):
+    """Two connected pseudo-terminals, (a, b): bytes written to one are read from the other.
+
+    socat logs to a file, not a pipe, so a long test can never block it on a full pipe.
+    """
+    if shutil.which("socat") is None:
+        pytest.skip("socat is not installed (apt-get install socat)")
+    log_path = tmp_path / "socat.log"
+    with open(log_path, "wb") as log_file:
+        proc = subprocess.Popen(["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
+                                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log_file)
+    try:
+        deadline = time.monotonic() + 5.0
+        paths: list[str] = []
+        while time.monotonic() < deadline:
+            text = log_path.read_text(errors="replace")
+            paths = PTY_LINE.findall(text)
+            if len(paths) >= 2 and "starting data transfer loop" in text:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"socat exited with status {proc.returncode}: {text}")
+            time.sleep(0.02)
+        else:
+            pytest.fail(f"socat did not report two ptys within 5 s: {log_path.read_text(errors='replace')}")
+        yield paths[0], paths[1]
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)

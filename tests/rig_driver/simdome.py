@@ -1,0 +1,54 @@
+"""A simulated dome on a real Modbus TCP socket, in the test's own event loop."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+from rig_driver.cameras import SpoolCameraArray
+from rig_driver.controller import ControllerClient
+from rig_driver.modbus import ModbusLink
+from rig_driver.sim.cameras import VirtualCameraArray
+from rig_driver.sim.controller import FaultPlan, SimulatedController, TimingModel
+from rig_driver.sim.server import tcp_server
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Dome:
+    controller: SimulatedController
+    virtual_cameras: VirtualCameraArray
+    client: ControllerClient
+    cameras: SpoolCameraArray
+    url: str
+
+
+@contextlib.asynccontextmanager
+async def running_dome(tmp: Path, *, cameras: int = 6, frame=(24, 18), timing_scale: float = 0.0,
+                       faults: FaultPlan | None = None, timeout_s: float = 0.3, paint: str = "silver-metallic"):
+    virtual = VirtualCameraArray(cameras=cameras, frame_size=frame, spool=tmp / "spool", paint=paint,
+                                 texture_resolution=64)
+    controller = SimulatedController(light_count=cameras, timing=TimingModel(scale=timing_scale), faults=faults,
+                                     on_trigger=virtual.on_trigger)
+    port = free_tcp_port()
+    server = tcp_server(controller, "127.0.0.1", port)
+    task = asyncio.create_task(server.serve_forever())
+    await asyncio.sleep(0.05)
+    url = f"tcp://127.0.0.1:{port}"
+    client = ControllerClient(ModbusLink.from_url(url, timeout_s=timeout_s))
+    try:
+        yield Dome(controller, virtual, client, SpoolCameraArray(tmp / "spool", virtual.camera_ids), url)
+    finally:
+        client.close()
+        await server.shutdown()
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -1,0 +1,198 @@
+"""The engine on the simulated dome over real Modbus TCP: runs, control, faults, recovery."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+from simdome import running_dome
+
+from rig_driver import plan as plans
+from rig_driver.capture import CaptureStore
+from rig_driver.controller import ControllerError
+from rig_driver.engine import MAX_PENDING_WRITES, Engine, EngineOptions
+from rig_driver.registers import FlashQuantity, Interlock, State
+from rig_driver.sim.controller import FaultPlan
+
+CAMERAS = 6
+FAST = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05, suspend_poll_s=0.01)
+
+
+def fire_sequence(step_index: int) -> int:
+    """Each step sends ARM then FIRE; sequence numbers start at 1."""
+    return 2 * step_index + 2
+
+
+def assert_capture_complete(root, plan):
+    store = CaptureStore(root)
+    steps = [r for r in store.records() if r["type"] == "step"]
+    assert sorted(r["step"]["index"] for r in steps) == [s.index for s in plan.steps]  # each exactly once
+    files = sorted(p.relative_to(root).as_posix() for p in (root / "frames").iterdir())
+    assert files == sorted(r["file"] for r in steps)  # no stray file, none lost
+    for r in steps:
+        assert sorted(store.read_frames(r)) == [f"c{n:03d}" for n in range(CAMERAS)]  # checksum verified
+        assert [f["camera"] for f in r["frames"]] == [f"c{n:03d}" for n in range(CAMERAS)]
+        assert all(f["light"] == r["step"]["light"] for f in r["frames"])  # labelled by the trigger itself
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["steps_completed"] == len(plan.steps)
+    return store, steps
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, timeout=60))
+
+
+def test_a_measurement_runs_to_completion_and_leaves_the_rig_safe(tmp_path):
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario():
+        async with running_dome(tmp_path) as dome:
+            events = []
+            engine = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan, options=FAST,
+                            emit=events.append)
+            report = await engine.run()
+            return report, events, dome.controller
+
+    report, events, controller = run(scenario())
+    assert report.status == "complete" and report.retries == 0
+    store, steps = assert_capture_complete(tmp_path / "cap", plan)
+    assert controller.state == State.IDLE and not controller.led_board
+    assert controller.flash_count == len(plan.steps)
+    progress = [e for e in events if e["event"] == "progress"]
+    assert [e["done"] for e in progress] == list(range(1, len(plan.steps) + 1))
+    # The four loops really differ in exposure: FQ2 frames are brighter than FQ0 ones.
+    fq2 = store.read_frames(steps[0])["c000"].astype(float).mean()
+    fq0 = store.read_frames(steps[2 * CAMERAS])["c000"].astype(float).mean()
+    assert steps[2 * CAMERAS]["step"]["flash_quantity"] == int(FlashQuantity.FQ0)
+    assert fq2 > 3 * fq0
+
+
+def test_deferred_pause_resume_and_abort(tmp_path):
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario():
+        async with running_dome(tmp_path, timing_scale=0.01) as dome:
+            states = []
+
+            def emit(event):
+                if event["event"] == "progress" and event["done"] == 3:
+                    engine.request_pause()
+                if event["event"] == "state":
+                    states.append(event["state"])
+                    if event["state"] == "paused":
+                        asyncio.get_running_loop().call_later(0.1, engine.resume)
+
+            engine = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "a"), plan, options=FAST, emit=emit)
+            report = await engine.run()
+            # Abort mid-run: the engine stops at the boundary, the rig ends disarmed.
+            def emit_abort(event):
+                if event["event"] == "progress" and event["done"] == 2:
+                    second.abort()
+
+            second = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "b"), plan, options=FAST,
+                            emit=emit_abort)
+            aborted = await second.run()
+            return report, states, aborted, dome.controller.state
+
+    report, states, aborted, final_state = run(scenario())
+    assert report.status == "complete"
+    assert states[:3] == ["running", "paused", "running"]
+    # Steps already captured when the abort came are still written (at most the writer's backlog).
+    assert aborted.status == "aborted" and 2 <= aborted.steps_done <= 2 + MAX_PENDING_WRITES + 1
+    assert final_state == State.IDLE
+    records = CaptureStore(tmp_path / "b").records()
+    assert records[-1]["type"] == "end" and records[-1]["status"] == "aborted"
+
+
+def test_interlock_suspends_and_the_run_resumes(tmp_path):
+    plan = plans.measurement(range(CAMERAS))
+    faults = FaultPlan(interlock_after_fires={5: Interlock.DOOR_OPEN}, interlock_clear_after_s=0.3)
+
+    async def scenario():
+        async with running_dome(tmp_path, faults=faults) as dome:
+            return await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan, options=FAST).run()
+
+    report = run(scenario())
+    assert report.status == "complete" and report.suspensions == 1
+    assert_capture_complete(tmp_path / "cap", plan)
+    kinds = [r["type"] for r in CaptureStore(tmp_path / "cap").records()]
+    assert "suspended" in kinds and "resumed" in kinds
+
+
+@pytest.mark.parametrize("fault", ["misfire", "missing-frame", "truncated-frame"])
+def test_a_bad_step_is_retried_and_nothing_is_lost(tmp_path, fault):
+    plan = plans.measurement(range(CAMERAS))
+    faults = FaultPlan(misfire_sequences={fire_sequence(3)} if fault == "misfire" else set())
+
+    async def scenario():
+        async with running_dome(tmp_path, faults=faults) as dome:
+            if fault != "misfire":
+                dome.virtual_cameras.faults[fault.split("-")[0]].add((fire_sequence(3), "c002"))
+            report = await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan,
+                                  options=FAST).run()
+            return report, dome.controller.flash_count
+
+    report, flashes = run(scenario())
+    assert report.status == "complete" and report.retries == 1
+    expected = {"misfire": "misfired", "missing-frame": "no frame", "truncated-frame": "no frame"}[fault]
+    assert expected in report.problems[0] and plan.steps[3].key in report.problems[0]
+    store, steps = assert_capture_complete(tmp_path / "cap", plan)
+    retried = next(r for r in steps if r["step"]["index"] == 3)
+    assert retried["attempts"] == 2
+    assert flashes == len(plan.steps) + 1  # the failed attempt's flash, and no other extra one
+
+
+@pytest.mark.parametrize("faults", [
+    FaultPlan(drop_replies={7, 20}),  # replies lost: the client checks ACCEPTED_SEQUENCE, never fires twice
+    FaultPlan(reply_delay_s=0.01),
+    FaultPlan(busy_writes={2, 3, 9}),  # DEVICE_BUSY: backed off and re-sent
+], ids=["dropped-replies", "delayed-replies", "controller-busy"])
+def test_transport_faults_are_absorbed_without_double_firing(tmp_path, faults):
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario():
+        async with running_dome(tmp_path, faults=faults, timeout_s=0.2) as dome:
+            report = await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan,
+                                  options=FAST).run()
+            return report, dome.controller.flash_count
+
+    report, flashes = run(scenario())
+    assert report.status == "complete", report.message
+    assert flashes == len(plan.steps)
+    assert_capture_complete(tmp_path / "cap", plan)
+
+
+def test_refused_commands_name_the_cause(tmp_path):
+    async def scenario():
+        async with running_dome(tmp_path) as dome:
+            await dome.client.connect()
+            with pytest.raises(ControllerError, match="illegal value"):
+                await dome.client.arm(light=99, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
+            with pytest.raises(ControllerError, match="device failure"):
+                await dome.client.fire()  # not armed
+            dome.controller.trip(Interlock.OVER_TEMPERATURE)
+            dome.controller.faults.interlock_clear_after_s = 0
+            with pytest.raises(ControllerError, match="OVER_TEMPERATURE"):
+                await dome.client.arm(light=0, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
+
+    run(scenario())
+
+
+def test_a_controller_that_stops_answering_fails_the_run_clearly(tmp_path):
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario():
+        async with running_dome(tmp_path, timeout_s=0.1) as dome:
+            dome.controller.faults.drop_replies = set(range(30, 10_000))
+            return await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan, options=FAST).run()
+
+    report = run(scenario())
+    assert report.status == "failed"
+    assert "not answering" in report.message or "no confirmed delivery" in report.message
+    records = CaptureStore(tmp_path / "cap").records()
+    completed = [r for r in records if r["type"] == "step"]
+    assert 0 < len(completed) < len(plan.steps)
+    assert records[-1]["type"] == "end" and records[-1]["status"] == "failed"
+    assert np.all([len(r["frames"]) == CAMERAS for r in completed])  # what was journalled is whole
