@@ -9,7 +9,8 @@ f_hom = chi * f_CT. Two representations of the same thing, behind one interface
   a direction pair is a point in the 3D space (theta_h, theta_d, phi_d) of
   [Rusinkiewicz1998]; the "4D" table interpolates linearly over a Delaunay
   tetrahedralisation of the measured points (nearest measured point outside their hull).
-  Measurements closer than ``voxel_deg`` are averaged first, which bounds the table's size.
+  Measurements within the same 3-degree voxel are averaged first, which bounds the table's
+  size (about 6,000 points for a 40 x 40-image bundle).
 * :class:`HalfDiffTable` - the compact AxF-style table over (theta_h, theta_d): a grid
   (denser near the specular peak) fitted to the observations by regularised linear least
   squares and evaluated bilinearly.
@@ -38,6 +39,7 @@ from carpaint.frame import half_diff, rusinkiewicz
 HALF_PI = np.pi / 2
 # Compact table kept when err_compact <= err_scattered * (1 + relative) + absolute.
 COMPACT_TOLERANCE = {"relative": 0.05, "absolute": 0.005}
+HELD_OUT_LIMIT = 3000
 
 
 class ColourTable(Protocol):
@@ -136,7 +138,7 @@ class ScatteredTable:
     kind: str = field(default="scattered", init=False)
 
     @classmethod
-    def build(cls, wi: np.ndarray, wo: np.ndarray, chi: np.ndarray, *, voxel_deg: float = 2.0) -> ScatteredTable:
+    def build(cls, wi: np.ndarray, wo: np.ndarray, chi: np.ndarray, *, voxel_deg: float = 3.0) -> ScatteredTable:
         """Average observations within voxels of ``voxel_deg`` and keep one point per voxel."""
         coords = rusinkiewicz(wi, wo).reshape(-1, 3)
         keys = np.floor(coords / np.deg2rad(voxel_deg)).astype(np.int64)
@@ -232,6 +234,10 @@ def choose(wi: np.ndarray, wo: np.ndarray, rgb: np.ndarray, *, holdout: np.ndarr
         "half-diff": HalfDiffTable.fit(wi[train], wo[train], chi[train]),
         "scattered": ScatteredTable.build(wi[train], wo[train], chi[train]),
     }
+    # The held-out error is measured on at most HELD_OUT_LIMIT samples (evenly spaced):
+    # locating points in the tetrahedralisation dominates the cost of a fit otherwise.
+    test = np.flatnonzero(test)
+    test = test[np.linspace(0, test.size - 1, min(test.size, HELD_OUT_LIMIT)).astype(int)] if test.size else test
     errors = {k: colour_error(t, wi[test], wo[test], chi[test]) for k, t in tables.items()}
     if prefer != "auto":
         return ColourChoice(tables[prefer], errors, f"{prefer} requested")

@@ -20,6 +20,7 @@ Only samples are kept, never the images, so memory is bounded by the sample coun
 from __future__ import annotations
 
 import logging
+import warnings as python_warnings
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -150,62 +151,57 @@ class Samples:
 
 CLIP_MIN_FRACTION = 0.003
 CLIP_MIN_PIXELS = 4
+EXTRACT_BATCH = 64  # images box-filtered together: bounded memory, less per-image overhead
 SATURATION_MIN_IMAGES = 3  # images sharing one exact top value before it is called a saturation level
 SATURATION_MIN_FRACTION = 0.05
 
 
-def plateau_tops(image: np.ndarray) -> set[float]:
-    """Top values of the channels that hold at least CLIP_MIN_PIXELS pixels exactly at their top.
+def inspect_clipping(image: np.ndarray) -> tuple[np.ndarray, int, set[float]]:
+    """Mask clipped pixels; report the channels' top values that hold a plateau.
 
-    One such image proves nothing (a flat, quantised image has one); many images whose
-    top is the *same* value do: that value is a saturation level (see :func:`extract`).
+    Returns (image, pixels masked, plateau tops). A measured BRDF image has a unique
+    brightest pixel or a few; many pixels at exactly the same top value mean the sensor
+    or an upstream step clipped them, and those pixels are set to NaN. The plateau tops
+    (channels with at least CLIP_MIN_PIXELS pixels exactly at their maximum) prove
+    nothing alone (a flat, quantised image has one); many images sharing the *same* top
+    value do: :func:`extract` calls that a saturation level.
     """
-    values = image[np.isfinite(image).all(axis=-1)]
-    if not len(values):
-        return set()
-    top = values.max(axis=0)
-    count = (values >= top).sum(axis=0)
-    return {float(t) for t, n in zip(top, count, strict=True) if n >= CLIP_MIN_PIXELS and t > 0}
-
-
-def mask_clipped(image: np.ndarray) -> tuple[np.ndarray, int]:
-    """NaN out pixels sitting exactly at the image's maximum when too many share it.
-
-    A measured BRDF image has a unique brightest pixel or a few; many pixels at exactly
-    the same top value mean the sensor or an upstream step clipped them. Returns the
-    image (masked if clipped) and the number of pixels masked.
-    """
-    finite = np.isfinite(image).all(axis=-1)
-    if not finite.any():
-        return image, 0
-    values = image[finite]  # (n, 3)
-    top = values.max(axis=0)
-    if not (top > 0).all():
-        return image, 0
-    count = (values >= top).sum(axis=0)
-    fraction = count / finite.size
+    with np.errstate(invalid="ignore"), python_warnings.catch_warnings():
+        python_warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN channels
+        top = np.nanmax(image, axis=(0, 1))
+    if not np.isfinite(top).all() or not (top > 0).all():
+        return image, 0, set()
+    at = image >= top  # NaN compares False
+    count = at.sum(axis=(0, 1))
+    tops = {float(t) for t, n in zip(top, count, strict=True) if n >= CLIP_MIN_PIXELS}
+    fraction = count / (image.shape[0] * image.shape[1])
+    plateau = (count >= CLIP_MIN_PIXELS) & (fraction >= CLIP_MIN_FRACTION)
+    if not plateau.any():
+        return image, 0, tops
     # Half-float quantisation ties pixels at the top of an image only where it is flat
     # near its top; a clipped channel has a plateau well above its typical value, or
     # covers most of an image that is not flat.
-    plateau = (count >= CLIP_MIN_PIXELS) & (fraction >= CLIP_MIN_FRACTION)
-    if not plateau.any():
-        return image, 0
-    median, bottom = np.median(values, axis=0), values.min(axis=0)
+    median, bottom = np.nanmedian(image, axis=(0, 1)), np.nanmin(image, axis=(0, 1))
     clipped = plateau & ((top >= 1.1 * median) | ((fraction >= 0.5) & (bottom < 0.9 * top)))
     # A clipped region is an area. Quantisation also ties a one-pixel-wide line at the
     # top where a smooth image peaks along its border with iso-lines parallel to it (121
     # of 1600 ideal images of solid-3-lobe at 32 x 32): keep channels whose top set holds
     # a 2 x 2 block.
     for c in np.flatnonzero(clipped):
-        t = finite & (image[..., c] >= top[c])
+        t = at[..., c]
         clipped[c] = (t[:-1, :-1] & t[1:, :-1] & t[:-1, 1:] & t[1:, 1:]).any()
     if not clipped.any():
-        return image, 0
-    at_top = (image >= np.where(clipped, top, np.inf)).any(axis=-1)
-    count = int(at_top.sum())
+        return image, 0, tops
+    mask = at[..., clipped].any(axis=-1)
     image = image.copy()
-    image[at_top] = np.nan
-    return image, count
+    image[mask] = np.nan
+    return image, int(mask.sum()), tops
+
+
+def mask_clipped(image: np.ndarray) -> tuple[np.ndarray, int]:
+    """NaN out clipped pixels (see :func:`inspect_clipping`); returns (image, pixels masked)."""
+    image, masked, _ = inspect_clipping(image)
+    return image, masked
 
 
 def _patch_means(image: np.ndarray, patch: int, min_valid: float = 0.5):
@@ -222,12 +218,15 @@ def _patch_means(image: np.ndarray, patch: int, min_valid: float = 0.5):
 
 
 def _patch_means_in_blocks(blocks: np.ndarray, factor: int, patch: int, min_valid: float = 0.5):
-    """Means (bh, factor, bw, factor, 3) and validity of the patches of blocks (bh, s, bw, s, 3), s = factor * patch."""
-    bh, _, bw, _, _ = blocks.shape
-    sub = blocks.reshape(bh, factor, patch, bw, factor, patch, 3)
+    """Patch means and validity for blocks (B, bh, s, bw, s, 3), s = factor * patch.
+
+    Returns means (B, bh, factor, bw, factor, 3) and ok (B, bh, factor, bw, factor).
+    """
+    b, bh, _, bw, _, _ = blocks.shape
+    sub = blocks.reshape(b, bh, factor, patch, bw, factor, patch, 3)
     valid = ~np.isnan(sub).any(axis=-1)
-    count = valid.sum(axis=(2, 5))
-    total = np.where(valid[..., None], sub, 0.0).sum(axis=(2, 5))
+    count = valid.sum(axis=(3, 6))
+    total = np.where(valid[..., None], sub, 0.0).sum(axis=(3, 6))
     ok = count >= min_valid * patch * patch
     return total / np.maximum(count, 1)[..., None], ok
 
@@ -254,23 +253,23 @@ def mirror_point(light_m: np.ndarray, camera_m: np.ndarray) -> np.ndarray:
     return camera_m + t * (mirrored - camera_m)
 
 
-def diffuse_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray,
+def diffuse_samples(bundle: Bundle, refs: list[ImageRef], indices: np.ndarray, images: np.ndarray,
                     rule: PatchRule) -> SampleSet:
-    """S_d samples of one image (adaptive box filter)."""
+    """S_d samples of a batch of images (B, H, W, 3) (adaptive box filter), vectorised over the batch."""
     width, height = bundle.resolution
     base = rule.base_patch(width)
-    light_m, camera_m = bundle.image_positions(ref)
-    levels = len(rule.halve_below_deg)
+    lights_m = bundle.lights_m[[r.light_index for r in refs]]
+    cameras_m = bundle.cameras_m[[r.camera_index for r in refs]]
     # Level of each base block from theta_h at the block centre.
     bh, bw = height // base, width // base
     centres = _pixel_to_plane(*np.meshgrid(np.arange(bw) * base + (base - 1) / 2,
                                            np.arange(bh) * base + (base - 1) / 2),
                               bundle.size_m, bundle.resolution)
-    wi_b, wo_b = directions_from_points(light_m, camera_m, centres)
-    block_level = rule.level(half_diff(wi_b, wo_b)[0])
-    blocks = image[: bh * base, : bw * base].reshape(bh, base, bw, base, 3)
-    parts_rgb, parts_pos, parts_weight = [], [], []
-    for level in range(levels + 1):
+    wi_b, wo_b = directions_from_points(lights_m[:, None, None], cameras_m[:, None, None], centres[None])
+    block_level = rule.level(half_diff(wi_b, wo_b)[0])  # (B, bh, bw)
+    blocks = images[:, : bh * base, : bw * base].reshape(len(refs), bh, base, bw, base, 3)
+    parts = []
+    for level in range(len(rule.halve_below_deg) + 1):
         patch = max(2, base >> level)
         if not (block_level == level).any():
             continue
@@ -278,22 +277,19 @@ def diffuse_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.n
         # and no pixel is averaged twice; where patch does not divide base (base 5 or
         # 175, say) the block's last base % patch rows and columns are left out.
         factor = base // patch
-        means, ok = _patch_means_in_blocks(blocks[:, : factor * patch, :, : factor * patch], factor, patch)
-        block_row, sub_row, block_col, sub_col = np.nonzero((block_level == level)[:, None, :, None] & ok)
+        means, ok = _patch_means_in_blocks(blocks[:, :, : factor * patch, :, : factor * patch], factor, patch)
+        b, block_row, sub_row, block_col, sub_col = np.nonzero((block_level == level)[:, :, None, :, None] & ok)
         rows = block_row * base + sub_row * patch
         cols = block_col * base + sub_col * patch
-        parts_rgb.append(means[block_row, sub_row, block_col, sub_col])
-        parts_weight.append(np.full(rows.size, float(patch * patch)))
-        parts_pos.append(_pixel_to_plane(cols + (patch - 1) / 2, rows + (patch - 1) / 2,
-                                         bundle.size_m, bundle.resolution))
-    if not parts_rgb:
+        parts.append((b, means[b, block_row, sub_row, block_col, sub_col], np.full(b.size, float(patch * patch)),
+                      _pixel_to_plane(cols + (patch - 1) / 2, rows + (patch - 1) / 2, bundle.size_m,
+                                      bundle.resolution)))
+    if not parts:
         return SampleSet.empty()
-    rgb = np.concatenate(parts_rgb)
-    points = np.concatenate(parts_pos)
-    wi, wo = directions_from_points(light_m, camera_m, points)
-    n = len(rgb)
-    return SampleSet(wi, wo, rgb, np.full(n, ref.camera_index), np.full(n, image_index),
-                     np.concatenate(parts_weight))
+    b, rgb, weight, points = (np.concatenate(p) for p in zip(*parts, strict=True))
+    wi, wo = directions_from_points(lights_m[b], cameras_m[b], points)
+    camera = np.array([r.camera_index for r in refs])[b]
+    return SampleSet(wi, wo, rgb, camera, np.asarray(indices)[b], weight)
 
 
 def find_highlight(intensity: np.ndarray, rule: HighlightRule) -> tuple[np.ndarray, str] | tuple[None, str]:
@@ -391,21 +387,32 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
     levels: Counter[float] = Counter()
     brightest = 0.0
     total = len(bundle.images)
+    batch: list[tuple[int, ImageRef, np.ndarray]] = []
+
+    def flush():
+        if batch:
+            n_, refs, images = zip(*batch, strict=True)
+            diffuse.append(diffuse_samples(bundle, list(refs), np.array(n_), np.stack(images), patch_rule))
+            batch.clear()
+
     for n, (ref, image) in enumerate(bundle.iter_images()):
-        levels.update(plateau_tops(image))
-        brightest = max(brightest, float(np.nanmax(image)))
-        image, masked = mask_clipped(image)
+        brightest = max(brightest, float(np.nanmax(image)) if np.isfinite(image).any() else 0.0)
+        image, masked, tops = inspect_clipping(image)
+        levels.update(tops)
         if masked:
             clipped.append(f"{ref.camera}/{ref.light}")
             if np.isnan(image).all():
                 continue
-        diffuse.append(diffuse_samples(bundle, ref, n, image, patch_rule))
+        batch.append((n, ref, image))
+        if len(batch) >= EXTRACT_BATCH:
+            flush()
         samples, check = gloss_samples(bundle, ref, n, image, highlight_rule)
         if check is not None:
             checks.append(check)
             gloss.append(samples)
         if progress is not None:
             progress(n + 1, total)
+    flush()
     warnings, excluded = [], []
     # A camera whose highlights are consistently off is badly calibrated: drop all of it.
     by_camera: dict[str, list[HighlightCheck]] = {}

@@ -70,21 +70,30 @@ class CaptureStore:
 
     # --------------------------------------------------------------- journal
     def records(self) -> list[dict]:
-        """Journal records; a torn last line (crash mid-write) is ignored."""
+        """Journal records; a torn last line (a crash mid-append) is ignored."""
         if not self.journal_path.exists():
             return []
-        records = []
-        for line in self.journal_path.read_text(encoding="utf-8").splitlines():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
-                break
-        return records
+        text = self.journal_path.read_text(encoding="utf-8")
+        complete = text[: text.rfind("\n") + 1]  # only newline-terminated lines were fully written
+        return [json.loads(line) for line in complete.splitlines() if line]
+
+    def _repair(self) -> None:
+        """Cut a torn last line, so the next record does not continue it."""
+        if not self.journal_path.exists():
+            return
+        data = self.journal_path.read_bytes()
+        keep = data.rfind(b"\n") + 1
+        if keep != len(data):
+            with open(self.journal_path, "r+b") as f:
+                f.truncate(keep)
+                f.flush()
+                os.fsync(f.fileno())
 
     def begin(self, plan: Plan, *, cameras: list[str], rig: dict) -> dict:
         """Start a run, or return the existing one's header (same plan required)."""
         self.root.mkdir(parents=True, exist_ok=True)
         (self.root / "frames").mkdir(exist_ok=True)
+        self._repair()
         records = self.records()
         if records:
             header = records[0]

@@ -35,6 +35,7 @@ import numpy as np
 from rig_driver.cameras import CameraArray
 from rig_driver.capture import CaptureStore, Frame
 from rig_driver.controller import ControllerClient, ControllerError
+from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, Interlock, State
 
@@ -137,6 +138,7 @@ class Engine:
         heartbeat = None
         try:
             status = await self.controller.connect()
+            await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
             heartbeat = asyncio.create_task(self._heartbeat())
             await self._make_ready(status, report)
             self._set_state("running", done=len(done), total=report.steps_total)
@@ -149,7 +151,7 @@ class Engine:
             report.status, report.message = "complete", f"{report.steps_total} steps complete"
         except RunAborted as error:
             report.status, report.message = "aborted", str(error)
-        except (ControllerError, StepProblem, OSError) as error:
+        except (ControllerError, LinkError, StepProblem, OSError) as error:
             report.status, report.message = "failed", str(error)
             log.error("run failed: %s", error)
         finally:

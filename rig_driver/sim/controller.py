@@ -184,6 +184,7 @@ class SimulatedController:
             if self.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
                 return DEVICE_FAILURE
             self.state, self.fault = State.IDLE, Fault.NONE
+            self.last_watchdog = time.monotonic()
             return None
         if self.state == State.FAULT:
             return DEVICE_FAILURE
@@ -246,6 +247,7 @@ class SimulatedController:
         """An interlock opens: disarm and fault; clears after the plan's delay (if any)."""
         self.interlocks |= interlock
         self._disarm()
+        self.led_board = False
         if self._task and not self._task.done():
             self._task.cancel()
         self.state = State.FAULT
@@ -267,4 +269,5 @@ class SimulatedController:
     def _check_watchdog(self) -> None:
         if self.state in (State.ARMED,) and time.monotonic() - self.last_watchdog > self.timing.watchdog_s:
             self._disarm()
+            self.led_board = False
             self.state, self.fault = State.FAULT, Fault.WATCHDOG

@@ -423,7 +423,7 @@ class TestClipping:
 
 
 def test_memory_is_bounded_by_the_samples(make_bundle):
-    """Images are streamed: the peak is a few copies of the samples, not the images."""
+    """Images are streamed: the peak is a few copies of the samples and of one batch, not the images."""
     bundle = make_bundle("solid-1-lobe", cameras=30, resolution=64, flakes=False)  # 900 images
     width, height = bundle.resolution
     image_bytes = width * height * 3 * 4  # float32, as read
@@ -436,8 +436,9 @@ def test_memory_is_bounded_by_the_samples(make_bundle):
         tracemalloc.stop()
     sample_bytes = sum(a.nbytes for s in (samples.diffuse, samples.gloss) for a in s._arrays())
     assert samples.diffuse.size > 0
-    assert peak < 0.25 * all_images
-    assert peak < 3 * sample_bytes + 8 * image_bytes + 2**20
+    batch_bytes = extract.EXTRACT_BATCH * image_bytes
+    assert peak < 0.5 * all_images
+    assert peak < 3 * sample_bytes + 4 * batch_bytes + 2**20
 
 
 def test_synth_and_contract_pixel_centres_agree():

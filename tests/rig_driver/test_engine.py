@@ -196,3 +196,26 @@ def test_a_controller_that_stops_answering_fails_the_run_clearly(tmp_path):
     assert 0 < len(completed) < len(plan.steps)
     assert records[-1]["type"] == "end" and records[-1]["status"] == "failed"
     assert np.all([len(r["frames"]) == CAMERAS for r in completed])  # what was journalled is whole
+
+
+def test_a_torn_journal_line_is_cut_and_the_run_resumes(tmp_path):
+    """A crash mid-append leaves half a line; the next run must not glue its records to it."""
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario(stop_after):
+        async with running_dome(tmp_path) as dome:
+            def emit(event):
+                if stop_after and event["event"] == "progress" and event["done"] == stop_after:
+                    engine.abort()
+
+            engine = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan, options=FAST, emit=emit)
+            return await engine.run()
+
+    first = run(scenario(4))
+    assert first.status == "aborted"
+    journal = tmp_path / "cap" / "journal.jsonl"
+    with open(journal, "ab") as f:
+        f.write(b'{"type":"step","step":{"ind')  # the crash
+    second = run(scenario(None))
+    assert second.status == "complete"
+    assert_capture_complete(tmp_path / "cap", plan)
