@@ -42,7 +42,7 @@ tolerance 2% relative RMS of f_hom against truth and gloss m within 10%).
 | 20% noise per pixel | succeeds within 3% (patch averaging) | `test_strong_noise` |
 | all-black images | fails: `black`, "input is black: brightest sample 0 1/sr" | `test_all_black_input` |
 | nine images in ten clipped | fails: `saturated`, "input is saturated: N of M images are clipped" | `test_saturated_input_is_refused` |
-| the highlight images clipped | clipped pixels excluded with a warning; succeeds within tolerance | `test_a_few_clipped_highlights_are_masked_not_fitted` |
+| every highlight image clipped | clipped pixels excluded; each highlight dropped ("touches clipped or invalid pixels"); fails: `no-gloss` | `test_clipped_highlights_are_masked_not_fitted` |
 | a camera 5 cm off, highlight in view | its highlight lands 8 px from the prediction: camera excluded by name; succeeds | `test_camera_position_far_off[with-highlight]` |
 | a camera 5 cm off, no highlight | its S_d error stands out from its dome neighbours': camera excluded by name; succeeds | `test_camera_position_far_off[without-highlight]` |
 """

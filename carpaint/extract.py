@@ -354,6 +354,10 @@ def gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.nda
 
     if region is None:
         return SampleSet.empty(), check(None, None, False, reason)
+    if np.isnan(intensity[ndimage.binary_dilation(region)]).any():
+        # Masked (clipped or invalid) pixels touch the highlight: its peak and shape are
+        # unknown, so it can neither fit the gloss lobe nor judge the calibration.
+        return SampleSet.empty(), check(None, None, False, "highlight touches clipped or invalid pixels")
     smooth = ndimage.uniform_filter(np.where(np.isfinite(intensity), intensity, 0.0), 3)
     found = _peak_px(np.where(region, smooth, -np.inf))
     offset = float(np.hypot(found[0] - predicted[0], found[1] - predicted[1]))

@@ -61,8 +61,8 @@ class FitOptions:
     lobes: str | int = "auto"
     method: str = "trf"
     strategy: str = "staged"
-    starts_diffuse: int = 2  # J
-    starts_gloss: int = 2  # K (starts)
+    starts_diffuse: int = 1  # J
+    starts_gloss: int = 1  # K (starts)
     rounds: int = 4
     max_iterations: int = 400
     holdout_fraction: float = 0.1

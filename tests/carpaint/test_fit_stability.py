@@ -104,7 +104,7 @@ def test_saturated_input_is_refused(clean, tmp_path):
     assert "saturated" in result.message
 
 
-def test_a_few_clipped_highlights_are_masked_not_fitted(clean, tmp_path):
+def test_clipped_highlights_are_masked_not_fitted(clean, tmp_path):
     b, samples = clean
     root = _copy(b, tmp_path)
     clipped = 0

@@ -201,13 +201,24 @@ class TestRusinkiewicz:
     @given(thetas, phis, thetas, phis)
     def test_reciprocity(self, ti, pi_, to, po):
         wi, wo = direction(ti, pi_), direction(to, po)
-        np.testing.assert_allclose(frame.rusinkiewicz(wi, wo), frame.rusinkiewicz(wo, wi), rtol=1e-9, atol=1e-6)
+        assert_same_angles(frame.rusinkiewicz(wi, wo), frame.rusinkiewicz(wo, wi))
 
     @given(thetas, phis, thetas, phis, st.floats(-np.pi, np.pi))
     def test_isotropy(self, ti, pi_, to, po, rotation):
         wi, wo = direction(ti, pi_), direction(to, po)
         wi_r, wo_r = direction(ti, pi_ + rotation), direction(to, po + rotation)
-        np.testing.assert_allclose(frame.rusinkiewicz(wi, wo), frame.rusinkiewicz(wi_r, wo_r), rtol=1e-9, atol=1e-6)
+        assert_same_angles(frame.rusinkiewicz(wi, wo), frame.rusinkiewicz(wi_r, wo_r))
+
+
+def assert_same_angles(a, b):
+    """theta_h and theta_d always agree; phi_d only where it is defined.
+
+    At theta_h = 0 (h on the pole) or theta_d = 0 (wi = wo) the azimuth phi_d has no
+    meaning, and within about 1e-4 rad of those poles it is set by rounding.
+    """
+    np.testing.assert_allclose(a[:2], b[:2], rtol=1e-9, atol=1e-6)
+    if min(a[0], a[1], b[0], b[1]) > 1e-4:
+        np.testing.assert_allclose(a[2], b[2], rtol=1e-6, atol=1e-5)
 
 
 # --------------------------------------------------------------------------- refract_into

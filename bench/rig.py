@@ -1,0 +1,174 @@
+"""Rig daemon speed: sequencing overhead per flash event, and the full 604-event plan.
+
+    .venv/bin/python bench/rig.py [--out bench/results]
+
+1. Overhead per flash event (time the engine spends per step that is not waiting on the
+   controller or the cameras: checks, hashing, bookkeeping) over Modbus TCP on loopback
+   and over Modbus RTU on a socat pty pair, hardware timing zero, 151 cameras.
+2. The full measurement plan, 151 lights x 4 loops = 604 events x 151 cameras, against
+   the simulated dome in its own process (``paintlab rig sim``) with hardware timing
+   zero at a reduced frame size; wall time, and the engine's peak memory while frames
+   stream to disk.
+3. What the real dome would take per material, from the simulator's timing model
+   (recharge by flash quantity, exposure, readout), and the overhead as a fraction of it.
+
+Targets (issue 3): overhead median under 5 ms on both transports; the 604-event plan
+under 60 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import resource
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rig_driver import plan as plans
+from rig_driver.cameras import SpoolCameraArray
+from rig_driver.capture import CaptureStore
+from rig_driver.controller import ControllerClient
+from rig_driver.engine import Engine, EngineOptions
+from rig_driver.modbus import ModbusLink
+from rig_driver.sim.cameras import VirtualCameraArray
+from rig_driver.sim.controller import SimulatedController, TimingModel
+from rig_driver.sim.server import rtu_server, tcp_server
+
+CAMERAS = 151
+OPTIONS = EngineOptions(frame_timeout_s=30, command_timeout_s=30)
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pty_pair():
+    proc = subprocess.Popen(["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"], stderr=subprocess.PIPE,
+                            text=True)
+    ptys = []
+    while len(ptys) < 2:
+        match = re.search(r"PTY is (\S+)", proc.stderr.readline())
+        if match:
+            ptys.append(match.group(1))
+    return proc, ptys
+
+
+async def overhead(transport: str, workdir: Path, lights: int) -> dict:
+    """Median engine overhead per flash event on one transport, simulator in this process."""
+    spool = workdir / f"spool-{transport}"
+    virtual = VirtualCameraArray(cameras=CAMERAS, frame_size=(16, 12), spool=spool, texture_resolution=64)
+    controller = SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0),
+                                     on_trigger=virtual.on_trigger)
+    socat = None
+    if transport == "tcp":
+        port = free_port()
+        server, url = tcp_server(controller, "127.0.0.1", port), f"tcp://127.0.0.1:{port}"
+    else:
+        socat, (a, b) = pty_pair()
+        server, url = rtu_server(controller, a, 115200), f"rtu://{b}?baudrate=115200"
+    task = asyncio.create_task(server.serve_forever())
+    await asyncio.sleep(0.2)
+    client = ControllerClient(ModbusLink.from_url(url, timeout_s=1.0))
+    plan = plans.measurement(range(lights), loops=plans.EXPOSURE_LOOPS[:1])
+    engine = Engine(client, SpoolCameraArray(spool, virtual.camera_ids), CaptureStore(workdir / f"cap-{transport}"),
+                    plan, options=OPTIONS)
+    requests_before = controller.requests
+    report = await engine.run()
+    requests = (controller.requests - requests_before) / max(len(plan.steps), 1)
+    client.close()
+    await server.shutdown()
+    task.cancel()
+    if socat:
+        socat.terminate()
+    assert report.status == "complete", report.message
+    return {"transport": transport, "events": len(plan.steps), "overhead_ms_median": 1e3 * float(
+        np.median(report.overhead_s)), "overhead_ms_p95": 1e3 * float(np.percentile(report.overhead_s, 95)),
+            "modbus_requests_per_event": requests, "seconds": report.seconds}
+
+
+async def full_plan(workdir: Path, frame: str) -> dict:
+    """The 604-event plan against ``paintlab rig sim`` in its own process."""
+    port = free_port()
+    spool = workdir / "spool-full"
+    sim = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "rig", "sim", "--tcp", f"127.0.0.1:{port}",
+                            "--spool", str(spool), "--cameras", str(CAMERAS), "--frame", frame,
+                            "--timing-scale", "0"], stdout=subprocess.PIPE, text=True)
+    sim.stdout.readline()
+    try:
+        client = ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=1.0))
+        plan = plans.measurement(range(CAMERAS))
+        capture = workdir / "cap-full"
+        engine = Engine(client, SpoolCameraArray(spool, tuple(f"c{n:03d}" for n in range(CAMERAS))),
+                        CaptureStore(capture), plan, options=OPTIONS)
+        rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        start = time.perf_counter()
+        report = await engine.run()
+        seconds = time.perf_counter() - start
+        client.close()
+    finally:
+        sim.send_signal(signal.SIGINT)
+        sim.wait(timeout=30)
+    size = sum(p.stat().st_size for p in (capture / "frames").iterdir())
+    return {"events": len(plan.steps), "frames": len(plan.steps) * CAMERAS, "frame_size": frame,
+            "status": report.status, "seconds": seconds, "events_per_second": len(plan.steps) / seconds,
+            "overhead_ms_median": 1e3 * float(np.median(report.overhead_s)),
+            "engine_peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "engine_rss_before_mb": rss_before / 1024, "capture_mb": size / 2**20}
+
+
+def real_dome_time() -> dict:
+    timing = TimingModel()
+    plan = plans.measurement(range(CAMERAS))
+    per_loop = {}
+    for loop, (fq, iso) in enumerate(plans.EXPOSURE_LOOPS):
+        per_loop[f"loop{loop} FQ{int(fq)} ISO{iso}"] = timing.event_seconds(int(fq), 5000)
+    total = sum(timing.event_seconds(int(s.flash_quantity), s.exposure_us) for s in plan.steps)
+    return {"event_seconds_by_loop": per_loop, "measurement_seconds": total, "measurement_minutes": total / 60}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="bench/results")
+    parser.add_argument("--lights", type=int, default=60, help="events for the overhead runs")
+    parser.add_argument("--frame", default="16x12", help="sensor size for the full plan")
+    args = parser.parse_args()
+    workdir = Path(tempfile.mkdtemp(prefix="paintlab-rig-bench-"))
+    results = {"machine": {"cpus": os.cpu_count()}, "cameras": CAMERAS}
+    results["overhead"] = [asyncio.run(overhead(t, workdir, args.lights)) for t in ("tcp", "rtu")]
+    for r in results["overhead"]:
+        print(f"{r['transport']}: overhead per flash event median {r['overhead_ms_median']:.2f} ms "
+              f"(p95 {r['overhead_ms_p95']:.2f} ms), {r['modbus_requests_per_event']:.1f} Modbus requests per event",
+              flush=True)
+    results["full_plan"] = asyncio.run(full_plan(workdir, args.frame))
+    f = results["full_plan"]
+    print(f"full plan: {f['events']} events, {f['frames']} frames at {f['frame_size']} in {f['seconds']:.1f} s "
+          f"({f['events_per_second']:.1f} events/s), engine peak RSS {f['engine_peak_rss_mb']:.0f} MB, "
+          f"capture {f['capture_mb']:.0f} MB, status {f['status']}", flush=True)
+    results["real_dome"] = real_dome_time()
+    d = results["real_dome"]
+    worst = max(r["overhead_ms_median"] for r in results["overhead"]) / 1e3
+    results["overhead_fraction_of_real_event"] = worst / (d["measurement_seconds"] / f["events"])
+    print(f"real dome (timing model): {d['measurement_minutes']:.1f} min per material; sequencing overhead is "
+          f"{100 * results['overhead_fraction_of_real_event']:.2f}% of a real flash event")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "rig.json").write_text(json.dumps(results, indent=1))
+    print(f"wrote {out / 'rig.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
