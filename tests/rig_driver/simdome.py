@@ -1,4 +1,4 @@
-"""A simulated dome on a real Modbus TCP socket, in the test's own event loop."""
+"""A simulated dome on a real Modbus TCP socket (or RTU on a serial pty), in the test's own event loop."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from rig_driver.controller import ControllerClient
 from rig_driver.modbus import ModbusLink
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import FaultPlan, SimulatedController, TimingModel
-from rig_driver.sim.server import tcp_server
+from rig_driver.sim.server import rtu_server, tcp_server
 
 
 def free_tcp_port() -> int:
@@ -33,16 +33,23 @@ class Dome:
 
 @contextlib.asynccontextmanager
 async def running_dome(tmp: Path, *, cameras: int = 6, frame=(24, 18), timing_scale: float = 0.0,
-                       faults: FaultPlan | None = None, timeout_s: float = 0.3, paint: str = "silver-metallic"):
+                       faults: FaultPlan | None = None, timeout_s: float = 0.3, paint: str = "silver-metallic",
+                       rtu: tuple[str, str] | None = None):
+    """``rtu=(controller_port, host_port)`` serves Modbus RTU on the first serial port and
+    connects the client to the second (the two ends of a pty pair, or of a faulty line)."""
     virtual = VirtualCameraArray(cameras=cameras, frame_size=frame, spool=tmp / "spool", paint=paint,
                                  texture_resolution=64)
     controller = SimulatedController(light_count=cameras, timing=TimingModel(scale=timing_scale), faults=faults,
                                      on_trigger=virtual.on_trigger)
-    port = free_tcp_port()
-    server = tcp_server(controller, "127.0.0.1", port)
+    if rtu is None:
+        port = free_tcp_port()
+        server = tcp_server(controller, "127.0.0.1", port)
+        url = f"tcp://127.0.0.1:{port}"
+    else:
+        server = rtu_server(controller, rtu[0], 115200)
+        url = f"rtu://{rtu[1]}?baudrate=115200"
     task = asyncio.create_task(server.serve_forever())
-    await asyncio.sleep(0.05)
-    url = f"tcp://127.0.0.1:{port}"
+    await asyncio.sleep(0.2 if rtu else 0.05)
     client = ControllerClient(ModbusLink.from_url(url, timeout_s=timeout_s))
     try:
         yield Dome(controller, virtual, client, SpoolCameraArray(tmp / "spool", virtual.camera_ids), url)

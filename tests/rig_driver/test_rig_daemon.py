@@ -8,15 +8,9 @@ import json
 from simdome import running_dome
 
 from rig_driver import plan as plans
-from rig_driver.cameras import SpoolCameraArray
 from rig_driver.capture import CaptureStore
-from rig_driver.controller import ControllerClient
 from rig_driver.daemon import RigDaemon
 from rig_driver.engine import Engine, EngineOptions
-from rig_driver.modbus import ModbusLink
-from rig_driver.sim.cameras import VirtualCameraArray
-from rig_driver.sim.controller import SimulatedController, TimingModel
-from rig_driver.sim.server import rtu_server
 
 FAST = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05)
 
@@ -69,24 +63,12 @@ def test_daemon_start_pause_resume_status_and_errors(tmp_path):
 
 
 def test_engine_over_modbus_rtu_on_a_serial_pty(tmp_path, pty_pair):
-    controller_end, host_end = pty_pair
+    plan = plans.measurement(range(4))
 
     async def scenario():
-        virtual = VirtualCameraArray(cameras=4, frame_size=(16, 12), spool=tmp_path / "spool", texture_resolution=32)
-        controller = SimulatedController(light_count=4, timing=TimingModel(scale=0), on_trigger=virtual.on_trigger)
-        server = rtu_server(controller, controller_end, 115200)
-        task = asyncio.create_task(server.serve_forever())
-        await asyncio.sleep(0.2)
-        client = ControllerClient(ModbusLink.from_url(f"rtu://{host_end}?baudrate=115200", timeout_s=0.5))
-        plan = plans.measurement(range(4))
-        try:
-            report = await Engine(client, SpoolCameraArray(tmp_path / "spool", virtual.camera_ids),
-                                  CaptureStore(tmp_path / "cap"), plan, options=FAST).run()
-        finally:
-            client.close()
-            await server.shutdown()
-            task.cancel()
-        return report, controller.flash_count
+        async with running_dome(tmp_path, cameras=4, rtu=pty_pair, timeout_s=0.5) as dome:
+            report = await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan, options=FAST).run()
+            return report, dome.controller.flash_count
 
     report, flashes = asyncio.run(asyncio.wait_for(scenario(), 60))
     assert report.status == "complete", report.message

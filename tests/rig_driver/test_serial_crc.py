@@ -9,15 +9,11 @@ import select
 import threading
 import tty
 
+from simdome import running_dome
+
 from rig_driver import plan as plans
-from rig_driver.cameras import SpoolCameraArray
 from rig_driver.capture import CaptureStore
-from rig_driver.controller import ControllerClient
 from rig_driver.engine import Engine, EngineOptions
-from rig_driver.modbus import ModbusLink
-from rig_driver.sim.cameras import VirtualCameraArray
-from rig_driver.sim.controller import SimulatedController, TimingModel
-from rig_driver.sim.server import rtu_server
 
 
 class CorruptingLine:
@@ -65,31 +61,21 @@ class CorruptingLine:
 def test_crc_errors_are_absorbed_without_double_firing(tmp_path, pty_pair):
     controller_end, relay_end = pty_pair
     line = CorruptingLine(relay_end, every=7)
+    plan = plans.measurement(range(3))
+    options = EngineOptions(frame_timeout_s=2, command_timeout_s=5, heartbeat_s=0.5)
 
     async def scenario():
-        virtual = VirtualCameraArray(cameras=3, frame_size=(16, 12), spool=tmp_path / "spool", texture_resolution=32)
-        controller = SimulatedController(light_count=3, timing=TimingModel(scale=0), on_trigger=virtual.on_trigger)
-        server = rtu_server(controller, controller_end, 115200)
-        task = asyncio.create_task(server.serve_forever())
-        await asyncio.sleep(0.2)
-        client = ControllerClient(ModbusLink.from_url(f"rtu://{line.host_path}?baudrate=115200", timeout_s=0.2))
-        plan = plans.measurement(range(3))
-        try:
-            report = await Engine(client, SpoolCameraArray(tmp_path / "spool", virtual.camera_ids),
-                                  CaptureStore(tmp_path / "cap"), plan,
-                                  options=EngineOptions(frame_timeout_s=2, command_timeout_s=5, heartbeat_s=0.5)).run()
-        finally:
-            client.close()
-            await server.shutdown()
-            task.cancel()
-        return report, controller.flash_count, len(plan.steps)
+        async with running_dome(tmp_path, cameras=3, rtu=(controller_end, line.host_path), timeout_s=0.2) as dome:
+            report = await Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan,
+                                  options=options).run()
+            return report, dome.controller.flash_count
 
     try:
-        report, flashes, steps = asyncio.run(asyncio.wait_for(scenario(), 90))
+        report, flashes = asyncio.run(asyncio.wait_for(scenario(), 90))
     finally:
         line.close()
     assert line.corrupted >= 5  # the line really was bad
     assert report.status == "complete", report.message
-    assert flashes == steps  # no flash fired twice, none missing
+    assert flashes == len(plan.steps)  # no flash fired twice, none missing
     records = [r for r in CaptureStore(tmp_path / "cap").records() if r["type"] == "step"]
-    assert [r["step"]["index"] for r in records] == list(range(steps))
+    assert [r["step"]["index"] for r in records] == [s.index for s in plan.steps]
