@@ -22,7 +22,7 @@ import numpy as np
 
 from carpaint import bundle, extract, synth
 from carpaint.fit import FIT_METHODS, FitOptions
-from carpaint.fit.stability import gloss_recovery, recovery_rates
+from carpaint.fit.stability import RecoveryRecord, gloss_recovery, recovery_rates
 from carpaint.virtual_paint import preset
 
 PAINTS = ("dark-blue-metallic", "silver-metallic")
@@ -46,6 +46,17 @@ tolerance 2% relative RMS of f_hom against truth and gloss m within 10%).
 | a camera 5 cm off, highlight in view | its highlight lands 8 px from the prediction: camera excluded by name; succeeds | `test_camera_position_far_off[with-highlight]` |
 | a camera 5 cm off, no highlight | its S_d error stands out from its dome neighbours': camera excluded by name; succeeds | `test_camera_position_far_off[without-highlight]` |
 """
+
+
+def reading(rates) -> list[str]:
+    lines = []
+    for method in FIT_METHODS:
+        joint = np.mean([rates[p][(method, "joint")] for p in PAINTS])
+        staged = np.mean([rates[p][(method, "staged")] for p in PAINTS])
+        verdict = ("staged is more stable" if staged > joint + 0.05 else
+                   "joint is more stable" if joint > staged + 0.05 else "no clear difference")
+        lines.append(f"- `{method}`: staged {staged:.0%}, joint {joint:.0%}: {verdict}.")
+    return lines
 
 
 def render(records, rates, seeds: int, seconds: float) -> str:
@@ -77,12 +88,13 @@ def render(records, rates, seeds: int, seconds: float) -> str:
             lines.append(f"| {paint} | {method} | {cells[0]} | {cells[1]} | {errors[0]} | {errors[1]} |")
     lines += [
         "",
-        "Reading it: the paper's claim holds for its own optimiser, SR1 with the penalty of",
-        "eq. 8, which from a joint start often lets the broad lobes take the gloss",
-        "samples and ends with a wrong gloss m. The bounded least-squares (TRF) and L-BFGS-B",
-        "fits are less sensitive, in part because every start here, joint ones included,",
-        "solves kd and ks linearly first (`docs/fitting.md`). The staged algorithm is the",
-        "default for all three.",
+        "Reading it (numbers from the table, averaged over the paints):",
+        "",
+        *reading(rates),
+        "",
+        "The staged algorithm is what `paintlab fit` runs; `--strategy joint` runs the baseline.",
+        "Every start, joint ones included, solves kd and ks linearly first (`docs/fitting.md`),",
+        "which is why the joint fits here fail less often than the paper reports.",
         "",
         STRESS_CASES,
     ]
@@ -94,7 +106,16 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--doc", default="docs/stability.md")
+    parser.add_argument("--render-only", action="store_true",
+                        help="rewrite the doc from an existing stability.json, without fitting")
     args = parser.parse_args()
+    if args.render_only:
+        data = json.loads((Path(args.out) / "stability.json").read_text())
+        records = {p: [RecoveryRecord(**r) for r in rs] for p, rs in data["records"].items()}
+        rates = {p: recovery_rates(rs) for p, rs in records.items()}
+        Path(args.doc).write_text(render(records, rates, data["seeds"], data["seconds"]))
+        print(f"wrote {args.doc}")
+        return 0
     workdir = Path(tempfile.mkdtemp(prefix="paintlab-stability-"))
     start = time.perf_counter()
     records, rates = {}, {}

@@ -3,14 +3,18 @@
     CAPTURE/
       journal.jsonl            append-only, fsync'd per record: the truth after a crash
       manifest.json            rebuilt from the journal, written atomically
-      truth/                   simulated dome only: poses, intrinsics, response curves, paint
-      frames/<step-key>.npz    every camera's frame of the step: uint16 (H, W, 3) arrays named
-                               by camera id, 12-bit values, RGB; written atomically, fsync'd
+      frames/<step-key>.npy    every camera's frame of the step stacked, uint16 (C, H, W, 3), 12-bit
+                               values, RGB, frame i from the step record's frames[i].camera
+                               (frames/<step-key>.npz, arrays named by camera, when sizes differ);
+                               written atomically, fsync'd
 
 A step is complete when its ``step`` record is in the journal. A step's frames are
 written before the record, to a temporary name that is fsync'd and renamed, so after a
 crash a step is either complete (every frame present, checksums recorded) or redone
 from scratch under the same file name: no frame is lost, duplicated or mislabelled.
+The simulated dome's ground truth (poses, intrinsics, response curves, flash energies,
+paint) is written by ``paintlab rig sim --truth DIR`` when the simulator stops.
+
 One file per step rather than per frame: 151 fsyncs per flash event would cost more
 than the event itself (docs/capture-format.md).
 """
@@ -113,15 +117,16 @@ class CaptureStore:
         _fsync_append(self.journal_path, {"type": kind, "time": time.time(), **fields})
 
     # --------------------------------------------------------------- frames
-    def step_path(self, step: Step) -> Path:
-        return self.root / "frames" / f"{step.key}.npz"
-
     def write_step(self, step: Step, frames: list[Frame], *, controller: dict, attempts: int) -> dict:
         """Write every frame of a step, then journal the step (the commit point)."""
         buffer = io.BytesIO()
-        np.savez(buffer, **{frame.camera: np.ascontiguousarray(frame.pixels) for frame in frames})
+        if len({frame.pixels.shape for frame in frames}) == 1:
+            np.save(buffer, np.stack([frame.pixels for frame in frames]))  # 0.1 ms against 3 ms for a zip
+            path = self.root / "frames" / f"{step.key}.npy"
+        else:
+            np.savez(buffer, **{frame.camera: np.ascontiguousarray(frame.pixels) for frame in frames})
+            path = self.root / "frames" / f"{step.key}.npz"
         data = buffer.getvalue()
-        path = self.step_path(step)
         _atomic_write(path, data)
         entries = [{"camera": frame.camera, **frame.metadata} for frame in frames]
         record = {"type": "step", "time": time.time(), "step": step.to_json(),
@@ -136,6 +141,9 @@ class CaptureStore:
         data = path.read_bytes()
         if hashlib.sha256(data).hexdigest() != record["sha256"]:
             raise OSError(f"{path}: checksum mismatch (file damaged after it was written)")
+        if path.suffix == ".npy":
+            stack = np.load(io.BytesIO(data), allow_pickle=False)
+            return {entry["camera"]: stack[n] for n, entry in enumerate(record["frames"])}
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             return {camera: archive[camera] for camera in archive.files}
 

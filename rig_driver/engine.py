@@ -42,7 +42,8 @@ from rig_driver.registers import Fault, Interlock, State
 log = logging.getLogger(__name__)
 
 MAX_PENDING_WRITES = 2  # steps whose frames are being written while the next one is captured
-MISFIRE_DN = 12  # a flash step whose brightest pixels (99.9th percentile, all cameras) stay below this is dark
+MISFIRE_DN = 12  # a flash step is dark when no camera has more than MISFIRE_FRACTION of its pixels above this
+MISFIRE_FRACTION = 0.001
 SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.WATCHDOG}
 
 
@@ -294,8 +295,7 @@ class Engine:
                 raise StepProblem(f"camera {camera}: truncated frame {frame.pixels.shape}, expected {shape}")
             if self._last_hash.get(camera) == frame.metadata["pixel_sha256"]:
                 raise StepProblem(f"camera {camera}: frame identical to its previous one (stale buffer)")
-        if step.flash:
-            bright = max(float(np.percentile(f.pixels, 99.9)) for f in frames.values())
-            if bright < MISFIRE_DN:
-                raise StepProblem(f"dark frames: brightest pixels {bright:.0f} DN in every camera; the flash "
-                                  f"misfired")
+        if step.flash and not any(np.count_nonzero(f.pixels > MISFIRE_DN) > MISFIRE_FRACTION * f.pixels.size
+                                  for f in frames.values()):
+            raise StepProblem(f"dark frames: no camera has more than {MISFIRE_FRACTION:.1%} of its pixels above "
+                              f"{MISFIRE_DN} DN; the flash misfired")

@@ -32,6 +32,7 @@ STANDARDS_Y_M = -0.07
 BOARD_PITCH_M = 0.008
 BOARD_LED_RADIUS_M = 0.0008
 FULL_WELL_DN = 4095
+RENDER_CHUNK_PIXELS = 4096
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,11 @@ class VirtualCameraArray:
                 response_gamma=rng.uniform(0.85, 1.15, 3), sensitivity=rng.uniform(0.9, 1.1)))
         self.lights_m = self.geometry.lights_m
         self._views = [self._view(c) for c in self.cameras]
+        # Cameras render in chunks of a few thousand pixels: one vectorised pass per chunk
+        # instead of per camera (Python overhead), small enough to stay in cache.
+        per_chunk = max(1, RENDER_CHUNK_PIXELS // (width * height))
+        self._chunks = [self._concatenate(range(n, min(n + per_chunk, len(self.cameras))))
+                        for n in range(0, len(self.cameras), per_chunk)]
         self.flash_energies: dict[int, float] = {}
         # FQ2 at ISO 50 puts the white standard at about 60% of full well (the gloss
         # peak saturates there and is caught by the dimmer loops).
@@ -145,6 +151,30 @@ class VirtualCameraArray:
             "cols": np.clip(((x[on_sample] + 0.05) / 0.1 * res).astype(int), 0, res - 1),
             "board": np.exp(-d2 / BOARD_LED_RADIUS_M**2) * ((np.abs(gx) <= 5) & (np.abs(gy) <= 5)) * 50.0,
         }
+
+    def _concatenate(self, cameras: range) -> dict:
+        views = [self._views[n] for n in cameras]
+        joined = {k: np.concatenate([v[k] for v in views]) for k in
+                  ("points", "wo", "on_sample", "standard", "board", "rows", "cols")}
+        sizes = [len(v["points"]) for v in views]
+        camera = np.repeat(np.arange(len(views)), sizes)
+        cams = [self.cameras[n] for n in cameras]
+        joined.update(cameras=list(cameras), offsets=np.cumsum([0, *sizes]),
+                      gamma=np.stack([c.response_gamma for c in cams])[camera],
+                      sensitivity=np.array([c.sensitivity for c in cams])[camera])
+        return joined
+
+    def render_all(self, event: FireEvent, energy: float) -> list[np.ndarray]:
+        """Every camera's 12-bit frame of one event, in dome order."""
+        frames = []
+        for chunk in self._chunks:
+            exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * self.exposure_scale * chunk["sensitivity"]
+            dn = self._develop(self._scene_radiance(chunk, event, energy) * exposure[:, None], chunk["gamma"])
+            offsets = chunk["offsets"]
+            for k, n in enumerate(chunk["cameras"]):
+                cam = self.cameras[n]
+                frames.append(dn[offsets[k]: offsets[k + 1]].reshape(cam.height, cam.width, 3))
+        return frames
 
     def _develop(self, signal: np.ndarray, gamma: np.ndarray) -> np.ndarray:
         """Sensor: shot and read noise, the response curve, 12-bit quantisation and saturation."""
@@ -202,10 +232,9 @@ class VirtualCameraArray:
         directory = self.spool / str(event.sequence)
         directory.mkdir(parents=True, exist_ok=True)
         meta = {}
-        for n, cam in enumerate(self.cameras):
+        for cam, frame in zip(self.cameras, self.render_all(event, energy), strict=True):
             if (event.sequence, cam.id) in self.faults["missing"]:
                 continue
-            frame = self.render(n, event, energy)
             path = directory / f"{cam.id}.npy"
             tmp = directory / f".{cam.id}.tmp.npy"
             np.save(tmp, frame)

@@ -63,7 +63,7 @@ def test_kill_9_mid_run_then_resume(tmp_path):
         assert sorted(frames) == [f"c{n:03d}" for n in range(CAMERAS)]
         assert {f["light"] for f in r["frames"]} == {r["step"]["light"]}  # the trigger's light, per frame
         assert {f["flash_quantity"] for f in r["frames"]} == {r["step"]["flash_quantity"]}
-    assert sorted(p.name for p in (capture / "frames").iterdir()) == sorted(f"{s.key}.npz" for s in plan.steps)
+    assert sorted(p.name for p in (capture / "frames").iterdir()) == sorted(f"{s.key}.npy" for s in plan.steps)
     kinds = [r["type"] for r in store.records()]
     assert kinds.count("run") == 1 and "resume" in kinds
     manifest = json.loads((capture / "manifest.json").read_text())
