@@ -229,6 +229,15 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
         iterations += res.iterations
         if obj.value(res.x) <= obj.value(x):
             x, success, message = res.x, res.success, res.message
+        if warm_start is not None:
+            # The one-lobe-fewer fit plus a new lobe, refined jointly: stage 1 ranks its
+            # starts on the far samples only, so the warm start can lose there and still be
+            # the better fit overall. Keeping the better of the two makes adding a lobe
+            # never raise the training error.
+            res = optimiser(options.method)(obj, obj.solve_linear(warm_start), max_iterations=options.max_iterations)
+            iterations += res.iterations
+            if obj.value(res.x) < obj.value(x):
+                x, success, message = res.x, res.success, res.message
     physical = CookTorrance.from_vector(unscale(x, scale)).sorted().vector
     scaled = scale_vector(physical, scale)
     errors = {}
