@@ -238,6 +238,7 @@ class BundleWriter:
                  metadata: dict | None = None):
         self.root = Path(root)
         (self.root / "images").mkdir(parents=True, exist_ok=True)
+        (self.root / "manifest.json").unlink(missing_ok=True)  # overwriting: not a bundle until close()
         self._manifest = {
             "format": FORMAT,
             "version": VERSION,

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-NORMAL = np.array([0.0, 0.0, 1.0])
-
 
 def normalize(v: np.ndarray) -> np.ndarray:
     """Unit vectors along ``v`` (..., 3); a zero vector stays zero."""

@@ -88,7 +88,10 @@ async def _run(args) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, engine.abort)
-    report = await engine.run()
+    try:
+        report = await engine.run()
+    finally:
+        engine.controller.close()
     print(f"capture {args.capture}: {report.status} - {report.message} ({report.steps_this_run} steps this run, "
           f"{report.retries} retries, {report.suspensions} suspensions, {report.seconds:.1f} s)")
     return 0 if report.status == "complete" else 1

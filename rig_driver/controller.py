@@ -67,6 +67,8 @@ class ControllerClient:
                 return Status.from_registers(await self.link.read_input(0, INPUT_COUNT))
             except (LinkTimeout, LinkError) as error:  # reads are safe to repeat
                 last = error
+            except Rejected as error:
+                raise ControllerError(f"controller refused a status read: {error}") from None
         raise ControllerError(f"controller not answering: {last}")
 
     async def heartbeat(self) -> None:

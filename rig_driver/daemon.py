@@ -28,6 +28,7 @@ from rig_driver.controller import ControllerClient
 from rig_driver.engine import Engine, EngineOptions, RunReport
 
 log = logging.getLogger(__name__)
+SLOW_CLIENT_BYTES = 1 << 20  # a client this far behind on events is dropped, not waited for
 
 
 class RigDaemon:
@@ -48,6 +49,11 @@ class RigDaemon:
         self.last_event = event if event.get("event") == "state" else self.last_event
         line = (json.dumps(event) + "\n").encode()
         for writer in list(self._clients):
+            if writer.transport.get_write_buffer_size() > SLOW_CLIENT_BYTES:
+                log.warning("dropping a client that does not read its events")
+                self._clients.discard(writer)
+                writer.close()
+                continue
             try:
                 writer.write(line)
             except (ConnectionError, RuntimeError):
@@ -65,13 +71,19 @@ class RigDaemon:
         else:
             plan = plans.PLANS[plan_name]()
         root = self.captures / capture
-        self.engine = Engine(self.controller, self.cameras, CaptureStore(root), plan, rig=self.rig,
-                             options=self.options, emit=self.publish)
+        store = CaptureStore(root)
+        store.begin(plan, cameras=list(self.cameras.camera_ids), rig=self.rig)  # refuses another plan's capture
+        self.engine = Engine(self.controller, self.cameras, store, plan, rig=self.rig, options=self.options,
+                             emit=self.publish)
         self.run_task = asyncio.get_running_loop().create_task(self._run(self.engine))
         return root
 
     async def _run(self, engine: Engine) -> None:
-        self.last_report = await engine.run()
+        try:
+            self.last_report = await engine.run()
+        except Exception as error:  # the engine reports expected failures itself; this is the rest
+            log.exception("capture run crashed")
+            self.publish({"event": "state", "state": "failed", "message": f"internal error: {error}"})
 
     def status(self) -> dict:
         report = self.last_report
@@ -87,8 +99,8 @@ class RigDaemon:
                               capture=request.get("capture", ""))
             return {"capture": str(root)}
         if cmd in ("pause", "resume", "abort"):
-            if self.engine is None:
-                raise ValueError(f"nothing to {cmd}: no capture has been started")
+            if self.run_task is None or self.run_task.done():
+                raise ValueError(f"nothing to {cmd}: no capture is running")
             {"pause": self.engine.request_pause, "resume": self.engine.resume, "abort": self.engine.abort}[cmd]()
             return {"state": self.engine.state}
         if cmd == "status":

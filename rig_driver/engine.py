@@ -166,6 +166,7 @@ class Engine:
             report.seconds = time.monotonic() - started
             self.store.log("end", status=report.status, message=report.message)
             self.store.write_manifest(status=report.status)
+            self._writer.shutdown(wait=False)
             self._set_state(report.status, message=report.message, done=report.steps_done, total=report.steps_total)
         return report
 

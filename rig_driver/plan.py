@@ -32,6 +32,10 @@ class Step:
     iso: int
     exposure_us: int
 
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown step kind {self.kind!r}; valid: {', '.join(KINDS)}")
+
     @property
     def flash(self) -> bool:
         return self.kind == "flash"

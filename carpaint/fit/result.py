@@ -47,10 +47,6 @@ class FitResult:
     warnings: tuple[str, ...] = ()
     details: dict = field(default_factory=dict)
 
-    def f_ct(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
-        self._require()
-        return self.brdf(wi, wo)
-
     def f_hom(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
         """chi * f_CT (eq. 4): (..., 3) RGB in 1/sr for unit directions (..., 3)."""
         self._require()

@@ -219,7 +219,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
             if obj_s.value(res.x) <= obj_s.value(x[gloss]):
                 x = obj_s.full(res.x)
             success, message = res.success, res.message
-            total = obj_d.value(x[diffuse]) + obj_s.value(x[gloss])
+            total = replace(obj_d, template=x).value(x[diffuse]) + obj_s.value(x[gloss])  # current gloss
             if previous - total <= 1e-6 * previous:
                 break
             previous = total
@@ -324,7 +324,7 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
     warnings = []
     if s_d_all.size == 0:
         return _failed("no-data", "no usable S_d samples: every image is empty or invalid", options, samples)
-    peak = float(np.nanmax(s_d_all.rgb)) if s_d_all.size else 0.0
+    peak = float(np.nanmax(s_d_all.rgb))
     if not np.isfinite(peak) or peak <= 1e-9 or np.median(s_d_all.intensity) <= 1e-9:
         return _failed("black", f"input is black: brightest sample {peak:.3g} 1/sr, median "
                                 f"{np.median(s_d_all.intensity):.3g}; check exposure and calibration",
