@@ -121,7 +121,7 @@ class CaptureStore:
         """Write every frame of a step, then journal the step (the commit point)."""
         buffer = io.BytesIO()
         if len({frame.pixels.shape for frame in frames}) == 1:
-            np.save(buffer, np.stack([frame.pixels for frame in frames]))  # 0.1 ms against 3 ms for a zip
+            np.save(buffer, np.stack([frame.pixels for frame in frames]))  # one array: no per-member zip cost
             path = self.root / "frames" / f"{step.key}.npy"
         else:
             np.savez(buffer, **{frame.camera: np.ascontiguousarray(frame.pixels) for frame in frames})

@@ -30,6 +30,14 @@ def _copy(b: bundle_io.Bundle, tmp_path) -> str:
     return root
 
 
+def _altered(b: bundle_io.Bundle, tmp_path, change, refs=None) -> extract.Samples:
+    """Samples of a copy of ``b`` whose images (all, or ``refs``) are replaced by ``change(image)``."""
+    root = _copy(b, tmp_path)
+    for ref in b.images if refs is None else refs:
+        write_exr(root / ref.file, change(b.read_image(ref)))
+    return extract.extract(bundle_io.open_bundle(root))
+
+
 def _check(result, paint, *, cause: str, tolerance: float = TOLERANCE):
     """Success within tolerance, or a failure whose message names ``cause``."""
     if not result.success:
@@ -84,37 +92,26 @@ def test_strong_noise(make_samples):
 
 def test_all_black_input(clean, tmp_path):
     b, _ = clean
-    root = _copy(b, tmp_path)
-    for ref in b.images:
-        write_exr(root / ref.file, np.zeros((b.resolution[1], b.resolution[0], 3)))
-    result = fit_samples(extract.extract(bundle_io.open_bundle(root)))
+    result = fit_samples(_altered(b, tmp_path, np.zeros_like))
     assert not result.success and result.status == "black"
     assert "black" in result.message
 
 
 def test_saturated_input_is_refused(clean, tmp_path):
     b, _ = clean
-    root = _copy(b, tmp_path)
     # An exposure far too long for this paint: nine images in ten reach the clipping level.
     level = float(np.percentile([np.nanmax(b.read_image(ref)) for ref in b.images], 10))
-    for ref in b.images:
-        write_exr(root / ref.file, np.minimum(b.read_image(ref), level))
-    result = fit_samples(extract.extract(bundle_io.open_bundle(root)))
+    result = fit_samples(_altered(b, tmp_path, lambda image: np.minimum(image, level)))
     assert not result.success and result.status == "saturated"
     assert "saturated" in result.message
 
 
 def test_clipped_highlights_are_masked_not_fitted(clean, tmp_path):
     b, samples = clean
-    root = _copy(b, tmp_path)
-    clipped = 0
-    for check in samples.highlights:
-        ref = next(r for r in b.images if (r.camera, r.light) == (check.camera, check.light))
-        image = b.read_image(ref)
-        write_exr(root / ref.file, np.minimum(image, 0.5 * float(np.nanmax(image))))
-        clipped += 1
-    s = extract.extract(bundle_io.open_bundle(root))
-    assert s.details["clipped_images"] == clipped > 0
+    highlighted = {(c.camera, c.light) for c in samples.highlights}
+    refs = [r for r in b.images if (r.camera, r.light) in highlighted]
+    s = _altered(b, tmp_path, lambda image: np.minimum(image, 0.5 * float(np.nanmax(image))), refs)
+    assert s.details["clipped_images"] == len(refs) > 0
     assert any("clipped" in w for w in s.warnings)
     _check(fit_samples(s), preset("solid-3-lobe"), cause="gloss")
 
