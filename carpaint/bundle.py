@@ -256,7 +256,9 @@ class BundleWriter:
         write_exr(self.root / file, rgb)
         self._manifest["images"].append({"camera": camera, "light": light, "file": file})
 
-    def close(self) -> Path:
+    def close(self, *, metadata: dict | None = None) -> Path:
+        """Write the manifest (with ``metadata`` merged into the metadata given at the start)."""
+        self._manifest["metadata"].update(metadata or {})
         tmp = self.root / "manifest.json.tmp"
         tmp.write_text(json.dumps(self._manifest, indent=1))
         os.replace(tmp, self.root / "manifest.json")

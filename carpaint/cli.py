@@ -191,6 +191,10 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     p.add_argument("dirs", help="DIRS.npy, float (N, 2, 3): [:, 0] = wi, [:, 1] = wo")
     p.add_argument("-o", "--output", required=True, help="VALUES.npy, float (N, 3) RGB in 1/sr")
     p.set_defaults(run=cmd_eval)
+
+    from carpaint import process_commands  # imports OpenCV-heavy modules; they need this module's Progress
+
+    process_commands.add_commands(sub, _resolution)
     for extend in extensions:
         extend(sub)
     return parser

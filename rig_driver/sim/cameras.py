@@ -5,8 +5,9 @@ k1, k2) and a pose perturbed from nominal by millimetres and tenths of a degree,
 per-channel nonlinear response curve, shot and read noise, 12-bit quantisation and
 saturation. Each frame renders, with finite-distance flash and view, the virtual
 paint (homogeneous part plus its flake texture), the four reflectance standards beside
-the sample and, when lit, the 11 x 11 LED calibration board; the flash energy varies a
-little from shot to shot. The truth (poses, intrinsics, responses, flash energies,
+the sample and, when lit, the 11 x 11 LED calibration board (with its orientation
+marker, area-sampled and blurred by the lens, in any of several board poses); the flash
+energy varies a little from shot to shot. The truth (poses, intrinsics, responses, flash energies,
 paint) is written next to the capture for tests (:meth:`VirtualCameraArray.truth`).
 """
 
@@ -20,19 +21,39 @@ from pathlib import Path
 import numpy as np
 
 from carpaint.frame import directions_from_points, normalize
+from carpaint.rig_layout import (
+    BOARD_GRID,
+    BOARD_LEDS_M,
+    BOARD_PITCH_M,
+    STANDARD_SIZE_M,
+    STANDARDS_ALBEDO,
+    STANDARDS_CENTRES_M,
+    flash_position,
+)
 from carpaint.synth import dome
 from carpaint.virtual_paint import VirtualPaint, preset
 from rig_driver.sim.controller import FireEvent
 
-FLASH_ENERGY = (1.0 / 64, 1.0 / 8, 1.0)  # FQ0, FQ1, FQ2 relative to FQ2
+FLASH_ENERGY = (1.0 / 1024, 1.0 / 32, 1.0)  # FQ0, FQ1, FQ2 relative to FQ2 (10 stops, a studio flash)
 ISO_GAIN = {50: 1.0, 400: 8.0}
-STANDARDS_ALBEDO = (0.023, 0.20, 0.50, 0.969)
-STANDARD_SIZE_M = 0.02
-STANDARDS_Y_M = -0.07
-BOARD_PITCH_M = 0.008
-BOARD_LED_RADIUS_M = 0.0008
+BOARD_LED_RADIUS_M = 0.0008  # Gaussian emission profile exp(-d^2 / r^2) of one LED
+BOARD_LED_RADIANCE = 2.0  # peak radiance, relative to the flash's units
+BOARD_SUPERSAMPLING = 4  # the board is integrated over each pixel on a 4 x 4 grid
+LENS_BLUR_PX = 0.5  # Gaussian point-spread function of the lens (sigma), applied to the board's image
+CALIBRATION_LAMP = 0.3  # radiance scale of the dome's continuous lamp that the LED_BOARD switch also powers
 FULL_WELL_DN = 4095
 RENDER_CHUNK_PIXELS = 4096
+
+
+def board_poses(count: int = 5, *, tilt_deg: float = 20.0, lift_m: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The calibration board's poses (R, t) with world = R @ board + t: flat at the sample
+    position first (the reference that defines the sample frame), then tilted on a wedge
+    towards +x, -x, +y and -y."""
+    poses = [(np.eye(3), np.zeros(3))]
+    axes = [(0, 1, 0), (0, -1, 0), (-1, 0, 0), (1, 0, 0)]
+    for axis in axes[: count - 1]:
+        poses.append((_rotation(np.deg2rad(tilt_deg) * np.array(axis, float)), np.array([0.0, 0.0, lift_m])))
+    return poses
 
 
 @dataclass(frozen=True)
@@ -52,8 +73,14 @@ class VirtualCamera:
     sensitivity: float
 
     def rays(self) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel-centre ray directions in the world (H, W, 3), inverting the distortion."""
+        """Pixel-centre ray directions in the world (H, W, 3), inverting the distortion.
+        Pixel (column i, row j) covers [i, i + 1) x [j, j + 1)."""
         u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        d = self.rays_through(u, v)
+        return d, np.broadcast_to(self.position_m, d.shape)
+
+    def rays_through(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """World directions (..., 3) of the rays through image points (u, v)."""
         xd, yd = (u - self.cx) / self.fx, (v - self.cy) / self.fy
         x, y = xd.copy(), yd.copy()
         for _ in range(8):
@@ -61,7 +88,7 @@ class VirtualCamera:
             factor = 1 + self.k1 * r2 + self.k2 * r2 * r2
             x, y = xd / factor, yd / factor
         d_cam = np.stack([x, y, np.ones_like(x)], axis=-1)
-        return normalize(d_cam @ self.rotation), np.broadcast_to(self.position_m, d_cam.shape)
+        return normalize(d_cam @ self.rotation)
 
 
 def _look_at(position: np.ndarray) -> np.ndarray:
@@ -89,7 +116,8 @@ class VirtualCameraArray:
 
     def __init__(self, *, cameras: int = 151, frame_size: tuple[int, int] = (48, 36), paint: str | VirtualPaint =
                  "silver-metallic", texture_resolution: int = 128, seed: int = 0, spool: str | Path | None = None,
-                 pose_sigma_m: float = 0.002, angle_sigma_deg: float = 0.2, noise: bool = True):
+                 pose_sigma_m: float = 0.002, angle_sigma_deg: float = 0.2, noise: bool = True,
+                 board: list[tuple[np.ndarray, np.ndarray]] | None = None):
         rng = np.random.default_rng(seed)
         self.rng = np.random.default_rng(seed + 1)
         self.paint = preset(paint) if isinstance(paint, str) else paint
@@ -110,7 +138,11 @@ class VirtualCameraArray:
                 cx=width / 2 + rng.normal(0, 0.01 * width), cy=height / 2 + rng.normal(0, 0.01 * height),
                 k1=rng.uniform(-0.15, 0.05), k2=rng.uniform(-0.02, 0.02), width=width, height=height,
                 response_gamma=rng.uniform(0.85, 1.15, 3), sensitivity=rng.uniform(0.9, 1.1)))
-        self.lights_m = self.geometry.lights_m
+        # Each flash is fixed to its camera: the true light positions follow the true poses.
+        self.lights_m = np.array([flash_position(c.position_m, c.rotation) for c in self.cameras])
+        self.board_poses = board if board is not None else board_poses(1)
+        self.board_pose = 0  # which of board_poses the board is in (a technician moves it)
+        self._board_layers: dict[int, list[np.ndarray]] = {}
         self._views = [self._view(c) for c in self.cameras]
         # Cameras render in chunks of a few thousand pixels: one vectorised pass per chunk
         # instead of per camera (Python overhead), small enough to stay in cache.
@@ -118,9 +150,13 @@ class VirtualCameraArray:
         self._chunks = [self._concatenate(range(n, min(n + per_chunk, len(self.cameras))))
                         for n in range(0, len(self.cameras), per_chunk)]
         self.flash_energies: dict[int, float] = {}
-        # FQ2 at ISO 50 puts the white standard at about 60% of full well (the gloss
-        # peak saturates there and is caught by the dimmer loops).
-        self.exposure_scale = 2.0
+        # The loops span 10 stops: FQ2 at ISO 50 exposes the dark, grazing views and
+        # saturates the white standard (about 5x full well); FQ1 puts it at about 15%,
+        # FQ0 at ISO 400 at about 4% and FQ0 at ISO 50 at about 0.5% (20 DN), where only
+        # the gloss peak is bright.
+        self.exposure_scale = 16.0
+        # The LED board: 11 x 11 LEDs plus one orientation marker (rig_layout.BOARD_LEDS_M).
+        self.board_leds_m = BOARD_LEDS_M
         self.faults: dict[str, set] = {"missing": set(), "truncated": set()}  # {(sequence, camera)}
 
     @property
@@ -136,26 +172,67 @@ class VirtualCameraArray:
         points = cam.position_m + t[:, None] * d
         x, y = points[:, 0], points[:, 1]
         standard = np.full(len(points), -1)
-        for n in range(len(STANDARDS_ALBEDO)):
-            inside = (np.abs(x - (-0.045 + 0.03 * n)) < STANDARD_SIZE_M / 2) & (
-                np.abs(y - STANDARDS_Y_M) < STANDARD_SIZE_M / 2)
+        for n, (sx, sy) in enumerate(STANDARDS_CENTRES_M):
+            inside = (np.abs(x - sx) < STANDARD_SIZE_M / 2) & (np.abs(y - sy) < STANDARD_SIZE_M / 2)
             standard[inside] = n
         on_sample = (np.abs(x) < 0.05) & (np.abs(y) < 0.05)
         res = self.texture_resolution
-        gx, gy = np.round(x / BOARD_PITCH_M), np.round(y / BOARD_PITCH_M)
-        d2 = (x - gx * BOARD_PITCH_M) ** 2 + (y - gy * BOARD_PITCH_M) ** 2
         return {
             "points": points, "wo": normalize(cam.position_m - points), "on_sample": on_sample,
             "standard": standard,
             "rows": np.clip(((0.05 - y[on_sample]) / 0.1 * res).astype(int), 0, res - 1),
             "cols": np.clip(((x[on_sample] + 0.05) / 0.1 * res).astype(int), 0, res - 1),
-            "board": np.exp(-d2 / BOARD_LED_RADIUS_M**2) * ((np.abs(gx) <= 5) & (np.abs(gy) <= 5)) * 50.0,
         }
+
+    def _board_image(self, cam: VirtualCamera, pose: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """The lit board's radiance over one camera's pixels (H * W,): LEDs with a Gaussian
+        profile and a Lambertian falloff, integrated over each pixel's area, then blurred by
+        the lens. Only pixels near the board are integrated."""
+        import cv2
+
+        rotation, origin = pose
+        normal = rotation[:, 2]
+
+        def on_board(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            d = cam.rays_through(u, v)
+            facing = -(d @ normal)
+            s = ((origin - cam.position_m) @ normal) / np.where(facing > 1e-6, -facing, -1.0)
+            local = (cam.position_m + s[..., None] * d - origin) @ rotation  # board coordinates
+            return local[..., :2], facing
+
+        v, u = np.mgrid[0: cam.height, 0: cam.width] + 0.5
+        local, facing = on_board(u, v)
+        reach = (BOARD_GRID // 2 + 2) * BOARD_PITCH_M
+        near = (facing > 1e-6) & (np.abs(local[..., 0]) < reach) & (np.abs(local[..., 1]) < reach)
+        image = np.zeros((cam.height, cam.width))
+        if near.any():
+            n = BOARD_SUPERSAMPLING
+            steps = (np.arange(n) + 0.5) / n - 0.5
+            du, dv = np.meshgrid(steps, steps)
+            uu = u[near][:, None] + du.ravel()[None]
+            vv = v[near][:, None] + dv.ravel()[None]
+            local, facing = on_board(uu, vv)
+            lx, ly = local[..., 0], local[..., 1]
+            half = BOARD_GRID // 2  # the nearest grid LED, then the marker
+            gx = np.clip(np.round(lx / BOARD_PITCH_M), -half, half) * BOARD_PITCH_M
+            gy = np.clip(np.round(ly / BOARD_PITCH_M), -half, half) * BOARD_PITCH_M
+            mx, my = self.board_leds_m[-1]
+            d2 = np.minimum((lx - gx) ** 2 + (ly - gy) ** 2, (lx - mx) ** 2 + (ly - my) ** 2)
+            lit = np.where(facing > 1e-6, np.exp(-d2 / BOARD_LED_RADIUS_M**2) * facing, 0.0)
+            image[near] = lit.mean(axis=1) * BOARD_LED_RADIANCE
+        return cv2.GaussianBlur(image, (0, 0), LENS_BLUR_PX).ravel()
+
+    def _board(self, chunk: dict) -> np.ndarray:
+        layers = self._board_layers.get(self.board_pose)
+        if layers is None:
+            pose = self.board_poses[self.board_pose]
+            layers = self._board_layers[self.board_pose] = [self._board_image(c, pose) for c in self.cameras]
+        return np.concatenate([layers[n] for n in chunk["cameras"]])
 
     def _concatenate(self, cameras: range) -> dict:
         views = [self._views[n] for n in cameras]
         joined = {k: np.concatenate([v[k] for v in views]) for k in
-                  ("points", "wo", "on_sample", "standard", "board", "rows", "cols")}
+                  ("points", "wo", "on_sample", "standard", "rows", "cols")}
         sizes = [len(v["points"]) for v in views]
         camera = np.repeat(np.arange(len(views)), sizes)
         cams = [self.cameras[n] for n in cameras]
@@ -206,18 +283,21 @@ class VirtualCameraArray:
             for n, albedo in enumerate(STANDARDS_ALBEDO):
                 brdf[standard == n] = albedo / np.pi
             return brdf * irradiance[:, None]
-        ambient = 0.02  # the board's own glow lights the scene a little
+        # No flash: the LED_BOARD switch powers the board and the dome's continuous
+        # calibration lamp (the exposure series' light); otherwise the dome is dark.
+        ambient = CALIBRATION_LAMP if event.led_board else 0.0
         radiance = np.full((len(points), 3), ambient * 0.005 / np.pi)
         for n, albedo in enumerate(STANDARDS_ALBEDO):
             radiance[standard == n] = ambient * albedo / np.pi
         if event.led_board:
-            radiance = radiance + view["board"][:, None]
+            radiance = radiance + self._board(view)[:, None]
         return radiance
 
     def render(self, camera_index: int, event: FireEvent, energy: float) -> np.ndarray:
         """One 12-bit frame (H, W, 3) uint16."""
         cam = self.cameras[camera_index]
-        radiance = self._scene_radiance(self._views[camera_index], event, energy)
+        view = {**self._views[camera_index], "cameras": [camera_index]}
+        radiance = self._scene_radiance(view, event, energy)
         exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * cam.sensitivity * self.exposure_scale
         return self._develop(radiance * exposure, cam.response_gamma).reshape(cam.height, cam.width, 3)
 
@@ -256,6 +336,7 @@ class VirtualCameraArray:
             "flash_energy_relative": list(FLASH_ENERGY),
             "iso_gain": {str(k): v for k, v in ISO_GAIN.items()},
             "standards_albedo": list(STANDARDS_ALBEDO),
+            "board_poses": [{"rotation": r.tolist(), "origin_m": t.tolist()} for r, t in self.board_poses],
             "cameras": [{"id": c.id, "position_m": c.position_m.tolist(),
                          "rotation_world_to_camera": c.rotation.tolist(), "fx": c.fx, "fy": c.fy, "cx": c.cx,
                          "cy": c.cy, "k1": c.k1, "k2": c.k2, "size": [c.width, c.height],

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
+from carpaint.rig_layout import BOARD_LEDS_M
 from rig_driver.registers import FlashQuantity
 from rig_driver.sim.cameras import FLASH_ENERGY, STANDARDS_ALBEDO, VirtualCameraArray
 from rig_driver.sim.controller import FireEvent
@@ -23,16 +24,15 @@ def project(cam, point):
     return cam.fx * x * d + cam.cx, cam.fy * y * d + cam.cy
 
 
-def test_led_board_shows_121_blobs_where_the_truth_projects_them():
+def test_led_board_shows_122_blobs_where_the_truth_projects_them():
     array = VirtualCameraArray(cameras=3, frame_size=(160, 120), paint="silver-metallic", noise=False)
     cam = array.cameras[0]  # near the zenith
-    frame = array.render(0, event(flash=False, led_board=True), 0.0).astype(float).mean(axis=-1)
+    frame = array.render(0, event(flash=False, led_board=True, exposure_us=1000), 0.0).astype(float).mean(axis=-1)
     labels, count = ndimage.label(frame > 0.5 * frame.max())
-    assert count == 121
+    assert count == 122  # 11 x 11 and the orientation marker
     # Pixel (column i, row j) covers [i, i + 1) x [j, j + 1) in the projection's coordinates.
     centres = np.array(ndimage.center_of_mass(frame, labels, range(1, count + 1)))[:, ::-1] + 0.5
-    pitch = 0.008
-    truth = np.array([project(cam, (i * pitch, j * pitch, 0.0)) for i in range(-5, 6) for j in range(-5, 6)])
+    truth = np.array([project(cam, (x, y, 0.0)) for x, y in BOARD_LEDS_M])
     nearest = np.min(np.linalg.norm(centres[:, None] - truth[None], axis=-1), axis=1)
     assert np.median(nearest) < 0.3  # pixels
 
