@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -234,6 +235,172 @@ def _board_points(detection) -> tuple[np.ndarray, np.ndarray]:
     return obj.reshape(-1, 1, 3), detection.points_px.astype(np.float32).reshape(-1, 1, 2)
 
 
+def _rodrigues(rvecs: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of rotation vectors (N, 3)."""
+    theta = np.linalg.norm(rvecs, axis=1)
+    safe = np.where(theta > 1e-12, theta, 1.0)
+    k = rvecs / safe[:, None]
+    K = np.zeros((len(rvecs), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    R = np.eye(3)[None] + s * K + (1 - c) * K @ K
+    R[theta <= 1e-12] = np.eye(3)
+    return R
+
+
+CAMERA_PARAMS = 11  # rvec (3), t (3), fx, fy, cx, cy, k1
+BA_LOSS_SCALE_PX = 0.5  # residuals beyond this are down-weighted (soft L1): a stray blob cannot pull the fit
+# How far a camera's intrinsics may stray from the common ones before the prior resists:
+# lenses of one type differ by a few percent in focal length and principal point.
+# Only cameras with fewer than PRIOR_BELOW_VIEWS views get it: a prior, however weak,
+# biases a well-observed camera along the nearly flat valley of focal length against
+# distance (measured: 1.2 mm median position error with a 3% prior, 0.17 mm without).
+PRIOR_SIGMA = {"f": 0.03, "c": 0.02, "k1": 0.1}
+PRIOR_BELOW_VIEWS = 3
+
+
+def _levenberg_marquardt(residuals: Callable[[np.ndarray], np.ndarray], x0: np.ndarray, pattern, groups: list,
+                         *, scale: float, points: int, iterations: int = 60) -> tuple[np.ndarray, int]:
+    """Levenberg-Marquardt with a grouped finite-difference sparse Jacobian and a soft-L1
+    robust loss on the first ``points`` residual pairs (by iteratively reweighted least
+    squares). The normal equations are small (parameters, not points), so they are
+    solved densely: fast and exact where an iterative sparse solver crawls along the
+    flat valley of focal length against distance."""
+    from scipy.sparse import csc_matrix
+
+    indptr, indices = pattern.indptr, pattern.indices
+    n = len(x0)
+
+    def robust(r: np.ndarray) -> tuple[float, np.ndarray]:
+        pair = np.hypot(r[: 2 * points: 2], r[1: 2 * points: 2])
+        z = (pair / scale) ** 2
+        cost = float(np.sum(2 * scale**2 * (np.sqrt(1 + z) - 1)) + np.sum(r[2 * points:] ** 2))
+        weight = np.ones(len(r))
+        w = 1 / np.sqrt(1 + z)
+        weight[: 2 * points: 2], weight[1: 2 * points: 2] = w, w
+        return cost, weight
+
+    def jacobian(x: np.ndarray, r0: np.ndarray):
+        data = np.zeros(len(indices))
+        for group in groups:
+            step = 1e-6 * np.maximum(np.abs(x[group]), 1e-2)
+            trial = x.copy()
+            trial[group] += step
+            r1 = residuals(trial)
+            for column, h in zip(group, step, strict=True):
+                rows = indices[indptr[column]: indptr[column + 1]]
+                data[indptr[column]: indptr[column + 1]] = (r1[rows] - r0[rows]) / h
+        return csc_matrix((data, indices, indptr), shape=(len(r0), n))
+
+    x = x0.astype(float).copy()
+    r = residuals(x)
+    cost, weight = robust(r)
+    damping = 1e-3
+    for iteration in range(1, iterations + 1):
+        J = jacobian(x, r)
+        JW = J.multiply(weight[:, None]).tocsc()
+        A = (J.T @ JW).toarray()
+        g = JW.T @ r
+        improved = False
+        for _ in range(10):
+            step = np.linalg.solve(A + damping * np.diag(np.diag(A) + 1e-12), -g)
+            trial = x + step
+            r_trial = residuals(trial)
+            cost_trial, weight_trial = robust(r_trial)
+            if cost_trial < cost:
+                improved = True
+                break
+            damping *= 10
+        if not improved:
+            return x, iteration
+        change = (cost - cost_trial) / max(cost, 1e-300)
+        x, r, cost, weight = trial, r_trial, cost_trial, weight_trial
+        damping = max(damping / 3, 1e-9)
+        if change < 1e-10:
+            return x, iteration
+    return x, iterations
+
+
+def bundle_adjust(cameras: list[dict], boards: list, observations: list[tuple[int, int, np.ndarray, np.ndarray]],
+                  k2: float, *, prior: dict, image_size: tuple[int, int]) -> tuple[list[dict], list, np.ndarray]:
+    """Refine every camera's intrinsics and pose and every tilted board pose jointly.
+
+    ``cameras[c]`` holds rvec, t, fx, fy, cx, cy, k1; ``boards[p]`` is (rvec, t) of
+    board pose p (pose 0 is the sample frame and stays fixed); ``observations`` are
+    (camera, pose, board_points (N, 2), image_points (N, 2)). The union of the board
+    poses is a 3D target seen by all cameras at once, which is what separates each
+    camera's focal length from its distance. Returns refined cameras, boards, and the
+    residuals (px) per observation point.
+    """
+    from scipy.sparse import lil_matrix
+
+    n_cam, n_board = len(cameras), len(boards)
+    x0 = np.concatenate([np.concatenate([c["rvec"], c["t"], [c["fx"], c["fy"], c["cx"], c["cy"], c["k1"]]])
+                         for c in cameras] + [np.concatenate(b) for b in boards[1:]])
+    cam_index = np.concatenate([np.full(len(o[2]), o[0]) for o in observations])
+    pose_index = np.concatenate([np.full(len(o[2]), o[1]) for o in observations])
+    board_pts = np.concatenate([o[2] for o in observations])
+    board_pts = np.column_stack([board_pts, np.zeros(len(board_pts))])
+    image_pts = np.concatenate([o[3] for o in observations])
+
+    def project(x: np.ndarray) -> np.ndarray:
+        cams = x[: n_cam * CAMERA_PARAMS].reshape(n_cam, CAMERA_PARAMS)
+        poses = np.vstack([np.zeros(6), x[n_cam * CAMERA_PARAMS:].reshape(n_board - 1, 6)]) if n_board > 1 else \
+            np.zeros((1, 6))
+        Rb = _rodrigues(poses[:, :3])
+        world = np.einsum("nij,nj->ni", Rb[pose_index], board_pts) + poses[pose_index, 3:]
+        Rc = _rodrigues(cams[:, :3])
+        p = np.einsum("nij,nj->ni", Rc[cam_index], world) + cams[cam_index, 3:6]
+        z = np.where(np.abs(p[:, 2]) > 1e-9, p[:, 2], 1e-9)
+        xn, yn = p[:, 0] / z, p[:, 1] / z
+        r2 = xn * xn + yn * yn
+        d = 1 + cams[cam_index, 10] * r2 + k2 * r2 * r2
+        c = cams[cam_index]
+        return np.column_stack([c[:, 6] * xn * d + c[:, 8], c[:, 7] * yn * d + c[:, 9]])
+
+    w, h = image_size
+    sigma = np.array([PRIOR_SIGMA["f"] * prior["fx"], PRIOR_SIGMA["f"] * prior["fy"], PRIOR_SIGMA["c"] * w,
+                      PRIOR_SIGMA["c"] * h, PRIOR_SIGMA["k1"]])
+    centre = np.array([prior["fx"], prior["fy"], prior["cx"], prior["cy"], prior["k1"]])
+    views = np.bincount([o[0] for o in observations], minlength=n_cam)
+    prior_weight = (views < PRIOR_BELOW_VIEWS).astype(float)[:, None]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        intrinsics = x[: n_cam * CAMERA_PARAMS].reshape(n_cam, CAMERA_PARAMS)[:, 6:]
+        pull = ((intrinsics - centre) / sigma * BA_LOSS_SCALE_PX * prior_weight).ravel()  # px-equivalent
+        return np.concatenate([(project(x) - image_pts).ravel(), pull])
+
+    sparsity = lil_matrix((2 * len(image_pts) + 5 * n_cam, len(x0)), dtype=np.int8)
+    for c in range(n_cam):
+        for j in range(5):
+            sparsity[2 * len(image_pts) + 5 * c + j, c * CAMERA_PARAMS + 6 + j] = 1
+    rows = np.arange(len(image_pts))
+    for j in range(CAMERA_PARAMS):
+        for r in (2 * rows, 2 * rows + 1):
+            sparsity[r, cam_index * CAMERA_PARAMS + j] = 1
+    tilted = pose_index > 0
+    for j in range(6):
+        for r in (2 * rows[tilted], 2 * rows[tilted] + 1):
+            sparsity[r, n_cam * CAMERA_PARAMS + (pose_index[tilted] - 1) * 6 + j] = 1
+    # Columns that touch disjoint rows are differenced together: one group per camera
+    # parameter (cameras are independent) and one per board parameter.
+    groups = [np.arange(n_cam) * CAMERA_PARAMS + j for j in range(CAMERA_PARAMS)]
+    groups += [np.array([n_cam * CAMERA_PARAMS + k]) for k in range(6 * (n_board - 1))]
+    x, iterations = _levenberg_marquardt(residuals, x0, sparsity.tocsc(), groups, scale=BA_LOSS_SCALE_PX,
+                                         points=len(image_pts))
+    log.info("bundle adjustment: %d cameras, %d board poses, %d points, %d iterations", n_cam, n_board,
+             len(image_pts), iterations)
+    cams = x[: n_cam * CAMERA_PARAMS].reshape(n_cam, CAMERA_PARAMS)
+    refined = [{"rvec": c[:3], "t": c[3:6], "fx": c[6], "fy": c[7], "cx": c[8], "cy": c[9], "k1": c[10]}
+               for c in cams]
+    new_boards = [boards[0]] + [(x[n_cam * CAMERA_PARAMS + 6 * p: n_cam * CAMERA_PARAMS + 6 * p + 3],
+                                 x[n_cam * CAMERA_PARAMS + 6 * p + 3: n_cam * CAMERA_PARAMS + 6 * p + 6])
+                                for p in range(n_board - 1)]
+    error = np.linalg.norm((project(x) - image_pts), axis=1)
+    return refined, new_boards, error
+
+
 def calibrate_dome(detections: Mapping[str, Sequence], image_size: tuple[int, int], *,
                    progress: Callable[[int, int], None] | None = None) -> DomeCalibration:
     """Calibrate every camera from its board detections.
@@ -262,31 +429,92 @@ def calibrate_dome(detections: Mapping[str, Sequence], image_size: tuple[int, in
     d_common = d_common.ravel()
     log.info("common intrinsics from %d views: fx %.1f fy %.1f cx %.1f cy %.1f k1 %.4f", len(pooled),
              K_common[0, 0], K_common[1, 1], K_common[0, 2], K_common[1, 2], d_common[0])
-    # Stage 2: each camera refined from its own views.
-    cameras, failed = {}, {}
+    # Stage 2: a start per camera from its own views (intrinsics as far as they determine
+    # them, a pose per view).
+    starts, failed = {}, {}
     for n, (cam, dets) in enumerate(detections.items()):
         if progress is not None:
             progress(n + 1, len(detections))
-        if not dets or dets[0] is None:
-            failed[cam] = "the flat board (pose 0) was not detected, so the camera cannot be placed in the sample frame"
+        mine = [(pose, d) for pose, d in enumerate(dets) if d is not None]
+        if not mine:
+            failed[cam] = "the board was not detected in any pose"
             continue
-        mine = [d for d in dets if d is not None]
-        obj, img = zip(*(_board_points(d) for d in mine), strict=True)
+        obj, img = zip(*(_board_points(d) for _, d in mine), strict=True)
         flags = BASE_FLAGS | cv2.CALIB_USE_INTRINSIC_GUESS | REFINEMENT[min(len(mine), 3)]
         try:
-            rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(list(obj), list(img), (w, h), K_common.copy(),
-                                                             d_common.copy(), flags=flags, criteria=CRITERIA)
+            _, K, dist, rvecs, tvecs = cv2.calibrateCamera(list(obj), list(img), (w, h), K_common.copy(),
+                                                           d_common.copy(), flags=flags, criteria=CRITERIA)
         except cv2.error as exc:
             failed[cam] = f"the solver failed on its {len(mine)} board view(s) ({exc.err})"
             continue
-        R, _ = cv2.Rodrigues(rvecs[0])
-        message = "" if len(mine) >= 3 else (
-            f"only {len(mine)} board view(s): focal length and principal point are "
-            f"{'the common ones' if len(mine) == 1 else 'partly common'}")
-        cameras[cam] = CameraModel(cam, K, dist.ravel(), R, tvecs[0].ravel(), (w, h), float(rms), len(mine),
-                                   "ok", message)
-    if not cameras:
+        starts[cam] = {"K": K, "k1": float(dist.ravel()[0]),
+                       "views": {pose: (rv.ravel(), tv.ravel()) for (pose, _), rv, tv in zip(mine, rvecs, tvecs,
+                                                                                            strict=True)}}
+    # The tilted boards' poses in the sample frame, from cameras that saw them and the flat board.
+    n_poses = max(len(d) for d in detections.values())
+    boards = [(np.zeros(3), np.zeros(3))]
+    for pose in range(1, n_poses):
+        estimates = []
+        for start in starts.values():
+            if 0 in start["views"] and pose in start["views"]:
+                R0 = cv2.Rodrigues(start["views"][0][0])[0]
+                Rk = cv2.Rodrigues(start["views"][pose][0])[0]
+                R = R0.T @ Rk  # board k -> world
+                t = R0.T @ (start["views"][pose][1] - start["views"][0][1])
+                estimates.append(np.concatenate([cv2.Rodrigues(R)[0].ravel(), t]))
+        if not estimates:
+            boards.append(None)
+            continue
+        median = np.median(estimates, axis=0)
+        boards.append((median[:3], median[3:]))
+    # Every camera's pose in the sample frame: from the flat board, else through a tilted one.
+    cam_ids, init, observations = [], [], []
+    for cam, start in starts.items():
+        view = start["views"]
+        if 0 in view:
+            rvec, t = view[0]
+        else:
+            known = [p for p in view if boards[p] is not None]
+            if not known:
+                failed[cam] = ("the flat board (pose 0) was not detected and no pose it saw is known from other "
+                               "cameras, so it cannot be placed in the sample frame")
+                continue
+            p = known[0]
+            Rv, tv = cv2.Rodrigues(view[p][0])[0], view[p][1]
+            Rb, tb = cv2.Rodrigues(boards[p][0])[0], boards[p][1]
+            R = Rv @ Rb.T  # world -> camera
+            rvec, t = cv2.Rodrigues(R)[0].ravel(), tv - R @ tb
+        K = start["K"]
+        index = len(cam_ids)
+        cam_ids.append(cam)
+        init.append({"rvec": rvec, "t": t, "fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                     "k1": start["k1"]})
+        for pose, det in enumerate(detections[cam]):
+            if det is not None and boards[pose] is not None:
+                observations.append((index, pose, det.board_m, det.points_px))
+    if not cam_ids:
         raise CalibrationError("no camera could be calibrated: " + "; ".join(f"{c}: {m}" for c, m in failed.items()))
+    # Stage 3: all cameras and tilted boards together.
+    boards = [b if b is not None else (np.zeros(3), np.zeros(3)) for b in boards]
+    prior = {"fx": K_common[0, 0], "fy": K_common[1, 1], "cx": K_common[0, 2], "cy": K_common[1, 2],
+             "k1": float(d_common[0])}
+    refined, boards, error = bundle_adjust(init, boards, observations, float(d_common[1]), prior=prior,
+                                           image_size=(w, h))
+    per_camera = np.concatenate([np.full(len(o[2]), o[0]) for o in observations])
+    view_count = defaultdict(int)
+    for o in observations:
+        view_count[o[0]] += 1
+    cameras = {}
+    for index, cam in enumerate(cam_ids):
+        r = refined[index]
+        K = np.array([[r["fx"], 0.0, r["cx"]], [0.0, r["fy"], r["cy"]], [0.0, 0.0, 1.0]])
+        dist = np.array([r["k1"], d_common[1], 0.0, 0.0, 0.0])
+        rms = float(np.sqrt(np.mean(error[per_camera == index] ** 2)))
+        views = view_count[index]
+        message = "" if views >= 3 else (f"only {views} board view(s): its focal length and principal point lean "
+                                         f"on the common ones")
+        cameras[cam] = CameraModel(cam, K, dist, cv2.Rodrigues(r["rvec"])[0], np.asarray(r["t"], float), (w, h),
+                                   rms, views, "ok", message)
     median = float(np.median([m.rms_px for m in cameras.values()]))
     for cam, model in cameras.items():
         if model.rms_px > max(POOR_RMS_PX, 3 * median):
@@ -294,7 +522,9 @@ def calibrate_dome(detections: Mapping[str, Sequence], image_size: tuple[int, in
                                           "message": f"reprojection error {model.rms_px:.2f} px (median "
                                                      f"{median:.2f} px)" + (f"; {model.message}" if model.message
                                                                             else "")})
-    return DomeCalibration(cameras, failed, K_common, d_common, (w, h))
+    poses = [{"pose": p, "rotation": cv2.Rodrigues(np.asarray(b[0], float))[0].tolist(),
+              "origin_m": np.asarray(b[1], float).tolist()} for p, b in enumerate(boards)]
+    return DomeCalibration(cameras, failed, K_common, d_common, (w, h), poses)
 
 
 def detect_captures(board_captures: Sequence, *, progress: Callable[[int, int], None] | None = None

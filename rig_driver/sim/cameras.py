@@ -45,15 +45,19 @@ FULL_WELL_DN = 4095
 RENDER_CHUNK_PIXELS = 4096
 
 
-def board_poses(count: int = 5, *, tilt_deg: float = 20.0, lift_m: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+def board_poses(count: int = 8, *, tilt_deg: float = 25.0, lift_m: float = 0.01, raise_m: float = 0.04
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
     """The calibration board's poses (R, t) with world = R @ board + t: flat at the sample
-    position first (the reference that defines the sample frame), then tilted on a wedge
-    towards +x, -x, +y and -y."""
-    poses = [(np.eye(3), np.zeros(3))]
-    axes = [(0, 1, 0), (0, -1, 0), (-1, 0, 0), (1, 0, 0)]
-    for axis in axes[: count - 1]:
-        poses.append((_rotation(np.deg2rad(tilt_deg) * np.array(axis, float)), np.array([0.0, 0.0, lift_m])))
-    return poses
+    position first (the reference that defines the sample frame), then flat on a 4 cm
+    spacer, then tilted on a wedge towards +x, -x, +y, -y and two diagonals. The spread
+    in depth is what separates each camera's focal length from its distance."""
+    poses = [(np.eye(3), np.zeros(3)), (np.eye(3), np.array([0.0, 0.0, raise_m]))]
+    for axis in [(0, 1, 0), (0, -1, 0), (-1, 0, 0), (1, 0, 0), (1, 1, 0), (-1, -1, 0)]:
+        axis = np.array(axis, float) / np.linalg.norm(axis)
+        poses.append((_rotation(np.deg2rad(tilt_deg) * axis), np.array([0.0, 0.0, lift_m])))
+    if not 1 <= count <= len(poses):
+        raise ValueError(f"board poses: 1 to {len(poses)}, got {count}")
+    return poses[:count]
 
 
 @dataclass(frozen=True)

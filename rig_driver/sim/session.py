@@ -61,7 +61,7 @@ def _capture(array: VirtualCameraArray, root: Path, plan: Plan, *, sequence: lis
 
 
 def simulate_session(root: str | Path, *, cameras: int = 40, frame_size: tuple[int, int] = (160, 120),
-                     paint: str = "silver-metallic", lights: Sequence[int] | None = None, poses: int = 5,
+                     paint: str = "silver-metallic", lights: Sequence[int] | None = None, poses: int = 8,
                      texture_resolution: int = 128, seed: int = 0, noise: bool = True,
                      skip: Callable[[Step], bool] = lambda step: False,
                      array: VirtualCameraArray | None = None,
