@@ -278,7 +278,10 @@ def process_capture(capture: RawCapture, geometry: DomeCalibration, responses: d
                                        loops=[f"{lid} loop {k}" for k in loops])
         del samples
         report.warnings.extend(factors.warnings)
-        report.exposure_factors[lid] = [float(f) for f in factors.factors]
+        by_loop = [float("nan")] * (max(loops_planned + loops) + 1)
+        for k, f in zip(loops, factors.factors, strict=True):
+            by_loop[k] = float(f)
+        report.exposure_factors[lid] = by_loop  # per planned loop; NaN where missing or left out
         report.seconds["exposure factors"] += time.perf_counter() - t0
         for cam in usable:
             c = index[cam]

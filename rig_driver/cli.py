@@ -115,6 +115,19 @@ async def _daemon(args) -> int:
     return 0
 
 
+def _simulate_session(args) -> int:
+    from carpaint.cli import Progress
+    from rig_driver.sim.session import simulate_session
+
+    bars: dict[str, Progress] = {}
+    simulate_session(args.session, cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
+                     poses=args.poses, seed=args.seed,
+                     progress=lambda plan, done, total: bars.setdefault(plan, Progress(plan))(done, total))
+    print(f"session {args.session}: {args.poses} board poses, exposure series, measurement of {args.cameras} "
+          f"lights; truth in {args.session}/simulator-truth.json")
+    return 0
+
+
 def add_commands(sub) -> None:
     rig = sub.add_parser("rig", help="drive the dome, or simulate it").add_subparsers(dest="rig_command",
                                                                                       metavar="RIG_COMMAND")
@@ -138,6 +151,16 @@ def add_commands(sub) -> None:
     p.add_argument("--timing-scale", type=float, default=1.0, help="0 for no hardware delays")
     p.add_argument("--truth", help="directory to write the simulator's ground truth into on exit")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
+
+    p = rig.add_parser("simulate-session", help="write a whole simulated session's captures (boards, series, "
+                                                "measurement) for processing, without Modbus")
+    p.add_argument("session", help="directory to write led-board-*/, exposure-series/, measurement/ into")
+    p.add_argument("--cameras", type=int, default=40)
+    p.add_argument("--frame", default="160x120", help="sensor size WxH (the board needs >= 160x120)")
+    p.add_argument("--paint", default="silver-metallic")
+    p.add_argument("--poses", type=int, default=8, help="LED board poses (1 to 8)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=_simulate_session)
 
     p = rig.add_parser("run", help="run one capture plan (resumes a capture that has a journal)")
     common(p)

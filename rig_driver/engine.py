@@ -42,7 +42,8 @@ from rig_driver.registers import Fault, Interlock, State
 log = logging.getLogger(__name__)
 
 MAX_PENDING_WRITES = 2  # steps whose frames are being written while the next one is captured
-MISFIRE_DN = 12  # a flash step is dark when no camera has more than MISFIRE_FRACTION of its pixels above this
+MISFIRE_DN = 8  # a flash step is dark when no camera has more than MISFIRE_FRACTION of its pixels above this
+# (5 sigma of the read noise: dark noise alone practically never reaches it, a dim flash loop does)
 MISFIRE_FRACTION = 0.001
 SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.WATCHDOG}
 

@@ -40,6 +40,7 @@ BOARD_LED_RADIUS_M = 0.0008  # Gaussian emission profile exp(-d^2 / r^2) of one 
 BOARD_LED_RADIANCE = 2.0  # peak radiance, relative to the flash's units
 BOARD_SUPERSAMPLING = 4  # the board is integrated over each pixel on a 4 x 4 grid
 LENS_BLUR_PX = 0.5  # Gaussian point-spread function of the lens (sigma), applied to the board's image
+FLASH_INTENSITY = 0.4  # radiant intensity of a flash at FQ2, in the simulator's units
 CALIBRATION_LAMP = 0.3  # radiance scale of the dome's continuous lamp that the LED_BOARD switch also powers
 FULL_WELL_DN = 4095
 RENDER_CHUNK_PIXELS = 4096
@@ -155,10 +156,10 @@ class VirtualCameraArray:
                         for n in range(0, len(self.cameras), per_chunk)]
         self.flash_energies: dict[int, float] = {}
         # The loops span 10 stops: FQ2 at ISO 50 exposes the dark, grazing views and
-        # saturates the white standard (about 5x full well); FQ1 puts it at about 15%,
-        # FQ0 at ISO 400 at about 4% and FQ0 at ISO 50 at about 0.5% (20 DN), where only
-        # the gloss peak is bright.
-        self.exposure_scale = 16.0
+        # saturates the white standard (1.2x full well); FQ1 puts it at 4%, FQ0 at ISO 400
+        # at 1% and FQ0 at ISO 50 at 0.1% (5 DN), where the gloss peak is what is bright
+        # (it saturates only above about 260 / sr).
+        self.exposure_scale = 4.0
         # The LED board: 11 x 11 LEDs plus one orientation marker (rig_layout.BOARD_LEDS_M).
         self.board_leds_m = BOARD_LEDS_M
         self.faults: dict[str, set] = {"missing": set(), "truncated": set()}  # {(sequence, camera)}
@@ -276,7 +277,7 @@ class VirtualCameraArray:
             light = self.lights_m[event.light]
             wi, _ = directions_from_points(light, light, points)
             distance2 = np.sum((light - points) ** 2, axis=-1)
-            irradiance = energy * np.clip(wi[:, 2], 0, None) / distance2 * 0.4
+            irradiance = energy * np.clip(wi[:, 2], 0, None) / distance2 * FLASH_INTENSITY
             brdf = np.full((len(points), 3), 0.005 / np.pi)  # black velvet around the sample
             if on_sample.any():
                 s_wi, s_wo = wi[on_sample], wo[on_sample]
@@ -338,6 +339,7 @@ class VirtualCameraArray:
             "paint": self.paint.name,
             "lights_m": self.lights_m.tolist(),
             "flash_energy_relative": list(FLASH_ENERGY),
+            "flash_intensity": FLASH_INTENSITY, "exposure_scale": self.exposure_scale,
             "iso_gain": {str(k): v for k, v in ISO_GAIN.items()},
             "standards_albedo": list(STANDARDS_ALBEDO),
             "board_poses": [{"rotation": r.tolist(), "origin_m": t.tolist()} for r, t in self.board_poses],
