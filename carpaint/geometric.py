@@ -10,10 +10,14 @@ paper does:
 1. **Common intrinsics.** The dome's cameras are one model with one lens type, so all
    cameras' views are pooled as views of one camera and solved together. This is well
    conditioned even where a single camera's views are not.
-2. **Per-camera refinement.** Each camera's own intrinsics are refined from its views,
-   starting from the common ones; how much is refined depends on what its views
-   determine (:data:`REFINEMENT`): with one view of a plane, focal length and principal
-   point are not separable from distance and orientation, so they stay common.
+2. **A start per camera.** Each camera's own views refine its intrinsics as far as they
+   determine them (:data:`REFINEMENT`: with one view of a plane, focal length and
+   principal point are not separable from distance and orientation) and give its pose
+   in each view; the tilted boards' poses follow from cameras that saw them and the
+   flat board.
+3. **Bundle adjustment.** Every camera's intrinsics and pose and every tilted board's
+   pose are refined together (:func:`bundle_adjust`): the board poses together are a 3D
+   target seen by all cameras at once, which separates focal length from distance.
 
 The camera's pose in the sample frame is its pose relative to the flat board. Its
 flash sits at a fixed offset from the lens (``rig_layout.FLASH_OFFSET_CAMERA_M``), so
@@ -407,7 +411,8 @@ def calibrate_dome(detections: Mapping[str, Sequence], image_size: tuple[int, in
 
     ``detections[camera]`` is a list over board poses (pose 0 first: the flat board that
     defines the sample frame) of ``board_detect.BoardDetection`` or ``None`` where the
-    board was not found (then ``failed_reasons`` may name why, see :func:`calibrate_from_captures`).
+    board was not found (:func:`calibrate_from_captures` adds the detector's reasons to
+    the failures).
     """
     views = [(cam, pose, det) for cam, dets in detections.items() for pose, det in enumerate(dets)
              if det is not None]
