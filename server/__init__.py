@@ -1,0 +1,10 @@
+"""The paintlab lab service: REST API, database, blob store, authentication (see server/README.md)."""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("paintlab")
+except PackageNotFoundError:  # running from a checkout without an install
+    __version__ = "0.0.0"

@@ -1,0 +1,74 @@
+"""``create_app(settings)``: the FastAPI application, its routes under ``/api/v1``, OpenAPI at ``/openapi.json``.
+
+The app checks the database schema when it is created and refuses to run on one that
+is behind the migrations (:class:`server.db.SchemaError`, saying to run
+``paintlab db upgrade``), or on a database it cannot reach (:class:`DatabaseUnreachable`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from sqlalchemy import Engine
+from sqlalchemy.exc import SQLAlchemyError
+
+from server import __version__
+from server.artifacts.routes import router as artifacts_router
+from server.auth import SCOPES
+from server.blobs import BlobStore
+from server.db import check_schema, make_engine, session_factory
+from server.errors import install_handlers
+from server.health import router as health_router
+from server.materials.routes import router as materials_router
+from server.settings import Settings, get_settings
+
+API_PREFIX = "/api/v1"
+
+DESCRIPTION = f"""Materials, fitted car-paint models and their artifacts, for material databases and the lab.
+
+Every route except `/api/v1/health` needs an API key, sent as `Authorization: Bearer pl_...`
+or `X-API-Key: pl_...`; each operation lists the scope it needs as `x-required-scopes`.
+Scopes: {", ".join(f"`{s}` ({d})" for s, d in SCOPES.items())}.
+
+Errors are JSON: `{{"error": {{"code": "...", "message": "..."}}}}`.
+"""
+
+
+class DatabaseUnreachable(RuntimeError):
+    """The database could not be reached when the app started."""
+
+
+def check_database(engine: Engine) -> str:
+    """The schema revision, if the database is reachable and current; else a clear error."""
+    try:
+        return check_schema(engine)
+    except SQLAlchemyError as error:
+        reason = (str(getattr(error, "orig", None) or error).strip().splitlines() or ["unreachable"])[0]
+        where = engine.url.render_as_string(hide_password=True)
+        raise DatabaseUnreachable(f"cannot reach the database {where}: {reason}") from None
+
+
+def create_app(settings: Settings | None = None, *, engine: Engine | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    engine = engine or make_engine(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s)
+    if settings.check_schema:
+        check_database(engine)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        app.state.engine.dispose()
+
+    app = FastAPI(title="paintlab", version=__version__, description=DESCRIPTION, openapi_url="/openapi.json",
+                  docs_url="/docs", redoc_url=None, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessions = session_factory(engine)
+    app.state.blobs = BlobStore(settings.blob_path)
+    install_handlers(app)
+
+    for router in (health_router, materials_router, artifacts_router):
+        app.include_router(router, prefix=API_PREFIX)
+    return app

@@ -1,0 +1,50 @@
+"""Artifact bodies and the registry of artifact kinds."""
+
+from __future__ import annotations
+
+import datetime as dt
+from enum import StrEnum
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from server.models import Artifact
+
+
+class ArtifactKind(StrEnum):
+    """What an artifact is. New kinds are added here (and nowhere else)."""
+
+    bundle = "bundle"  # a rectified BTF bundle, as a tar
+    fit_json = "fit-json"  # FIT.json of paintlab fit
+    exr = "exr"
+    capture_manifest = "capture-manifest"
+    quality_report = "quality-report"
+    compressed_btf = "compressed-btf"
+    render = "render"
+    other = "other"
+
+
+class ArtifactPublic(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 3, "material_id": 7, "model_version": 2, "kind": "fit-json",
+        "sha256": "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08", "size_bytes": 2048,
+        "media_type": "application/json", "filename": "fit.json", "created_at": "2025-12-13T10:00:00Z",
+        "download_url": "/api/v1/artifacts/3/content"}]})
+
+    id: int
+    material_id: int
+    model_version: int | None = Field(description="the fitted-model version it belongs to, if any")
+    kind: ArtifactKind
+    sha256: str = Field(description="SHA-256 of the content; also the download's ETag")
+    size_bytes: int
+    media_type: str
+    filename: str
+    created_at: dt.datetime
+    download_url: str
+
+    @classmethod
+    def from_row(cls, row: Artifact) -> ArtifactPublic:
+        return cls(id=row.id, material_id=row.material_id,
+                   model_version=row.fitted_model.version if row.fitted_model is not None else None,
+                   kind=ArtifactKind(row.kind), sha256=row.sha256, size_bytes=row.size_bytes,
+                   media_type=row.media_type, filename=row.filename, created_at=row.created_at,
+                   download_url=f"/api/v1/artifacts/{row.id}/content")

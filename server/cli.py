@@ -1,0 +1,186 @@
+"""``paintlab serve | db upgrade | db current | apikey create | apikey list | apikey revoke``.
+
+Heavy imports (FastAPI, SQLAlchemy, Alembic) happen inside the commands, so the other
+``paintlab`` commands start as fast as before.
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+class ServerCommandError(Exception):
+    """A user-facing failure of a server command: printed as one line, exit status 2."""
+
+
+USER_ERRORS = (ServerCommandError,)
+
+
+def _settings(**overrides):
+    from server.settings import SettingsError, get_settings
+
+    try:
+        return get_settings(**overrides)
+    except SettingsError as error:
+        raise ServerCommandError(str(error)) from None
+
+
+def _engine_checked(settings):
+    from server.app import DatabaseUnreachable, check_database
+    from server.db import SchemaError, make_engine
+
+    engine = make_engine(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s)
+    try:
+        check_database(engine)
+    except (SchemaError, DatabaseUnreachable) as error:
+        engine.dispose()
+        raise ServerCommandError(str(error)) from None
+    return engine
+
+
+def _serve(args) -> int:
+    import uvicorn
+
+    from server.app import create_app
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    settings = _settings(**overrides)
+    engine = _engine_checked(settings)
+    app = create_app(settings, engine=engine)
+    print(f"paintlab serving http://{settings.host}:{settings.port}/ (API under /api/v1, docs at /docs; "
+          f"Ctrl-C stops)", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info" if args.verbose else "warning")
+    return 0
+
+
+def _db_upgrade(args) -> int:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import head_revision, upgrade
+
+    settings = _settings()
+    try:
+        upgrade(settings.database_url, args.revision)
+    except SQLAlchemyError as error:
+        reason = (str(getattr(error, "orig", None) or error).strip().splitlines() or ["failed"])[0]
+        raise ServerCommandError(f"cannot upgrade the database: {reason}") from None
+    print(f"database schema at {args.revision if args.revision != 'head' else head_revision()}")
+    return 0
+
+
+def _db_current(args) -> int:
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from server.db import current_revision, head_revision, make_engine, sqlite_file_missing
+
+    settings = _settings()
+    missing = sqlite_file_missing(settings.database_url)
+    if missing is not None:
+        print(f"there is no database at {missing} yet: run `paintlab db upgrade` to create it")
+        return 1
+    engine = make_engine(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s)
+    try:
+        current = current_revision(engine)
+    except SQLAlchemyError as error:
+        reason = (str(getattr(error, "orig", None) or error).strip().splitlines() or ["failed"])[0]
+        raise ServerCommandError(f"cannot reach the database: {reason}") from None
+    finally:
+        engine.dispose()
+    head = head_revision()
+    state = "current" if current == head else "behind: run `paintlab db upgrade`"
+    print(f"database {engine.url.render_as_string(hide_password=True)}: revision {current or 'none'}, "
+          f"latest {head} ({state})")
+    return 0 if current == head else 1
+
+
+def _apikey_create(args) -> int:
+    import datetime as dt
+
+    from server.auth import AuthError, create_api_key, get_or_create_user
+    from server.db import session_scope, utcnow
+
+    engine = _engine_checked(_settings())
+    try:
+        with session_scope(engine) as session:
+            user = get_or_create_user(session, name=args.name, role=args.role)
+            if user.role != args.role:
+                raise AuthError(f"user {args.name!r} exists with role {user.role!r}, not {args.role!r}")
+            expires = utcnow() + dt.timedelta(days=args.expires_days) if args.expires_days else None
+            row, key = create_api_key(session, owner=user, name=args.label, scopes=args.scope or None,
+                                      expires_at=expires)
+            summary = f"API key {row.prefix} ({args.label}) for {user.name}, role {user.role}: {', '.join(row.scopes)}"
+    except AuthError as error:
+        raise ServerCommandError(str(error)) from None
+    finally:
+        engine.dispose()
+    print(summary, file=sys.stderr)
+    print("the key is shown only now; store it safely:", file=sys.stderr)
+    print(key, flush=True)
+    return 0
+
+
+def _apikey_list(args) -> int:
+    from sqlalchemy import select
+
+    from server.db import session_scope
+    from server.models import ApiKey
+
+    engine = _engine_checked(_settings())
+    try:
+        with session_scope(engine) as session:
+            for row in session.scalars(select(ApiKey).order_by(ApiKey.id)):
+                state = f"revoked {row.revoked_at:%Y-%m-%d}" if row.revoked_at else "active"
+                print(f"{row.prefix}  {row.owner.name:<20} {row.owner.role:<10} {row.name:<16} {state:<18} "
+                      f"{' '.join(row.scopes)}")
+    finally:
+        engine.dispose()
+    return 0
+
+
+def _apikey_revoke(args) -> int:
+    from server.auth import AuthError, revoke_api_key
+    from server.db import session_scope
+
+    engine = _engine_checked(_settings())
+    try:
+        with session_scope(engine) as session:
+            row = revoke_api_key(session, prefix=args.prefix)
+            print(f"API key {row.prefix} of {row.owner.name} revoked")
+    except AuthError as error:
+        raise ServerCommandError(str(error)) from None
+    finally:
+        engine.dispose()
+    return 0
+
+
+ROLES = ("viewer", "designer", "technician", "admin")  # server.auth.ROLES, repeated to keep imports light
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("serve", help="run the REST API server (settings from PAINTLAB_* environment variables)")
+    p.add_argument("--host", help="address to listen on (default PAINTLAB_HOST or 127.0.0.1)")
+    p.add_argument("--port", type=int, help="port (default PAINTLAB_PORT or 8000)")
+    p.set_defaults(run=_serve)
+
+    db = sub.add_parser("db", help="the server's database schema").add_subparsers(dest="db_command",
+                                                                                 metavar="DB_COMMAND")
+    p = db.add_parser("upgrade", help="apply the migrations (creates the embedded SQLite database if needed)")
+    p.add_argument("--revision", default="head")
+    p.set_defaults(run=_db_upgrade)
+    p = db.add_parser("current", help="the database's schema revision and the latest; exit 1 if behind")
+    p.set_defaults(run=_db_current)
+
+    keys = sub.add_parser("apikey", help="API keys for scripts and workers").add_subparsers(dest="apikey_command",
+                                                                                           metavar="APIKEY_COMMAND")
+    p = keys.add_parser("create", help="create a key (and its user, if new); prints the key once")
+    p.add_argument("--name", required=True, help="the user the key belongs to (created if new)")
+    p.add_argument("--role", required=True, choices=ROLES)
+    p.add_argument("--label", default="cli", help="what the key is for, e.g. worker-3")
+    p.add_argument("--scope", action="append", help="restrict the key to this scope (repeat); default: the role's")
+    p.add_argument("--expires-days", type=float, help="the key expires after this many days")
+    p.set_defaults(run=_apikey_create)
+    p = keys.add_parser("list", help="list keys (prefixes, owners, scopes; never the secrets)")
+    p.set_defaults(run=_apikey_list)
+    p = keys.add_parser("revoke", help="revoke a key by its prefix")
+    p.add_argument("prefix")
+    p.set_defaults(run=_apikey_revoke)

@@ -1,0 +1,111 @@
+"""Request dependencies: the session, the caller and the scope a route needs, the material of a path.
+
+Routes declare ``**requires("materials:read")`` in their decorator: the scope check runs
+before anything else of the route (so an unauthenticated caller learns nothing, not even
+whether an id exists) and is listed in the OpenAPI operation as ``x-required-scopes``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Path, Request, Security
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from server.auth import SCOPES, Principal, authenticate_key
+from server.blobs import BlobStore
+from server.errors import ApiError
+from server.models import Material
+from server.settings import Settings
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with request.app.state.sessions() as session:
+        yield session
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_blobs(request: Request) -> BlobStore:
+    return request.app.state.blobs
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+
+_api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKeyHeader",
+                               description="an API key `pl_<prefix>_<secret>` (`paintlab apikey create`)")
+_bearer = HTTPBearer(auto_error=False, scheme_name="BearerKey",
+                     description="the same API key as `Authorization: Bearer pl_<prefix>_<secret>`")
+
+_UNAUTHENTICATED = ("this route needs a credential: send an API key as 'Authorization: Bearer pl_...' or "
+                    "'X-API-Key: pl_...' (create one with `paintlab apikey create`)")
+
+
+def authenticate(session: SessionDep, header_key: Annotated[str | None, Security(_api_key_header)] = None,
+                 bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None) -> Principal:
+    key = header_key or (bearer.credentials if bearer is not None else None)
+    if not key:
+        raise ApiError(401, _UNAUTHENTICATED, headers={"WWW-Authenticate": "Bearer"})
+    principal = authenticate_key(session, key)
+    if principal is None:
+        raise ApiError(401, "the API key is not valid: unknown, revoked or expired", headers={"WWW-Authenticate":
+                                                                                              "Bearer"})
+    return principal
+
+
+CurrentPrincipal = Annotated[Principal, Depends(authenticate)]
+
+
+class RequireScope:
+    """A dependency that returns the caller if their key has ``scope``, else 403."""
+
+    def __init__(self, scope: str):
+        if scope not in SCOPES:
+            raise ValueError(f"unknown scope {scope!r}; valid scopes: {', '.join(SCOPES)}")
+        self.scope = scope
+
+    def __call__(self, principal: CurrentPrincipal) -> Principal:
+        if self.scope not in principal.scopes:
+            have = ", ".join(sorted(principal.scopes)) or "none"
+            raise ApiError(403, f"this route needs the scope {self.scope!r}; the key of {principal.user_name!r} "
+                                f"(role {principal.role}) has: {have}")
+        return principal
+
+
+_GUARDS = {scope: RequireScope(scope) for scope in SCOPES}  # one instance per scope, so FastAPI caches it
+
+
+def guard(scope: str) -> RequireScope:
+    try:
+        return _GUARDS[scope]
+    except KeyError:
+        raise ValueError(f"unknown scope {scope!r}; valid scopes: {', '.join(SCOPES)}") from None
+
+
+def requires(scope: str) -> dict[str, object]:
+    """Keyword arguments for a route decorator that enforce ``scope`` and document it."""
+    return {"dependencies": [Depends(guard(scope))], "openapi_extra": {"x-required-scopes": [scope]}}
+
+
+Reader = Annotated[Principal, Depends(guard("materials:read"))]
+Writer = Annotated[Principal, Depends(guard("materials:write"))]
+
+
+MAX_ID = 2**31 - 1  # ids are 32-bit integers on every backend
+
+
+def get_material(session: SessionDep,
+                 material_id: Annotated[int, Path(ge=1, le=MAX_ID, description="material id")]) -> Material:
+    material = session.get(Material, material_id)
+    if material is None:
+        raise ApiError(404, f"no material with id {material_id}")
+    return material
+
+
+MaterialDep = Annotated[Material, Depends(get_material)]

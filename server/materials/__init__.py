@@ -1,0 +1,1 @@
+"""Materials and their fitted-model versions: schemas, service functions, routes."""

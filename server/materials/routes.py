@@ -1,0 +1,96 @@
+"""Routes of materials and fitted-model versions, under ``/api/v1/materials``."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Query, Response
+
+from server.artifacts.schemas import ArtifactPublic
+from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, requires
+from server.errors import error_responses
+from server.materials import service
+from server.materials.schemas import (
+    FittedModelCreate,
+    FittedModelPublic,
+    FittedModelSummary,
+    MaterialCreate,
+    MaterialDetail,
+    MaterialPage,
+    MaterialPublic,
+)
+
+router = APIRouter(prefix="/materials", tags=["materials"])
+
+READ = requires("materials:read")
+WRITE = requires("materials:write")
+AUTH = error_responses(401, 403)
+
+
+def _utc(value: dt.datetime | None) -> dt.datetime | None:
+    """Query datetimes without an offset are taken as UTC."""
+    if value is None:
+        return None
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+
+
+@router.post("", status_code=201, summary="Create a material", responses=error_responses(401, 403, 422), **WRITE)
+def create_material(data: MaterialCreate, session: SessionDep, principal: Writer, response: Response) -> MaterialPublic:
+    material = service.create_material(session, data=data, created_by=principal.user_id)
+    response.headers["Location"] = f"/api/v1/materials/{material.id}"
+    return MaterialPublic.from_row(material, None)
+
+
+@router.get("", summary="List and search materials", responses=error_responses(401, 403, 422), **READ)
+def list_materials(
+    session: SessionDep,
+    q: Annotated[str | None, Query(max_length=200, description="text in the name or the notes")] = None,
+    tag: Annotated[list[str], Query(max_length=20, description="has this tag (repeat for all of several)")] = [],  # noqa: B006
+    paint_code: Annotated[str | None, Query(max_length=64, description="paint code, exact, any case")] = None,
+    manufacturer: Annotated[str | None, Query(max_length=200)] = None,
+    created_after: Annotated[dt.datetime | None, Query(description="created at or after (ISO 8601; UTC if no "
+                                                                   "offset)")] = None,
+    created_before: Annotated[dt.datetime | None, Query(description="created before")] = None,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
+) -> MaterialPage:
+    rows, total = service.search_materials(session, q=q, tags=tag, paint_code=paint_code, manufacturer=manufacturer,
+                                           created_after=_utc(created_after), created_before=_utc(created_before),
+                                           limit=limit, offset=offset)
+    return MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
+                        offset=offset)
+
+
+@router.get("/{material_id}", summary="A material with its latest fitted model and version history",
+            responses=error_responses(401, 403, 404), **READ)
+def get_material(material: MaterialDep, session: SessionDep) -> MaterialDetail:
+    models = service.list_fitted_models(session, material_id=material.id)
+    latest = models[-1] if models else None
+    base = MaterialPublic.from_row(material, latest.version if latest else None)
+    return MaterialDetail(**base.model_dump(),
+                          latest_model=FittedModelPublic.from_row(latest) if latest else None,
+                          versions=[FittedModelSummary.from_row(m) for m in models],
+                          artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts])
+
+
+@router.get("/{material_id}/models", summary="Every fitted-model version of a material, oldest first",
+            responses=error_responses(401, 403, 404), **READ)
+def list_models(material: MaterialDep, session: SessionDep) -> list[FittedModelPublic]:
+    return [FittedModelPublic.from_row(m) for m in service.list_fitted_models(session, material_id=material.id)]
+
+
+@router.post("/{material_id}/models", status_code=201, summary="Add a fitted model as the next version",
+             responses=error_responses(401, 403, 404, 409, 422), **WRITE)
+def add_model(material: MaterialDep, data: FittedModelCreate, session: SessionDep, principal: Writer,
+              response: Response) -> FittedModelPublic:
+    row = service.add_fitted_model(session, material=material, data=data, created_by=principal.user_id)
+    response.headers["Location"] = f"/api/v1/materials/{material.id}/models/{row.version}"
+    return FittedModelPublic.from_row(row)
+
+
+@router.get("/{material_id}/models/{version}", summary="One fitted-model version",
+            responses=error_responses(401, 403, 404), **READ)
+def get_model(material: MaterialDep, version: Annotated[int, Path(ge=1, le=MAX_ID)],
+              session: SessionDep) -> FittedModelPublic:
+    return FittedModelPublic.from_row(service.get_fitted_model(session, material_id=material.id, version=version))

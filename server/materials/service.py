@@ -1,0 +1,131 @@
+"""Service functions of materials and fitted models (keyword-only, the session first)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+from collections.abc import Sequence
+
+from sqlalchemy import Select, exists, func, or_, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.errors import ApiError
+from server.materials.schemas import FittedModelCreate, MaterialCreate
+from server.models import Artifact, FittedModel, Material, MaterialTag
+
+
+def canonical_sha256(value: object) -> str:
+    """SHA-256 of ``value`` as canonical JSON (sorted keys, no spaces, no NaN): the provenance hashes."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def create_material(session: Session, *, data: MaterialCreate, created_by: int | None) -> Material:
+    material = Material(name=data.name, paint_code=data.paint_code, manufacturer=data.manufacturer,
+                        notes=data.notes, created_by=created_by,
+                        tags=[MaterialTag(tag=tag) for tag in dict.fromkeys(data.tags)])
+    session.add(material)
+    session.commit()
+    return material
+
+
+def _latest_versions():
+    return (select(FittedModel.material_id, func.max(FittedModel.version).label("latest"))
+            .group_by(FittedModel.material_id).subquery())
+
+
+def _filtered(query: Select, *, q: str | None, tags: Sequence[str], paint_code: str | None,
+              manufacturer: str | None, created_after: dt.datetime | None,
+              created_before: dt.datetime | None) -> Select:
+    if q:
+        needle = q.lower()
+        query = query.where(or_(func.lower(Material.name).contains(needle, autoescape=True),
+                                func.lower(Material.notes).contains(needle, autoescape=True)))
+    for tag in dict.fromkeys(t.strip().lower() for t in tags):
+        query = query.where(exists().where(MaterialTag.material_id == Material.id, MaterialTag.tag == tag))
+    if paint_code:
+        query = query.where(func.lower(Material.paint_code) == paint_code.lower())
+    if manufacturer:
+        query = query.where(func.lower(Material.manufacturer) == manufacturer.lower())
+    if created_after is not None:
+        query = query.where(Material.created_at >= created_after)
+    if created_before is not None:
+        query = query.where(Material.created_at < created_before)
+    return query
+
+
+def search_materials(session: Session, *, q: str | None = None, tags: Sequence[str] = (),
+                     paint_code: str | None = None, manufacturer: str | None = None,
+                     created_after: dt.datetime | None = None, created_before: dt.datetime | None = None,
+                     limit: int = 50, offset: int = 0) -> tuple[list[tuple[Material, int | None]], int]:
+    """Materials matching every filter, newest first, with their latest model version; and the total count.
+
+    ``q`` matches name or notes (case-insensitive substring); each of ``tags`` must be present;
+    ``created_after`` is inclusive, ``created_before`` exclusive.
+    """
+    filters = dict(q=q, tags=tags, paint_code=paint_code, manufacturer=manufacturer, created_after=created_after,
+                   created_before=created_before)
+    total = session.scalar(_filtered(select(func.count(Material.id)), **filters)) or 0
+    latest = _latest_versions()
+    query = (_filtered(select(Material, latest.c.latest), **filters)
+             .outerjoin(latest, latest.c.material_id == Material.id)
+             .order_by(Material.created_at.desc(), Material.id.desc()).limit(limit).offset(offset))
+    rows = [(material, version) for material, version in session.execute(query).all()]
+    return rows, total
+
+
+def latest_version(session: Session, *, material_id: int) -> int | None:
+    return session.scalar(select(func.max(FittedModel.version)).where(FittedModel.material_id == material_id))
+
+
+def list_fitted_models(session: Session, *, material_id: int) -> list[FittedModel]:
+    return list(session.scalars(select(FittedModel).where(FittedModel.material_id == material_id)
+                                .order_by(FittedModel.version)))
+
+
+def get_fitted_model(session: Session, *, material_id: int, version: int) -> FittedModel:
+    row = session.scalar(select(FittedModel).where(FittedModel.material_id == material_id,
+                                                   FittedModel.version == version))
+    if row is None:
+        raise ApiError(404, f"material {material_id} has no fitted-model version {version}")
+    return row
+
+
+def _check_inputs(session: Session, *, material: Material, data: FittedModelCreate) -> None:
+    for index, ref in enumerate(data.provenance.inputs):
+        if ref.artifact_id is None:
+            continue
+        artifact = session.get(Artifact, ref.artifact_id)
+        if artifact is None or artifact.material_id != material.id:
+            raise ApiError(422, f"provenance.inputs.{index}: material {material.id} has no artifact "
+                                f"{ref.artifact_id}", code="validation_error")
+        if artifact.sha256 != ref.sha256:
+            raise ApiError(422, f"provenance.inputs.{index}: artifact {ref.artifact_id} has sha256 "
+                                f"{artifact.sha256}, not {ref.sha256}", code="validation_error")
+
+
+def add_fitted_model(session: Session, *, material: Material, data: FittedModelCreate,
+                     created_by: int | None) -> FittedModel:
+    """Store a fit as the material's next version (1 for the first). Earlier versions are untouched."""
+    _check_inputs(session, material=material, data=data)
+    provenance = data.provenance.model_dump(mode="json")
+    parameters_sha256 = canonical_sha256(data.parameters)
+    inputs_sha256 = canonical_sha256(sorted([ref.role, ref.sha256] for ref in data.provenance.inputs))
+    material_id = material.id
+    for _attempt in range(5):  # two writers racing for the same next version: the loser takes the one after
+        version = (latest_version(session, material_id=material_id) or 0) + 1
+        row = FittedModel(material_id=material_id, version=version, parameters=data.parameters,
+                          diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
+                          provenance=provenance, parameters_sha256=parameters_sha256, inputs_sha256=inputs_sha256,
+                          created_by=created_by)
+        session.add(row)
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            continue
+        return row
+    raise ApiError(409, f"could not allocate the next version of material {material_id}: too many concurrent "
+                        f"writers; try again")

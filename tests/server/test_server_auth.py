@@ -1,0 +1,163 @@
+"""Every route but health needs a credential; every role gets exactly its scopes, on every route."""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+
+import pytest
+from sqlalchemy import select
+
+from server import auth, db
+from server.models import ApiKey, User
+
+PUBLIC = {("get", "/api/v1/health")}
+
+
+@pytest.fixture
+def seeded(api, fit_body, sample_materials):
+    """A material with one fitted model and one artifact, so every path can name real ids."""
+    headers = api.as_admin()
+    material = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=headers).json()
+    api.client.post(f"/api/v1/materials/{material['id']}/models", json=fit_body(), headers=headers)
+    artifact = api.client.post(f"/api/v1/materials/{material['id']}/artifacts?kind=other", content=b"abc",
+                               headers=headers).json()
+    return {"material_id": material["id"], "version": 1, "artifact_id": artifact["id"]}
+
+
+def operations(api) -> list[tuple[str, str, list[str] | None]]:
+    spec = api.client.get("/openapi.json").json()
+    return [(method, path, op.get("x-required-scopes")) for path, ops in spec["paths"].items()
+            for method, op in ops.items()]
+
+
+def call(api, method: str, path: str, ids: dict, headers: dict | None = None):
+    url = re.sub(r"\{(\w+)\}", lambda m: str(ids[m.group(1)]), path)
+    kwargs = {"headers": headers or {}}
+    if path.endswith("/artifacts") and method == "post":
+        url += "?kind=other"
+        kwargs["content"] = b"payload"
+    elif method in ("post", "put", "patch"):
+        kwargs["json"] = {}
+    return api.client.request(method.upper(), url, **kwargs)
+
+
+def test_every_route_but_health_declares_its_scope(api):
+    for method, path, scopes in operations(api):
+        if (method, path) in PUBLIC:
+            assert scopes is None
+        else:
+            assert scopes is not None, f"{method.upper()} {path} declares no x-required-scopes"
+            assert set(scopes) <= set(auth.SCOPES)
+
+
+def test_health_needs_no_credential(api):
+    response = api.client.get("/api/v1/health")
+    assert response.status_code == 200
+    body = response.json()
+    assert body["status"] == "ok" and body["database"]["reachable"] is True
+    assert body["database"]["schema_revision"] == db.head_revision()
+
+
+def test_every_route_refuses_without_a_credential(api, seeded):
+    for method, path, _scopes in operations(api):
+        if (method, path) in PUBLIC:
+            continue
+        response = call(api, method, path, seeded)
+        assert response.status_code == 401, f"{method.upper()} {path}: {response.status_code}"
+        assert response.json()["error"]["code"] == "unauthenticated"
+        assert response.headers["WWW-Authenticate"] == "Bearer"
+
+
+@pytest.mark.parametrize("role", auth.ROLES)
+def test_every_route_enforces_its_scope_for_every_role(api, seeded, role):
+    for method, path, scopes in operations(api):
+        if (method, path) in PUBLIC:
+            continue
+        response = call(api, method, path, seeded, api.headers(role))
+        allowed = set(scopes or ()) <= auth.ROLE_SCOPES[role]
+        where = f"{role}: {method.upper()} {path} -> {response.status_code} {response.text[:200]}"
+        if allowed:
+            assert response.status_code not in (401, 403) and response.status_code < 500, where
+        else:
+            assert response.status_code == 403, where
+            error = response.json()["error"]
+            assert error["code"] == "forbidden" and scopes[0] in error["message"], where
+
+
+def test_auth_is_checked_before_ids_are_looked_up(api):
+    assert api.client.get("/api/v1/materials/999999").status_code == 401
+    assert api.client.get("/api/v1/materials/999999", headers=api.headers("viewer")).status_code == 404
+    assert api.client.post("/api/v1/materials/999999/models", json={}, headers=api.headers("viewer")).status_code \
+        == 403
+
+
+def test_the_key_is_accepted_as_bearer_or_x_api_key(api):
+    me = api.client.get("/api/v1/me", headers={"X-API-Key": api.keys["technician"]}).json()
+    assert me == {"user": "technician-user", "role": "technician", "scopes": sorted(auth.ROLE_SCOPES["technician"])}
+    assert api.client.get("/api/v1/me", headers=api.headers("viewer")).json()["role"] == "viewer"
+
+
+@pytest.mark.parametrize("key", ["nonsense", "pl_zzzzzzzz_secret", "pl_0123abcd_", "Bearer", "pl_0123abcd_wrong"])
+def test_malformed_or_unknown_keys_are_refused(api, key):
+    response = api.client.get("/api/v1/materials", headers={"Authorization": f"Bearer {key}"})
+    assert response.status_code == 401
+    assert "not valid" in response.json()["error"]["message"]
+
+
+def test_a_wrong_secret_with_a_real_prefix_is_refused(api):
+    _, prefix, _ = api.keys["admin"].split("_", 2)
+    response = api.client.get("/api/v1/materials", headers={"X-API-Key": f"pl_{prefix}_{'x' * 43}"})
+    assert response.status_code == 401
+
+
+def test_revoked_expired_and_disabled_keys_are_refused(api, engine):
+    headers = api.headers("viewer")
+    assert api.client.get("/api/v1/materials", headers=headers).status_code == 200
+    with db.session_scope(engine) as session:
+        auth.revoke_api_key(session, prefix=api.keys["viewer"].split("_")[1])
+    assert api.client.get("/api/v1/materials", headers=headers).status_code == 401
+
+    with db.session_scope(engine) as session:
+        user = session.scalar(select(User).where(User.name == "designer-user"))
+        _, expired = auth.create_api_key(session, owner=user, name="old",
+                                         expires_at=db.utcnow() - dt.timedelta(seconds=1))
+        user = session.scalar(select(User).where(User.name == "technician-user"))
+        user.disabled = True
+    assert api.client.get("/api/v1/materials", headers={"X-API-Key": expired}).status_code == 401
+    assert api.client.get("/api/v1/materials", headers=api.headers("technician")).status_code == 401
+
+
+def test_demoting_a_user_narrows_their_existing_keys(api, engine, sample_materials):
+    headers = api.headers("technician")
+    assert api.client.post("/api/v1/materials", json=sample_materials["red"], headers=headers).status_code == 201
+    with db.session_scope(engine) as session:
+        session.scalar(select(User).where(User.name == "technician-user")).role = "viewer"
+    assert api.client.post("/api/v1/materials", json=sample_materials["red"], headers=headers).status_code == 403
+    assert api.client.get("/api/v1/materials", headers=headers).status_code == 200
+
+
+def test_keys_are_stored_hashed_and_restricted_keys_stay_restricted(engine):
+    with db.session_scope(engine) as session:
+        user = auth.get_or_create_user(session, name="worker-1", role="technician")
+        row, key = auth.create_api_key(session, owner=user, name="worker", scopes=["materials:read"])
+        prefix, secret = auth.split_key(key)
+        stored = session.scalar(select(ApiKey).where(ApiKey.prefix == prefix))
+        assert secret not in (stored.secret_sha256, stored.prefix, stored.name)
+        principal = auth.authenticate_key(session, key)
+        assert principal.scopes == {"materials:read"}
+        with pytest.raises(auth.AuthError, match="does not have scope"):
+            auth.create_api_key(session, owner=user, name="x", scopes=["admin"])
+        with pytest.raises(auth.AuthError, match="unknown scope"):
+            auth.create_api_key(session, owner=user, name="x", scopes=["everything"])
+        with pytest.raises(auth.AuthError, match="valid roles: viewer, designer, technician, admin"):
+            auth.get_or_create_user(session, name="root", role="root")
+
+
+def test_password_hashes_verify_and_differ_per_salt():
+    stored = auth.hash_password("correct horse")
+    assert stored.startswith("scrypt$") and "correct horse" not in stored
+    assert auth.verify_password("correct horse", stored)
+    assert not auth.verify_password("wrong", stored)
+    assert stored != auth.hash_password("correct horse")
+    assert not auth.verify_password("x", "garbage")

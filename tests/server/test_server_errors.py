@@ -1,0 +1,130 @@
+"""Errors are JSON with a clear message and never a stack trace; an unreachable database is a 503."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server import db
+
+
+def assert_error(response, status: int, code: str) -> dict:
+    assert response.status_code == status, response.text
+    assert response.headers["Content-Type"].startswith("application/json")
+    assert "Traceback" not in response.text and 'File "' not in response.text
+    body = response.json()
+    assert set(body) == {"error"} and body["error"]["code"] == code and body["error"]["message"]
+    return body["error"]
+
+
+def test_unknown_route_and_method(api):
+    error = assert_error(api.client.get("/api/v2/materials"), 404, "not_found")
+    assert "/api/v1" in error["message"]
+    error = assert_error(api.client.delete("/api/v1/health"), 405, "method_not_allowed")
+    assert "DELETE" in error["message"]
+
+
+def test_validation_errors_name_the_fields(api):
+    response = api.client.post("/api/v1/materials", content=b"{not json", headers=api.headers("admin",
+                               **{"Content-Type": "application/json"}))
+    assert_error(response, 422, "validation_error")
+    response = api.client.get("/api/v1/materials/abc", headers=api.headers("viewer"))
+    error = assert_error(response, 422, "validation_error")
+    assert "path.material_id" in error["message"]
+
+
+def test_an_unexpected_error_is_a_500_with_an_incident_id(api, caplog):
+    app = api.client.app
+
+    @app.get("/api/v1/boom")
+    def boom() -> dict:
+        raise ZeroDivisionError("secret internals")
+
+    client = TestClient(app, raise_server_exceptions=False)
+    error = assert_error(client.get("/api/v1/boom"), 500, "internal_error")
+    assert "secret internals" not in error["message"] and "incident" in error["message"]
+    incident = error["message"].split("incident ")[1].split()[0]
+    assert any(incident in record.getMessage() for record in caplog.records)
+
+
+@pytest.fixture
+def unreachable(api, backend, tmp_path):
+    """Point the running app at a database that is not there."""
+    url = {"sqlite": f"sqlite:///{tmp_path / 'no-such-dir' / 'paintlab.db'}",
+           "postgresql": "postgresql+psycopg://postgres@127.0.0.1:1/test"}[backend]
+    app = api.client.app
+    good = app.state.engine, app.state.sessions
+    app.state.engine = db.make_engine(url, connect_timeout_s=1)
+    app.state.sessions = db.session_factory(app.state.engine)
+    yield api
+    app.state.engine.dispose()
+    app.state.engine, app.state.sessions = good
+
+
+def test_unreachable_database_is_503_with_a_clear_message(unreachable, sample_materials):
+    api = unreachable
+    for method, path, body in (("GET", "/api/v1/materials", None), ("GET", "/api/v1/materials/1", None),
+                               ("POST", "/api/v1/materials", sample_materials["red"])):
+        response = api.client.request(method, path, json=body, headers=api.headers("admin"))
+        error = assert_error(response, 503, "database_unavailable")
+        assert "database is unreachable" in error["message"] and "127.0.0.1:1" not in error["message"]
+        assert response.headers["Retry-After"] == "5"
+
+
+def test_health_reports_an_unreachable_database(unreachable):
+    response = unreachable.client.get("/api/v1/health")
+    assert response.status_code == 503
+    body = response.json()
+    assert body["status"] == "unavailable" and body["database"]["reachable"] is False
+    assert body["database"]["message"]
+
+
+def test_nothing_is_lost_when_the_database_comes_back(api, backend, tmp_path, sample_materials):
+    headers = api.headers("technician")
+    assert api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=headers).status_code == 201
+    app = api.client.app
+    good = app.state.engine, app.state.sessions
+    app.state.engine = db.make_engine({"sqlite": f"sqlite:///{tmp_path / 'gone' / 'x.db'}",
+                                       "postgresql": "postgresql+psycopg://postgres@127.0.0.1:1/test"}[backend])
+    app.state.sessions = db.session_factory(app.state.engine)
+    assert api.client.post("/api/v1/materials", json=sample_materials["red"], headers=headers).status_code == 503
+    app.state.engine.dispose()
+    app.state.engine, app.state.sessions = good
+    listed = api.client.get("/api/v1/materials", headers=headers).json()
+    assert [m["name"] for m in listed["items"]] == [sample_materials["silver"]["name"]]
+
+
+def test_openapi_is_complete_with_examples(api):
+    spec = api.client.get("/openapi.json").json()
+    assert spec["info"]["title"] == "paintlab"
+    schemas = spec["components"]["schemas"]
+    for name in ("MaterialCreate", "MaterialPublic", "FittedModelCreate", "ArtifactPublic", "ErrorResponse",
+                 "Health"):
+        assert schemas[name].get("examples"), name
+    create = spec["paths"]["/api/v1/materials"]["post"]
+    assert {"401", "403", "422"} <= set(create["responses"])
+    assert create["responses"]["403"]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorResponse")
+    upload = spec["paths"]["/api/v1/materials/{material_id}/artifacts"]["post"]
+    assert "application/octet-stream" in upload["requestBody"]["content"]
+
+
+@pytest.mark.parametrize(("method", "path", "body"), [
+    ("GET", "/api/v1/materials/99999999999", None),
+    ("GET", "/api/v1/artifacts/99999999999", None),
+    ("GET", "/api/v1/materials?offset=99999999999", None),
+    ("POST", "/api/v1/materials", {"name": "nul \x00 inside"}),
+    ("POST", "/api/v1/materials", {"name": "x" * 201}),
+])
+def test_values_the_database_cannot_hold_are_422_not_500(api, method, path, body):
+    response = api.client.request(method, path, json=body, headers=api.headers("admin"))
+    assert_error(response, 422, "validation_error")
+
+
+def test_non_finite_numbers_in_a_fit_are_refused(api, sample_materials, fit_body):
+    material = api.client.post("/api/v1/materials", json=sample_materials["red"], headers=api.headers("admin")).json()
+    body = fit_body()
+    text = __import__("json").dumps(body).replace('"relative_rms": 0.03', '"relative_rms": NaN')
+    response = api.client.post(f"/api/v1/materials/{material['id']}/models", content=text,
+                               headers=api.headers("admin", **{"Content-Type": "application/json"}))
+    error = assert_error(response, 422, "validation_error")
+    assert "non-finite number" in error["message"] and "relative_rms" in error["message"]
