@@ -172,3 +172,20 @@ def test_calibration_round_trips_through_json(dome_array, tmp_path):
     (tmp_path / "bad.json").write_text('{"format": "something-else"}')
     with pytest.raises(geometric.CalibrationError, match="not a paintlab-geometry"):
         geometric.DomeCalibration.load(tmp_path / "bad.json")
+
+
+def test_dome_calibration_from_rendered_board_images_at_320x240(tmp_path):
+    """The whole path: the board rendered in 8 poses, detected in every image, calibrated."""
+    from carpaint.raw_capture import RawCapture
+    from rig_driver.sim.session import board_steps_only, simulate_session
+
+    truth = simulate_session(tmp_path, cameras=60, frame_size=(320, 240), skip=board_steps_only)
+    captures = [RawCapture(tmp_path / f"led-board-{pose}") for pose in range(8)]
+    calibration = geometric.calibrate_from_captures(captures)
+    assert not calibration.failed
+    array = VirtualCameraArray(cameras=60, frame_size=(320, 240), board=board_poses(8))  # the same seed: same dome
+    assert np.allclose([c.position_m for c in array.cameras], [c["position_m"] for c in truth["cameras"]])
+    centre, rotation, rays = pose_errors(calibration, array)
+    assert np.median(centre) < 1.0 and np.percentile(centre, 90) < 1.5, np.round(np.sort(centre), 2)
+    assert np.median(rays) < 0.05 and rays.max() < 0.1
+    assert np.median(rotation) < 0.05  # the rotation matrix alone trades against the principal point
