@@ -22,8 +22,6 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import numpy as np
-
 from rig_driver import plan as plans
 from rig_driver.capture import CaptureStore, Frame
 from rig_driver.plan import Plan, Step
@@ -96,13 +94,3 @@ def simulate_session(root: str | Path, *, cameras: int = 40, frame_size: tuple[i
 def board_steps_only(step: Step) -> bool:
     """A ``skip`` that keeps only the board captures (for geometric calibration tests)."""
     return step.kind != "led-board"
-
-
-def numpy_truth(truth: dict) -> dict:
-    """The truth's camera models as arrays, for comparisons."""
-    cams = truth["cameras"]
-    return {
-        "positions": np.array([c["position_m"] for c in cams]),
-        "rotations": np.array([c["rotation_world_to_camera"] for c in cams]),
-        "lights": np.array(truth["lights_m"]),
-    }
