@@ -87,7 +87,7 @@ def measurement(lights: Sequence[int], *, loops: Sequence[tuple[FlashQuantity, i
     return Plan("measurement", tuple(steps))
 
 
-def led_board(*, exposures_us: Sequence[int] = (1000,), iso: int = 50) -> Plan:
+def led_board(*, exposures_us: Sequence[int] = (250,), iso: int = 50) -> Plan:
     """Geometric calibration: the 11 x 11 LED board lit, flashes off, every camera exposes."""
     return Plan("led-board", tuple(Step(n, "led-board", n, 0, FlashQuantity.FQ0, iso, e)
                                    for n, e in enumerate(exposures_us)))

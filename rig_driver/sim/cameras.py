@@ -156,10 +156,10 @@ class VirtualCameraArray:
                         for n in range(0, len(self.cameras), per_chunk)]
         self.flash_energies: dict[int, float] = {}
         # The loops span 10 stops: FQ2 at ISO 50 exposes the dark, grazing views and
-        # saturates the white standard (1.2x full well); FQ1 puts it at 4%, FQ0 at ISO 400
-        # at 1% and FQ0 at ISO 50 at 0.1% (5 DN), where the gloss peak is what is bright
-        # (it saturates only above about 260 / sr).
-        self.exposure_scale = 4.0
+        # saturates the white standard (about 5x full well); FQ1 puts it at 15%, FQ0 at
+        # ISO 400 at 4% and FQ0 at ISO 50 at 0.5% (about 20 DN, so that a dim loop is
+        # not mistaken for a misfire); the gloss peak saturates there only above 65 / sr.
+        self.exposure_scale = 16.0
         # The LED board: 11 x 11 LEDs plus one orientation marker (rig_layout.BOARD_LEDS_M).
         self.board_leds_m = BOARD_LEDS_M
         self.faults: dict[str, set] = {"missing": set(), "truncated": set()}  # {(sequence, camera)}
