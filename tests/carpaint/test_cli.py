@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import held_out_pairs
+from accuracy import held_out_pairs
 
 from carpaint import cli
 from carpaint.fit import FitResult

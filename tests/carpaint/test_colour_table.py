@@ -15,7 +15,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import held_out_pairs
+from accuracy import held_out_pairs
 from hypothesis import given
 from hypothesis import strategies as st
 

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import held_out_pairs, relative_rms
+from accuracy import held_out_pairs, relative_rms
 
 from carpaint.brdf import CookTorrance
 from carpaint.extract import Samples, SampleSet

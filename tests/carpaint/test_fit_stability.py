@@ -11,7 +11,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import held_out_pairs, relative_rms
+from accuracy import held_out_pairs, relative_rms
 
 from carpaint import bundle as bundle_io
 from carpaint import extract

@@ -9,7 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import held_out_pairs, relative_rms
+from accuracy import held_out_pairs, relative_rms
 
 from carpaint import bundle, extract, geometric, hdr, process, radiometric, synth
 from carpaint.cli import main
