@@ -16,7 +16,7 @@ from carpaint.cli import main
 from carpaint.rig_layout import BOARD_LEDS_M
 from rig_driver.sim.cameras import VirtualCameraArray, board_poses
 
-ZHANG = Path(__file__).resolve().parents[3] / "shared" / "data" / "zhang1998" / "zhang1998.json"
+ZHANG = Path(__file__).resolve().parents[1] / "data" / "zhang1998.json"  # a copy of shared/data/zhang1998
 
 
 def test_calibrate_points_reproduces_zhangs_published_result(tmp_path, capsys):
