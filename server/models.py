@@ -1,4 +1,5 @@
-"""The database tables: materials and their tags, fitted-model versions, artifacts, users and API keys.
+"""The database tables: materials and their tags, fitted-model versions, artifacts, users and API keys;
+rigs, calibrations, measurements, jobs, live events, schedules and variants.
 
 A re-fit is a new :class:`FittedModel` row with the next version number; rows are never
 updated in place. Artifacts point at immutable blobs by content hash (:mod:`server.blobs`).
@@ -10,6 +11,7 @@ import datetime as dt
 from typing import Any
 
 from sqlalchemy import JSON, BigInteger, ForeignKey, Index, String, Text, UniqueConstraint
+from sqlalchemy import Integer as sa_Integer
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from server.db import Base, UTCDateTime, utcnow
@@ -128,3 +130,174 @@ class ApiKey(Base):
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
 
     owner: Mapped[User] = relationship(back_populates="api_keys", lazy="joined")
+
+
+# ------------------------------------------------------------------ the lab: rigs, measurements, jobs
+
+
+class Rig(Base):
+    """A dome, reached through its rig daemon (``paintlab rig daemon``, JSON lines over TCP)."""
+
+    __tablename__ = "rigs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    daemon_host: Mapped[str] = mapped_column(String(255))
+    daemon_port: Mapped[int]
+    simulated: Mapped[bool] = mapped_column(default=False)
+    notes: Mapped[str] = mapped_column(Text, default="")
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    calibrations: Mapped[list[Calibration]] = relationship(back_populates="rig", cascade="all, delete-orphan",
+                                                           order_by="Calibration.id")
+
+
+class Calibration(Base):
+    """One version of a rig's geometric or radiometric calibration, in force from ``valid_from``.
+
+    The one in force at a date is the latest ``valid_from`` not after it. The calibration
+    file itself (geometry.json or response.json) is a blob; ``summary`` holds its
+    headline figures (reprojection error, flagged cameras, response fit error).
+    """
+
+    __tablename__ = "calibrations"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    rig_id: Mapped[int] = mapped_column(ForeignKey("rigs.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(16))  # geometric | radiometric
+    version: Mapped[int]
+    valid_from: Mapped[dt.datetime] = mapped_column(UTCDateTime, index=True)
+    sha256: Mapped[str] = mapped_column(String(64))
+    summary: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    rig: Mapped[Rig] = relationship(back_populates="calibrations")
+
+    __table_args__ = (UniqueConstraint("rig_id", "kind", "version"),)
+
+
+class Measurement(Base):
+    """One capture of a sample on a rig and its processing into a fitted model.
+
+    ``state``: pending -> capturing (paused) -> processing -> completed, or failed / aborted.
+    """
+
+    __tablename__ = "measurements"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    material_id: Mapped[int] = mapped_column(ForeignKey("materials.id", ondelete="CASCADE"), index=True)
+    rig_id: Mapped[int | None] = mapped_column(ForeignKey("rigs.id", ondelete="SET NULL"), index=True)
+    plan: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # {"name": "measurement", "lights": [...]}
+    state: Mapped[str] = mapped_column(String(16), default="pending", index=True)
+    progress: Mapped[float] = mapped_column(default=0.0)
+    operator_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    capture_path: Mapped[str | None] = mapped_column(String(1000))
+    manifest: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+    fitted_model_id: Mapped[int | None] = mapped_column(ForeignKey("fitted_models.id", ondelete="SET NULL"))
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+    started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    captured_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+    material: Mapped[Material] = relationship()
+    rig: Mapped[Rig | None] = relationship()
+
+
+class Job(Base):
+    """One unit of queued work: a pipeline stage for a measurement or a material.
+
+    ``key`` is the hash of the kind and its inputs: enqueueing the same work again finds
+    the existing row, so a retried or duplicated job never makes a second record.
+    ``state``: queued -> running -> succeeded | failed | cancelled.
+    """
+
+    __tablename__ = "jobs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    key: Mapped[str] = mapped_column(String(64), unique=True)
+    kind: Mapped[str] = mapped_column(String(32), index=True)
+    state: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    progress: Mapped[float] = mapped_column(default=0.0)
+    attempts: Mapped[int] = mapped_column(default=0)
+    max_attempts: Mapped[int] = mapped_column(default=3)
+    timeout_s: Mapped[int] = mapped_column(default=3600)
+    payload: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    result: Mapped[JsonObject | None] = mapped_column(JSON)
+    error: Mapped[str | None] = mapped_column(Text)
+    log: Mapped[str] = mapped_column(Text, default="")
+    worker: Mapped[str | None] = mapped_column(String(255))
+    parent_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id", ondelete="SET NULL"), index=True)
+    measurement_id: Mapped[int | None] = mapped_column(ForeignKey("measurements.id", ondelete="CASCADE"),
+                                                       index=True)
+    material_id: Mapped[int | None] = mapped_column(ForeignKey("materials.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow, index=True)
+    started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+
+class Event(Base):
+    """A live event (rig state, job progress, measurement state) on a channel, kept for SSE replay.
+
+    The id is the SSE event id: a client reconnecting with Last-Event-ID gets every later
+    event of its channels. Channels: ``rig:<id>``, ``measurement:<id>``, ``jobs``.
+    """
+
+    __tablename__ = "events"
+
+    id: Mapped[int] = mapped_column(BigInteger().with_variant(sa_Integer(), "sqlite"), primary_key=True)
+    channel: Mapped[str] = mapped_column(String(64))
+    type: Mapped[str] = mapped_column(String(32))
+    data: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+    __table_args__ = (Index("ix_events_channel_id", "channel", "id"),)
+
+
+class Schedule(Base):
+    """Scheduled batch reprocessing: at each time of ``cron`` re-run ``stage`` for every
+    material that ``filter`` selects (for example ``{"pipeline_version_below": "2"}``)."""
+
+    __tablename__ = "schedules"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    cron: Mapped[str] = mapped_column(String(100))
+    stage: Mapped[str] = mapped_column(String(32))
+    filter: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    enabled: Mapped[bool] = mapped_column(default=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    last_run_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+    next_run_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+
+class ScheduleRun(Base):
+    """One run of a schedule (or of ``paintlab reprocess`` once): what it re-ran and what changed."""
+
+    __tablename__ = "schedule_runs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    schedule_id: Mapped[int | None] = mapped_column(ForeignKey("schedules.id", ondelete="SET NULL"), index=True)
+    stage: Mapped[str] = mapped_column(String(32))
+    filter: Mapped[JsonObject] = mapped_column(JSON, default=dict)
+    state: Mapped[str] = mapped_column(String(16), default="running")
+    report: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # per material: version and error before/after
+    started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+
+class Variant(Base):
+    """A designer's edit of a fitted model: an edited colour table, or one paint's flakes under another's colours."""
+
+    __tablename__ = "variants"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    material_id: Mapped[int] = mapped_column(ForeignKey("materials.id", ondelete="CASCADE"), index=True)
+    fitted_model_id: Mapped[int] = mapped_column(ForeignKey("fitted_models.id", ondelete="CASCADE"))
+    flakes_from_id: Mapped[int | None] = mapped_column(ForeignKey("fitted_models.id", ondelete="SET NULL"))
+    name: Mapped[str] = mapped_column(String(200))
+    edit: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # the edit itself (hue shift, colour table)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))

@@ -46,10 +46,10 @@ def test_app_refuses_an_empty_database_and_says_how_to_upgrade(fresh_url, tmp_pa
         create_app(settings)
 
 
-def test_app_refuses_a_schema_behind_the_latest(fresh_url, tmp_path, monkeypatch):
-    db.upgrade(fresh_url)
-    monkeypatch.setattr(db, "head_revision", lambda: "0002")  # as if the code had a newer migration
-    with pytest.raises(db.SchemaError, match=r"at revision 0001, behind the latest 0002: run `paintlab db upgrade`"):
+def test_app_refuses_a_schema_behind_the_latest(fresh_url, tmp_path):
+    db.upgrade(fresh_url, "0001")
+    head = db.head_revision()
+    with pytest.raises(db.SchemaError, match=rf"at revision 0001, behind the latest {head}: run `paintlab db upgrade`"):
         create_app(get_settings(database_url=fresh_url, data_dir=tmp_path))
 
 
