@@ -23,6 +23,7 @@ from server.errors import install_handlers
 from server.health import router as health_router
 from server.materials.routes import router as materials_router
 from server.settings import Settings, get_settings
+from server.web import mount_dashboard
 
 API_PREFIX = "/api/v1"
 
@@ -71,4 +72,5 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
 
     for router in (health_router, materials_router, artifacts_router):
         app.include_router(router, prefix=API_PREFIX)
+    mount_dashboard(app)  # last: the API routes above are matched first
     return app
