@@ -25,3 +25,9 @@ if ! command -v mbpoll >/dev/null; then
     { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing mbpoll" >&2 \
         && (apt-get install -y -qq mbpoll || (apt-get update -qq && apt-get install -y -qq mbpoll)); } || true
 fi
+# docker-compose, to validate docker-compose.yml in the tests (no engine is needed for `config`).
+if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev/null; then
+    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing docker-compose" >&2 \
+        && (apt-get install -y -qq docker-compose || (apt-get update -qq && apt-get install -y -qq docker-compose)); } \
+        || true
+fi
