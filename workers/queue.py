@@ -1,0 +1,141 @@
+"""The job interface: submit, retry, cancel. The same calls whichever backend runs the jobs.
+
+A job's record is its row in the ``jobs`` table, the record of truth on both backends.
+Its ``key`` is the SHA-256 of the kind and the canonical JSON of its payload (its
+inputs), unique in the table: submitting the same work again returns the existing row
+and enqueues nothing, even when two processes submit at once (the loser of the insert
+race reads the winner's row). Whatever determines a job's output belongs in its payload.
+
+Backends (:mod:`workers.backends`): with ``PAINTLAB_REDIS_URL`` set, a submitted job is
+also put on the RQ queue; without it, the embedded workers find it in the table.
+
+A job that raises fails at once (its error says why; :func:`retry` runs it again). A job
+whose worker dies (no heartbeat for ``PAINTLAB_JOB_STALE_S``) is requeued by the reaper
+until it has had ``max_attempts`` attempts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.db import utcnow
+from server.models import Job, Measurement
+from workers.events import job_event
+from workers.registry import get_kind
+
+FINAL_STATES = ("succeeded", "failed", "cancelled")
+
+
+class JobError(ValueError):
+    """A request the queue refuses (unknown kind, retry of a job that has not failed, ...); the message says why."""
+
+
+class JobNotFound(JobError):
+    """No job has that id."""
+
+
+def canonical_json(value: Any) -> str:
+    """Sorted keys, no spaces, no NaN: the same inputs always give the same text."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
+def job_key(kind: str, payload: dict) -> str:
+    """The job's identity: SHA-256 of its kind and the canonical JSON of its payload."""
+    return hashlib.sha256(f"{kind}\n{canonical_json(payload)}".encode()).hexdigest()
+
+
+def get_job(session: Session, job_id: int) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise JobNotFound(f"there is no job {job_id}")
+    return job
+
+
+def find_job(session: Session, kind: str, payload: dict) -> Job | None:
+    """The job of ``kind`` with these inputs, if it was ever submitted."""
+    return session.scalar(select(Job).where(Job.key == job_key(kind, payload)))
+
+
+def submit(session: Session, kind: str, payload: dict, *, measurement_id: int | None = None,
+           material_id: int | None = None, parent_id: int | None = None, timeout_s: int | None = None,
+           max_attempts: int = 3) -> Job:
+    """The job doing ``kind`` on ``payload``: the existing row if this work was submitted before,
+    else a new queued row (committed, then enqueued). ``timeout_s`` defaults to the kind's."""
+    spec = _kind(kind)
+    try:
+        key = job_key(kind, payload)
+    except (TypeError, ValueError) as error:
+        raise JobError(f"the payload of a {kind} job must be plain JSON: {error}") from None
+    existing = session.scalar(select(Job).where(Job.key == key))
+    if existing is not None:
+        return existing
+    if max_attempts < 1:
+        raise JobError("max_attempts must be at least 1")
+    timeout = int(timeout_s if timeout_s is not None else spec.timeout_s)
+    if timeout < 1:
+        raise JobError("timeout_s must be at least 1 second")
+    job = Job(key=key, kind=kind, state="queued", payload=payload, measurement_id=measurement_id,
+              material_id=material_id, parent_id=parent_id, timeout_s=timeout, max_attempts=max_attempts,
+              attempts=0, progress=0.0, log="", heartbeat_at=utcnow())
+    session.add(job)
+    try:
+        session.flush()
+        job_event(session, job, message="queued")
+        session.commit()
+    except IntegrityError:  # a concurrent submit of the same work won the insert
+        session.rollback()
+        existing = session.scalar(select(Job).where(Job.key == key))
+        if existing is None:
+            raise
+        return existing
+    _enqueue(job)
+    return job
+
+
+def retry(session: Session, job_id: int) -> Job:
+    """Run a failed (or cancelled) job again, in its same row; its measurement goes back to processing."""
+    job = get_job(session, job_id)
+    if job.state not in ("failed", "cancelled"):
+        raise JobError(f"job {job_id} is {job.state}; only a failed or cancelled job can be retried")
+    previous = job.error
+    job.state, job.error, job.result, job.progress = "queued", None, None, 0.0
+    job.attempts, job.worker, job.finished_at, job.heartbeat_at = 0, None, None, utcnow()
+    job.log = (job.log or "") + f"[{utcnow():%Y-%m-%d %H:%M:%S}] retried (was: {previous})\n"
+    if job.measurement_id is not None:
+        measurement = session.get(Measurement, job.measurement_id)
+        if measurement is not None and measurement.state == "failed":
+            measurement.state, measurement.error, measurement.finished_at = "processing", None, None
+    job_event(session, job, message="retried")
+    session.commit()
+    _enqueue(job)
+    return job
+
+
+def cancel(session: Session, job_id: int) -> Job:
+    """Cancel a queued or running job (a running one stops at its next progress report or heartbeat)."""
+    job = get_job(session, job_id)
+    if job.state in FINAL_STATES:
+        raise JobError(f"job {job_id} has already {job.state}")
+    job.state, job.finished_at, job.error = "cancelled", utcnow(), "cancelled on request"
+    job_event(session, job, message="cancelled")
+    session.commit()
+    return job
+
+
+def _kind(kind: str):
+    try:
+        return get_kind(kind)
+    except KeyError as error:
+        raise JobError(str(error.args[0])) from None
+
+
+def _enqueue(job: Job) -> None:
+    from workers.backends import enqueue
+
+    enqueue(job)

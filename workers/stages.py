@@ -1,0 +1,1 @@
+"""The pipeline's job kinds (filled in by workers/pipeline.py)."""
