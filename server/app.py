@@ -20,6 +20,7 @@ from server.auth import SCOPES
 from server.blobs import BlobStore
 from server.db import check_schema, make_engine, session_factory
 from server.errors import install_handlers
+from server.events.routes import router as events_router
 from server.health import router as health_router
 from server.materials.routes import router as materials_router
 from server.settings import Settings, get_settings
@@ -70,7 +71,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.blobs = BlobStore(settings.blob_path)
     install_handlers(app)
 
-    for router in (health_router, materials_router, artifacts_router):
+    for router in (health_router, materials_router, artifacts_router, events_router):
         app.include_router(router, prefix=API_PREFIX)
     mount_dashboard(app)  # last: the API routes above are matched first
     return app

@@ -1,0 +1,1 @@
+"""Live events: the bus any process publishes to, the shared poller, the Server-Sent Events stream."""
