@@ -1,0 +1,154 @@
+// The REST client: every call under /api/v1, with the browser's session cookie or a pasted API key.
+//
+// Two ways to be signed in, both kept: a session cookie from POST /api/v1/login (name and
+// password), sent by the browser itself; or an API key pasted on the login page, kept in
+// sessionStorage (gone when the tab closes) and sent as X-API-Key.
+
+export const API = "/api/v1";
+const KEY_STORAGE = "paintlab.api_key";
+
+/** An error answer of the API: {"error": {"code", "message"}} with its HTTP status. */
+export class ApiError extends Error {
+  constructor(readonly status: number, readonly code: string, message: string) {
+    super(message);
+  }
+
+  /** The server has no such route at all (an endpoint this server version does not have). */
+  get unavailable(): boolean {
+    return this.status === 404 && this.message.startsWith("no route");
+  }
+}
+
+export function apiKey(): string | null {
+  return sessionStorage.getItem(KEY_STORAGE);
+}
+
+export function setApiKey(key: string | null): void {
+  if (key) sessionStorage.setItem(KEY_STORAGE, key);
+  else sessionStorage.removeItem(KEY_STORAGE);
+}
+
+export function authHeaders(): Record<string, string> {
+  const key = apiKey();
+  return key ? { "X-API-Key": key } : {};
+}
+
+export type Query = Record<string, string | number | string[] | null | undefined>;
+
+export function url(path: string, query: Query = {}): string {
+  const params = new URLSearchParams();
+  for (const [name, value] of Object.entries(query)) {
+    if (value === null || value === undefined || value === "") continue;
+    for (const item of Array.isArray(value) ? value : [value]) params.append(name, String(item));
+  }
+  const qs = params.toString();
+  return `${API}${path}${qs ? `?${qs}` : ""}`;
+}
+
+async function errorOf(response: Response): Promise<ApiError> {
+  try {
+    const body = await response.json();
+    if (body && typeof body.error === "object") {
+      return new ApiError(response.status, String(body.error.code), String(body.error.message));
+    }
+  } catch {
+    // not JSON: a proxy's page, a dropped connection
+  }
+  return new ApiError(response.status, "http_error", `${response.status} ${response.statusText}`.trim());
+}
+
+/** One API call; resolves to the JSON body (null for 204), rejects with ApiError. */
+export async function request<T>(method: string, path: string, options: { query?: Query; body?: unknown } = {}):
+    Promise<T> {
+  const headers: Record<string, string> = { Accept: "application/json", ...authHeaders() };
+  let body: string | undefined;
+  if (options.body !== undefined) {
+    headers["Content-Type"] = "application/json";
+    body = JSON.stringify(options.body);
+  }
+  let response: Response;
+  try {
+    response = await fetch(url(path, options.query), { method, headers, body, credentials: "same-origin" });
+  } catch (error) {
+    throw new ApiError(0, "network", `cannot reach the server (${(error as Error).message})`);
+  }
+  if (!response.ok) throw await errorOf(response);
+  if (response.status === 204) return null as T;
+  return (await response.json()) as T;
+}
+
+export const get = <T>(path: string, query?: Query) => request<T>("GET", path, { query });
+export const post = <T>(path: string, body?: unknown) => request<T>("POST", path, { body: body ?? {} });
+
+/** What to tell the technician about a failed call. */
+export function describe(error: unknown, what: string): string {
+  if (error instanceof ApiError) {
+    if (error.unavailable) return `${what}: not available on this server (${error.message})`;
+    return `${what}: ${error.message}`;
+  }
+  return `${what}: ${(error as Error).message ?? String(error)}`;
+}
+
+// The shapes the dashboard reads (server/materials/schemas.py; the rest as docs/api.md describes them).
+
+export interface Me {
+  user: string;
+  role: string;
+  scopes: string[];
+}
+
+export interface Material {
+  id: number;
+  name: string;
+  paint_code: string | null;
+  manufacturer: string | null;
+  tags: string[];
+  notes: string;
+  created_at: string;
+  latest_version: number | null;
+}
+
+export interface Page<T> {
+  items: T[];
+  total: number;
+  limit: number;
+  offset: number;
+}
+
+export interface FittedModel {
+  id: number;
+  material_id: number;
+  version: number;
+  parameters: Record<string, unknown>;
+  diagnostics: Record<string, unknown>;
+  pipeline_version: string;
+  provenance: { inputs: { role: string; sha256: string; artifact_id: number | null }[];
+                options: Record<string, unknown>; producer: string | null;
+                parameters_sha256: string; inputs_sha256: string };
+  created_at: string;
+}
+
+export interface Artifact {
+  id: number;
+  material_id: number;
+  model_version: number | null;
+  kind: string;
+  sha256: string;
+  size_bytes: number;
+  media_type: string;
+  filename: string;
+  created_at: string;
+  download_url: string;
+}
+
+export interface MaterialDetail extends Material {
+  latest_model: FittedModel | null;
+  versions: { version: number; pipeline_version: string; created_at: string }[];
+  artifacts: Artifact[];
+}
+
+/** A list endpoint's answer: a page {items, total} or a bare array. */
+export function itemsOf<T>(body: Page<T> | T[] | { items?: T[] }): T[] {
+  if (Array.isArray(body)) return body;
+  return body.items ?? [];
+}

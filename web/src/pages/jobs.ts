@@ -1,0 +1,128 @@
+// Jobs: the list with failures first to hand, a job's log and error, retry and cancel (GET/POST /api/v1/jobs).
+
+import { ApiError, describe, get, type Page, post } from "../api";
+import { fill, fmtDate, h, link, notice, table } from "../dom";
+import { navigate, type Cleanup, type Params } from "../router";
+import { can } from "../session";
+import { subscribe } from "../sse";
+
+interface Job {
+  id: number;
+  kind: string;
+  state: string;
+  progress: number;
+  attempts: number;
+  max_attempts: number;
+  timeout_s: number;
+  measurement_id: number | null;
+  material_id: number | null;
+  parent_id: number | null;
+  worker: string | null;
+  error: string | null;
+  created_at: string;
+  started_at: string | null;
+  finished_at: string | null;
+}
+
+interface JobDetail extends Job {
+  payload: Record<string, unknown>;
+  result: Record<string, unknown> | null;
+  log: string;
+}
+
+const STATES = ["", "failed", "running", "queued", "succeeded", "cancelled"];
+const RETRYABLE = new Set(["failed", "cancelled"]);
+const CANCELLABLE = new Set(["queued", "running"]);
+
+function action(job: Job, verb: "retry" | "cancel", done: (job: JobDetail) => void, out: HTMLElement):
+    HTMLButtonElement {
+  const button = h("button", { type: "button", class: `job-${verb}`, "data-job": job.id }, verb);
+  button.addEventListener("click", async () => {
+    button.disabled = true;
+    try {
+      done(await post<JobDetail>(`/jobs/${job.id}/${verb}`));
+    } catch (error) {
+      out.replaceChildren(notice("error", describe(error, `${verb} of job ${job.id} failed`)));
+      button.disabled = false;
+    }
+  });
+  return button;
+}
+
+function actions(job: Job, done: (job: JobDetail) => void, out: HTMLElement): HTMLElement {
+  if (!can("jobs:run")) return h("span", {});
+  return h("span", { class: "buttons" }, RETRYABLE.has(job.state) ? action(job, "retry", done, out) : null,
+    CANCELLABLE.has(job.state) ? action(job, "cancel", done, out) : null);
+}
+
+export async function jobsPage(root: HTMLElement, _params: Params, query: URLSearchParams): Promise<Cleanup | void> {
+  const state = query.get("state") ?? "";
+  const filter = h("select", { id: "job-state", name: "state" },
+    ...STATES.map((s) => h("option", { value: s, selected: s === state }, s || "every state")));
+  filter.addEventListener("change", () => navigate(filter.value ? `/jobs?state=${filter.value}` : "/jobs"));
+  const message = h("div", {});
+  const list = h("div", { id: "job-list" }, h("p", { class: "hint" }, "Loading..."));
+  root.append(h("h1", {}, "Jobs"), h("p", {}, h("label", {}, "Show ", filter)), message, list);
+
+  async function load(): Promise<boolean> {
+    let page: Page<Job>;
+    try {
+      page = await get<Page<Job>>("/jobs", { state, limit: 100 });
+    } catch (error) {
+      list.replaceChildren(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
+                                  describe(error, "cannot list jobs")));
+      return false;
+    }
+    list.replaceChildren(page.items.length ? table(
+      ["Job", "Stage", "State", "Progress", "Attempts", "Measurement", "Material", "Error", "Created", ""],
+      page.items.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), j.kind,
+        h("span", { class: `job-state state-${j.state}` }, j.state), `${Math.round(100 * j.progress)}%`,
+        `${j.attempts}/${j.max_attempts}`, j.measurement_id ? link(`/measurements/${j.measurement_id}`,
+          `#${j.measurement_id}`) : "-", j.material_id ? link(`/materials/${j.material_id}`, `#${j.material_id}`) : "-",
+        h("span", { class: "error-text" }, j.error ?? ""), fmtDate(j.created_at),
+        actions(j, () => void load(), message)]), { id: "job-table" })
+      : notice("info", state ? `No ${state} job.` : "No job yet."));
+    return true;
+  }
+
+  if (!(await load())) return;
+  let pending: ReturnType<typeof setTimeout> | null = null;
+  const stream = subscribe(["jobs"], { onEvent: () => {
+    pending ??= setTimeout(() => {
+      pending = null;
+      void load();
+    }, 700);
+  } });
+  return () => {
+    stream.close();
+    if (pending) clearTimeout(pending);
+  };
+}
+
+export async function jobPage(root: HTMLElement, params: Params): Promise<void> {
+  const message = h("div", {});
+  const body = h("div", {});
+  root.append(h("p", {}, link("/jobs", "All jobs")), message, body);
+
+  async function show(job?: JobDetail): Promise<void> {
+    try {
+      job ??= await get<JobDetail>(`/jobs/${encodeURIComponent(params.id)}`);
+    } catch (error) {
+      body.replaceChildren(notice("error", describe(error, "cannot load the job")));
+      return;
+    }
+    fill(body, h("h1", {}, `Job #${job.id}: ${job.kind}`),
+      h("p", { id: "job-status", class: `status state-${job.state}` }, job.state,
+        ` - ${Math.round(100 * job.progress)}%, attempt ${job.attempts} of ${job.max_attempts}`),
+      job.error ? notice("error", job.error) : null,
+      actions(job, (j) => void show(j), message),
+      h("dl", {}, ...([["Worker", job.worker ?? "-"], ["Created", fmtDate(job.created_at)],
+        ["Started", fmtDate(job.started_at)], ["Finished", fmtDate(job.finished_at)],
+        ["Timeout", `${job.timeout_s} s`]] as [string, string][]).flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)])),
+      h("h2", {}, "Log"), h("pre", { id: "job-log", class: "log" }, job.log || "(empty)"),
+      h("h2", {}, "Inputs"), h("pre", {}, JSON.stringify(job.payload, null, 1)),
+      job.result ? h("h2", {}, "Result") : null, job.result ? h("pre", {}, JSON.stringify(job.result, null, 1)) : null);
+  }
+
+  await show();
+}

@@ -1,0 +1,102 @@
+// A material: its fields, the fitted model's quality report and diagnostics plots, versions and artifacts.
+
+import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail } from "../api";
+import { fmtDate, fmtNumber, fmtPercent, h, link, notice, table } from "../dom";
+import { diagnosticPlots } from "../plots/diagnostics";
+import { type Fit, fitOf } from "../plots/model";
+import type { Params } from "../router";
+
+function definitions(entries: [string, Node | string][]): HTMLDListElement {
+  return h("dl", {}, ...entries.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)]));
+}
+
+function errors(values: Record<string, number> | undefined): string {
+  if (!values || !Object.keys(values).length) return "-";
+  return Object.entries(values).map(([k, v]) => `${k}: ${fmtPercent(v, 2)}`).join(", ");
+}
+
+/** The quality report: did the fit succeed, how well does it explain the data, what should a technician know. */
+export function qualityReport(fit: Fit, model: FittedModel): HTMLElement {
+  const ok = fit.success !== false;
+  const extra = Object.entries(model.diagnostics).filter(([k, v]) =>
+    !(k in fit) && (typeof v === "number" || typeof v === "string" || typeof v === "boolean"));
+  return h("section", { id: "quality", class: "card" },
+    h("h2", {}, "Quality report"),
+    h("p", { id: "quality-status", class: ok ? "status ok" : "status failed" },
+      ok ? "Fit succeeded" : "Fit FAILED", fit.status ? ` (${fit.status})` : "", fit.message ? `: ${fit.message}` : ""),
+    fit.warnings?.length ? h("ul", { id: "quality-warnings", class: "warnings" },
+      ...fit.warnings.map((w) => h("li", {}, w))) : h("p", { class: "hint" }, "No warnings."),
+    definitions([
+      ["Lobes (K)", String(fit.lobe_count ?? fit.brdf?.lobes.length ?? "-")],
+      ["Held-out error per K", errors(fit.lobe_errors)],
+      ["Training residuals", errors(fit.residuals)],
+      ["Colour table", `${fit.colour_table?.kind ?? "-"}; held-out colour error ${errors(fit.colour_errors)}`],
+      ["Samples", fit.sample_counts ? Object.entries(fit.sample_counts).map(([k, v]) => `${k}: ${v}`).join(", ") : "-"],
+      ["Optimiser", `${fit.method ?? "-"}, ${fit.iterations ?? "-"} iterations`],
+      ["Pipeline", `${model.pipeline_version}${model.provenance.producer ? ` (${model.provenance.producer})` : ""}`],
+      ...extra.map(([k, v]): [string, string] => [k, typeof v === "number" ? fmtNumber(v, 4) : String(v)]),
+    ]),
+    fit.brdf ? table(["Lobe", "ks", "m", "F0"], fit.brdf.lobes.map((l, i) =>
+      [String(i + 1), fmtNumber(l.ks, 4), fmtNumber(l.m, 4), fmtNumber(l.F0, 4)]), { id: "lobe-table" }) : null,
+    fit.brdf ? h("p", { class: "hint" }, `kd = ${fmtNumber(fit.brdf.kd, 4)}`) : null);
+}
+
+/** Download with the credential (a plain link cannot carry a pasted key). */
+async function download(artifact: Artifact): Promise<void> {
+  const response = await fetch(artifact.download_url, { headers: authHeaders(), credentials: "same-origin" });
+  if (!response.ok) throw new Error(`download failed: ${response.status}`);
+  const href = URL.createObjectURL(await response.blob());
+  const a = h("a", { href, download: artifact.filename });
+  document.body.append(a);
+  a.click();
+  a.remove();
+  setTimeout(() => URL.revokeObjectURL(href), 10_000);
+}
+
+function artifactList(artifacts: Artifact[]): HTMLElement {
+  if (!artifacts.length) return h("p", { class: "hint" }, "No artifacts.");
+  return table(["Kind", "File", "Version", "Size", "Created", ""], artifacts.map((a) => {
+    const button = h("button", { type: "button" }, "Download");
+    button.addEventListener("click", () => void download(a).catch((e) => button.replaceWith(
+      notice("error", (e as Error).message))));
+    return [a.kind, a.filename, a.model_version ? `v${a.model_version}` : "-",
+            `${(a.size_bytes / 1024).toFixed(1)} KiB`, fmtDate(a.created_at), button];
+  }), { id: "artifact-table" });
+}
+
+export async function materialPage(root: HTMLElement, params: Params, query: URLSearchParams): Promise<void> {
+  root.append(h("p", { class: "hint" }, "Loading..."));
+  let material: MaterialDetail;
+  let model: FittedModel | null;
+  try {
+    material = await get<MaterialDetail>(`/materials/${encodeURIComponent(params.id)}`);
+    const wanted = Number(query.get("version"));
+    model = wanted && wanted !== material.latest_model?.version
+      ? await get<FittedModel>(`/materials/${material.id}/models/${wanted}`) : material.latest_model;
+  } catch (error) {
+    root.replaceChildren(link("/materials", "All materials"), notice("error", describe(error, "cannot load")));
+    return;
+  }
+  const versions = material.versions.length > 1 ? h("nav", { id: "versions", class: "pager" }, "Versions: ",
+    ...material.versions.map((v) => v.version === model?.version ? h("strong", {}, `v${v.version}`)
+      : link(`/materials/${material.id}?version=${v.version}`, `v${v.version}`))) : null;
+  const head = h("section", { id: "material-head" },
+    h("p", {}, link("/materials", "All materials")),
+    h("h1", { id: "material-name" }, material.name),
+    definitions([
+      ["Paint code", material.paint_code ?? "-"], ["Manufacturer", material.manufacturer ?? "-"],
+      ["Tags", material.tags.join(", ") || "-"], ["Created", fmtDate(material.created_at)],
+      ["Model", model ? `version ${model.version} of ${material.versions.length}, fitted ${fmtDate(model.created_at)}`
+        : "not fitted yet"],
+    ]),
+    material.notes ? h("p", { class: "notes" }, material.notes) : null, versions);
+  const parts: HTMLElement[] = [head];
+  if (model) {
+    const fit = fitOf(model.parameters, model.diagnostics);
+    parts.push(qualityReport(fit, model), diagnosticPlots(fit));
+  } else {
+    parts.push(notice("info", "No fitted model yet: it appears here when the pipeline has fitted a measurement."));
+  }
+  parts.push(h("section", { id: "artifacts" }, h("h2", {}, "Artifacts"), artifactList(material.artifacts)));
+  root.replaceChildren(...parts);
+}

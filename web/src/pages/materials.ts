@@ -1,0 +1,68 @@
+// The material list with search: text, tag, paint code, manufacturer (GET /api/v1/materials), paginated.
+
+import { describe, get, type Material, type Page } from "../api";
+import { fmtDate, h, link, notice, table } from "../dom";
+import { navigate, type Params } from "../router";
+
+const PAGE_SIZE = 25;
+const FILTERS = ["q", "tag", "paint_code", "manufacturer"] as const;
+
+export async function materialsPage(root: HTMLElement, _params: Params, query: URLSearchParams): Promise<void> {
+  const offset = Math.max(0, Number(query.get("offset")) || 0);
+  const inputs = {
+    q: h("input", { id: "search-q", name: "q", type: "search", placeholder: "name or notes", value: query.get("q") }),
+    tag: h("input", { id: "search-tag", name: "tag", placeholder: "tags, comma-separated",
+                      value: query.getAll("tag").join(", ") }),
+    paint_code: h("input", { id: "search-paint-code", name: "paint_code", placeholder: "paint code",
+                             value: query.get("paint_code") }),
+    manufacturer: h("input", { id: "search-manufacturer", name: "manufacturer", placeholder: "manufacturer",
+                               value: query.get("manufacturer") }),
+  };
+  const form = h("form", { id: "material-search", class: "filters", role: "search" },
+    ...FILTERS.map((name) => inputs[name]), h("button", { type: "submit" }, "Search"));
+  form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    const next = new URLSearchParams();
+    for (const name of FILTERS) {
+      const value = inputs[name].value.trim();
+      if (!value) continue;
+      if (name === "tag") value.split(",").map((t) => t.trim()).filter(Boolean).forEach((t) => next.append("tag", t));
+      else next.set(name, value);
+    }
+    navigate(`/materials${next.size ? `?${next}` : ""}`);
+  });
+  const results = h("div", { id: "material-results" }, h("p", { class: "hint" }, "Loading..."));
+  root.append(h("h1", {}, "Materials"), form, results);
+
+  let page: Page<Material>;
+  try {
+    page = await get<Page<Material>>("/materials", {
+      q: query.get("q"), tag: query.getAll("tag"), paint_code: query.get("paint_code"),
+      manufacturer: query.get("manufacturer"), limit: PAGE_SIZE, offset,
+    });
+  } catch (error) {
+    results.replaceChildren(notice("error", describe(error, "cannot list materials")));
+    return;
+  }
+  if (page.items.length === 0) {
+    results.replaceChildren(notice("info", page.total ? "No materials on this page." : "No material matches."));
+    return;
+  }
+  const rows = page.items.map((m) => [
+    link(`/materials/${m.id}`, m.name), m.paint_code ?? "-", m.manufacturer ?? "-",
+    h("span", { class: "tags" }, ...m.tags.map((t) => h("span", { class: "tag" }, t))),
+    m.latest_version === null ? "not fitted" : `v${m.latest_version}`, fmtDate(m.created_at),
+  ]);
+  const pager = (label: string, to: number) => {
+    const next = new URLSearchParams(query);
+    next.set("offset", String(to));
+    return link(`/materials?${next}`, label);
+  };
+  results.replaceChildren(
+    h("p", { id: "material-count", class: "hint" },
+      `${page.total} material${page.total === 1 ? "" : "s"}; showing ${offset + 1}-${offset + page.items.length}`),
+    table(["Name", "Paint code", "Manufacturer", "Tags", "Model", "Created"], rows, { id: "material-table" }),
+    h("nav", { class: "pager" },
+      offset > 0 ? pager("Previous", Math.max(0, offset - PAGE_SIZE)) : null,
+      offset + page.items.length < page.total ? pager("Next", offset + PAGE_SIZE) : null));
+}

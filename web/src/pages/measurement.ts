@@ -1,0 +1,195 @@
+// A measurement, live: state, progress per loop and light, frames, faults, its jobs; pause, resume, abort.
+//
+// The stream: measurement:<id> replayed from its first event (so the grid is whole after a reload), and
+// rig:<id> live only (interlocks, the daemon's connection).
+
+import { describe, get, post } from "../api";
+import { fmtDate, h, link, notice, table } from "../dom";
+import type { Cleanup, Params } from "../router";
+import { can } from "../session";
+import { type StreamEvent, subscribe } from "../sse";
+import type { Measurement } from "./rigs";
+
+interface Job {
+  id: number;
+  kind: string;
+  state: string;
+  progress: number;
+  attempts: number;
+  error: string | null;
+}
+
+interface MeasurementDetail extends Measurement {
+  manifest: Record<string, unknown>;
+  jobs: Job[];
+}
+
+const ENDED = new Set(["completed", "failed", "aborted"]);
+const MAX_LOG = 200;
+
+/** Steps seen per (loop, light): frames and attempts of each; drawn as a loop x light grid. */
+class ProgressGrid {
+  readonly el = h("div", { id: "progress-grid", class: "grid" });
+  private readonly cells = new Map<string, { frames: number; attempts: number; fault: boolean }>();
+  private loops = new Set<number>();
+  private lights = new Set<number>();
+
+  step(data: Record<string, unknown>, fault: boolean): void {
+    const loop = Number(data.loop);
+    const light = Number(data.light);
+    if (!Number.isInteger(loop) || !Number.isInteger(light)) return;
+    const key = `${loop}:${light}`;
+    const cell = this.cells.get(key) ?? { frames: 0, attempts: 0, fault: false };
+    if (fault) cell.fault = true;
+    else Object.assign(cell, { frames: Number(data.frames) || 0, attempts: Number(data.attempts) || 1, fault: false });
+    this.cells.set(key, cell);
+    this.loops.add(loop);
+    this.lights.add(light);
+  }
+
+  draw(): void {
+    const lights = [...this.lights].sort((a, b) => a - b);
+    const rows = [...this.loops].sort((a, b) => a - b).map((loop) => h("tr", {}, h("th", {}, `loop ${loop}`),
+      ...lights.map((light) => {
+        const cell = this.cells.get(`${loop}:${light}`);
+        const cls = !cell ? "cell" : cell.fault ? "cell fault" : cell.frames ? "cell done" : "cell";
+        return h("td", { class: cls, title: cell ? `loop ${loop}, light ${light}: ${cell.frames} frames, ` +
+                                                   `${cell.attempts} attempt(s)${cell.fault ? ", fault" : ""}` : "" });
+      })));
+    this.el.replaceChildren(lights.length ? h("table", {},
+      h("thead", {}, h("tr", {}, h("th", {}, ""), ...lights.map((l) => h("th", {}, String(l))))),
+      h("tbody", {}, ...rows)) : h("p", { class: "hint" }, "No step captured yet."));
+  }
+
+  get doneSteps(): number {
+    return [...this.cells.values()].filter((c) => c.frames > 0).length;
+  }
+
+  get frames(): number {
+    return [...this.cells.values()].reduce((sum, c) => sum + c.frames, 0);
+  }
+}
+
+function describeEvent(event: StreamEvent): string {
+  const d = event.data;
+  if (event.type === "job") return `job ${d.job_id} (${d.kind}): ${d.state}${d.message ? ` - ${d.message}` : ""}`;
+  const what = String(d.event ?? event.type);
+  if (what === "progress") return `step ${d.key ?? d.step}: ${d.frames} frames (${d.done}/${d.total})`;
+  if (what === "fault") return `FAULT at step ${d.key ?? d.step}: ${d.problem}`;
+  if (what === "state") return `rig ${d.state}${d.reason ? ` (${d.reason})` : ""}${d.message ? `: ${d.message}` : ""}`;
+  if (what === "connection") return `daemon ${d.state}${d.message ? `: ${d.message}` : ""}`;
+  return `${what}: ${JSON.stringify(d)}`;
+}
+
+export async function measurementPage(root: HTMLElement, params: Params): Promise<Cleanup | void> {
+  const id = encodeURIComponent(params.id);
+  let m: MeasurementDetail;
+  try {
+    m = await get<MeasurementDetail>(`/measurements/${id}`);
+  } catch (error) {
+    root.append(link("/rigs", "Rigs"), notice("error", describe(error, "cannot load the measurement")));
+    return;
+  }
+  const state = h("p", { id: "measurement-state", class: "status" });
+  const bar = h("progress", { id: "measurement-progress", max: 1, value: m.progress });
+  const counts = h("p", { id: "measurement-counts", class: "hint" });
+  const interlock = h("p", { id: "measurement-interlock" });
+  const faults = h("ul", { id: "measurement-faults", class: "warnings" });
+  const log = h("ol", { id: "measurement-log", class: "log" });
+  const jobs = h("div", { id: "measurement-jobs" });
+  const live = h("p", { id: "measurement-live", class: "hint" });
+  const message = h("div", {});
+  const grid = new ProgressGrid();
+  const controls = h("div", { id: "measurement-controls", class: "buttons" });
+
+  function control(command: "pause" | "resume" | "abort"): HTMLButtonElement {
+    const button = h("button", { type: "button", id: `measurement-${command}` }, command);
+    button.addEventListener("click", async () => {
+      if (command === "abort" && !confirm("Abort this measurement? The captured steps are kept.")) return;
+      button.disabled = true;
+      try {
+        const reply = await post<{ measurement: Measurement }>(`/measurements/${id}/${command}`);
+        Object.assign(m, reply.measurement);
+        message.replaceChildren(notice("info", `${command} sent; it takes effect at the next step boundary`));
+        draw();
+      } catch (error) {
+        message.replaceChildren(notice("error", describe(error, `${command} failed`)));
+      } finally {
+        button.disabled = false;
+      }
+    });
+    return button;
+  }
+
+  function draw(): void {
+    state.className = `status state-${m.state}`;
+    state.replaceChildren(`${m.state}`, m.error ? ` - ${m.error}` : "");
+    bar.value = m.progress;
+    counts.replaceChildren(`${Math.round(100 * m.progress)}% of the steps; ${grid.doneSteps} steps and ` +
+      `${grid.frames} frames seen live`);
+    const allowed = ENDED.has(m.state) || !can("rig:control") ? [] :
+      m.state === "paused" ? ["resume", "abort"] : m.state === "processing" ? [] : ["pause", "abort"];
+    controls.replaceChildren(...allowed.map((c) => control(c as "pause" | "resume" | "abort")));
+    jobs.replaceChildren(m.jobs.length ? table(["Job", "Stage", "State", "Progress", "Attempts", "Error"],
+      m.jobs.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), j.kind, j.state, `${Math.round(100 * j.progress)}%`,
+                         String(j.attempts), j.error ?? ""]), { id: "measurement-job-table" })
+      : h("p", { class: "hint" }, "No processing job yet (they start when the capture is complete)."));
+    grid.draw();
+  }
+
+  root.append(h("p", {}, link(m.rig_id ? `/rigs/${m.rig_id}` : "/rigs", "Back to the rig")),
+    h("h1", {}, `Measurement #${m.id}`),
+    h("p", {}, "Material ", link(`/materials/${m.material_id}`, `#${m.material_id}`),
+      `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
+    h("section", { class: "card" }, state, bar, counts, interlock, controls, message, live),
+    h("h2", {}, "Progress per loop and light"), grid.el,
+    h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log);
+  draw();
+
+  let refetch: ReturnType<typeof setTimeout> | null = null;
+  const reload = () => {
+    refetch ??= setTimeout(async () => {
+      refetch = null;
+      try {
+        m = await get<MeasurementDetail>(`/measurements/${id}`);
+        draw();
+      } catch (error) {
+        message.replaceChildren(notice("error", describe(error, "cannot refresh")));
+      }
+    }, 300);
+  };
+
+  function onEvent(event: StreamEvent): void {
+    const d = event.data;
+    const what = String(d.event ?? event.type);
+    if (String(d.channel ?? "").startsWith("rig:")) {  // the rig's own channel: interlocks and connection only
+      if (what === "state") {
+        interlock.replaceChildren(d.state === "suspended" ? notice("error", `Suspended: ${d.reason ?? "interlock"}`)
+          : "");
+      } else if (what === "connection" && d.state === "unreachable") {
+        interlock.replaceChildren(notice("error", `The rig daemon is unreachable: ${d.message ?? ""}`));
+      }
+      return;
+    }
+    if (what === "progress") grid.step(d, false);
+    if (what === "fault") {
+      grid.step(d, true);
+      faults.append(h("li", {}, describeEvent(event)));
+    }
+    if (typeof d.done === "number" && typeof d.total === "number" && d.total > 0 && event.type !== "job") {
+      m.progress = Math.max(m.progress, Math.min(1, d.done / d.total));
+    }
+    log.prepend(h("li", {}, describeEvent(event)));
+    while (log.children.length > MAX_LOG) log.lastElementChild!.remove();
+    if (what === "state" || event.type === "job") reload();
+    draw();
+  }
+
+  const status = (s: string) => live.replaceChildren(s === "live" ? "following live" : s);
+  const streams = [subscribe([`measurement:${m.id}`], { onEvent, onStatus: status }, 0)];
+  if (m.rig_id) streams.push(subscribe([`rig:${m.rig_id}`], { onEvent }));
+  return () => {
+    streams.forEach((s) => s.close());
+    if (refetch) clearTimeout(refetch);
+  };
+}
