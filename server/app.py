@@ -23,6 +23,7 @@ from server.errors import install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
 from server.materials.routes import router as materials_router
+from server.schedules.routes import router as schedules_router
 from server.settings import Settings, get_settings
 from server.web import mount_dashboard
 
@@ -71,7 +72,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.blobs = BlobStore(settings.blob_path)
     install_handlers(app)
 
-    for router in (health_router, materials_router, artifacts_router, events_router):
+    for router in (health_router, materials_router, artifacts_router, events_router, schedules_router):
         app.include_router(router, prefix=API_PREFIX)
     mount_dashboard(app)  # last: the API routes above are matched first
     return app

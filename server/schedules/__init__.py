@@ -1,0 +1,1 @@
+"""Scheduled batch reprocessing: schedules (cron, stage, material filter), their runs and reports."""

@@ -1,0 +1,158 @@
+"""Request and response bodies of schedules and their runs (Base / Create / Update / Public)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any
+
+from packaging.version import InvalidVersion, Version
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+
+from server.materials.schemas import Tag, Text
+from server.models import Schedule, ScheduleRun
+from server.schedules.cron import CronError, validate_cron
+
+# The stages a schedule can re-run; workers/scheduler.py has one entry per name (STAGES).
+STAGE_NAMES = ("fit",)
+MAX_ID = 2**31 - 1
+
+
+def _cron(value: str) -> str:
+    try:
+        return validate_cron(value)
+    except CronError as error:
+        raise ValueError(str(error)) from None
+
+
+def _stage(value: str) -> str:
+    if value not in STAGE_NAMES:
+        raise ValueError(f"unknown stage {value!r}; valid stages: {', '.join(STAGE_NAMES)}")
+    return value
+
+
+def _pep440(value: str) -> str:
+    try:
+        Version(value)
+    except InvalidVersion:
+        raise ValueError(f"{value!r} is not a version number (PEP 440, e.g. 0.2.0)") from None
+    return value
+
+
+Cron = Annotated[str, StringConstraints(min_length=1, max_length=100), AfterValidator(_cron)]
+Stage = Annotated[str, StringConstraints(min_length=1, max_length=32), AfterValidator(_stage)]
+PipelineVersion = Annotated[str, StringConstraints(min_length=1, max_length=64), AfterValidator(_pep440)]
+
+
+class MaterialFilter(BaseModel):
+    """Which materials a run re-processes: all of the given conditions hold (an empty filter: every material)."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"pipeline_version_below": "0.2.0"}, {"tags": ["metallic"], "paint_code": "LY7W"}]})
+
+    material_ids: list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None = Field(
+        default=None, max_length=10000, description="only these materials")
+    tags: list[Tag] = Field(default_factory=list, max_length=20, description="has every one of these tags")
+    paint_code: Text | None = Field(default=None, min_length=1, max_length=64, description="exact, any case")
+    manufacturer: Text | None = Field(default=None, min_length=1, max_length=200, description="exact, any case")
+    q: Text | None = Field(default=None, min_length=1, max_length=200, description="text in the name or notes")
+    pipeline_version_below: PipelineVersion | None = Field(
+        default=None, description="the latest fitted model was made by an older pipeline (PEP 440 order); "
+                                  "materials without a model match too")
+    fit_error_above: float | None = Field(default=None, ge=0, le=1e6,
+                                          description="the latest model's fit error is above this")
+
+    def as_json(self) -> dict[str, Any]:
+        return self.model_dump(mode="json", exclude_defaults=True)
+
+
+class ScheduleBase(BaseModel):
+    name: Text = Field(min_length=1, max_length=100, description="unique")
+    cron: Cron = Field(description="five-field cron expression or @daily-style nickname, in UTC")
+    stage: Stage = Field(default="fit", description=f"the stage to re-run: {', '.join(STAGE_NAMES)}")
+    filter: MaterialFilter = Field(default_factory=MaterialFilter)
+    enabled: bool = True
+
+
+class ScheduleCreate(ScheduleBase):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "name": "nightly re-fit of old pipelines", "cron": "0 3 * * *", "stage": "fit",
+        "filter": {"pipeline_version_below": "0.2.0"}, "enabled": True}]})
+
+
+class ScheduleUpdate(BaseModel):
+    """The fields to change; the others stay as they are."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"enabled": False}]})
+
+    name: Text | None = Field(default=None, min_length=1, max_length=100)
+    cron: Cron | None = None
+    stage: Stage | None = None
+    filter: MaterialFilter | None = None
+    enabled: bool | None = None
+
+
+class SchedulePublic(ScheduleBase):
+    id: int
+    created_at: dt.datetime
+    last_run_at: dt.datetime | None = Field(description="when it last started a run")
+    next_run_at: dt.datetime | None = Field(description="when it runs next (null while disabled)")
+
+    @classmethod
+    def from_row(cls, row: Schedule) -> SchedulePublic:
+        return cls(id=row.id, name=row.name, cron=row.cron, stage=row.stage,
+                   filter=MaterialFilter.model_validate(row.filter or {}), enabled=row.enabled,
+                   created_at=row.created_at, last_run_at=row.last_run_at, next_run_at=row.next_run_at)
+
+
+RUN_STATES = "queued | running | succeeded | partial (some materials failed) | failed"
+
+
+class ScheduleRunSummary(BaseModel):
+    id: int
+    schedule_id: int | None = Field(description="null for a one-off run (paintlab reprocess) or a deleted schedule")
+    stage: str
+    filter: dict[str, Any]
+    state: str = Field(description=RUN_STATES)
+    started_at: dt.datetime
+    finished_at: dt.datetime | None
+    summary: dict[str, int] = Field(description="how many materials matched, got a new version, stayed the same, "
+                                                "failed")
+
+    @classmethod
+    def from_row(cls, row: ScheduleRun) -> ScheduleRunSummary:
+        return cls(id=row.id, schedule_id=row.schedule_id, stage=row.stage, filter=row.filter or {},
+                   state=row.state, started_at=row.started_at, finished_at=row.finished_at,
+                   summary=(row.report or {}).get("summary", {}))
+
+
+class ScheduleRunPage(BaseModel):
+    items: list[ScheduleRunSummary]
+    total: int = Field(description="how many runs the schedule has, over all pages")
+    limit: int
+    offset: int
+
+
+class MaterialChange(BaseModel):
+    """What a run did to one material."""
+
+    material_id: int
+    name: str
+    outcome: str = Field(description="refitted | unchanged | failed | skipped")
+    job_id: int | None
+    job_state: str | None
+    before: dict[str, Any] | None = Field(description="version, pipeline_version, fit_error before the run")
+    after: dict[str, Any] | None = Field(description="the same after the run")
+    change: str = Field(description="what changed, in words")
+    error: str | None = None
+
+
+class ScheduleRunPublic(ScheduleRunSummary):
+    materials: list[MaterialChange] = Field(description="per material: version and fit error before and after")
+    error: str | None = Field(default=None, description="why the run as a whole failed")
+
+    @classmethod
+    def from_row(cls, row: ScheduleRun) -> ScheduleRunPublic:
+        report = row.report or {}
+        return cls(**ScheduleRunSummary.from_row(row).model_dump(),
+                   materials=[MaterialChange.model_validate(m) for m in report.get("materials", [])],
+                   error=report.get("error"))

@@ -1,0 +1,175 @@
+"""Service functions of schedules and runs (keyword-only, the session first), and the material filter.
+
+A schedule's ``next_run_at`` is set whenever its cron or ``enabled`` changes (null while
+disabled); the scheduler process (``workers/scheduler.py``) claims a due schedule by moving
+``next_run_at`` on with a conditional UPDATE, so two schedulers never start it twice.
+"Run now" queues a run row that a scheduler picks up: numerical work never runs in a request.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Any
+
+from packaging.version import InvalidVersion, Version
+from sqlalchemy import exists, func, or_, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.db import utcnow
+from server.errors import ApiError
+from server.events.bus import publish
+from server.models import FittedModel, Material, MaterialTag, Schedule, ScheduleRun
+from server.schedules.cron import next_time
+from server.schedules.schemas import MaterialFilter, ScheduleCreate, ScheduleUpdate
+
+CHANNEL = "schedules"
+
+
+def _next_run(cron: str, enabled: bool, now: dt.datetime | None) -> dt.datetime | None:
+    return next_time(cron, now=now) if enabled else None
+
+
+def _commit_named(session: Session, name: str) -> None:
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        raise ApiError(409, f"there is already a schedule named {name!r}") from None
+
+
+def create_schedule(session: Session, *, data: ScheduleCreate, now: dt.datetime | None = None) -> Schedule:
+    row = Schedule(name=data.name, cron=data.cron, stage=data.stage, filter=data.filter.as_json(),
+                   enabled=data.enabled, next_run_at=_next_run(data.cron, data.enabled, now))
+    session.add(row)
+    _commit_named(session, data.name)
+    return row
+
+
+def update_schedule(session: Session, *, schedule: Schedule, data: ScheduleUpdate,
+                    now: dt.datetime | None = None) -> Schedule:
+    changes = data.model_dump(exclude_unset=True)
+    for field in ("name", "cron", "stage", "enabled"):
+        if changes.get(field) is not None:
+            setattr(schedule, field, changes[field])
+    if data.filter is not None:
+        schedule.filter = data.filter.as_json()
+    if {"cron", "enabled"} & set(changes):
+        schedule.next_run_at = _next_run(schedule.cron, schedule.enabled, now)
+    _commit_named(session, schedule.name)
+    return schedule
+
+
+def delete_schedule(session: Session, *, schedule: Schedule) -> None:
+    """Delete a schedule; its runs stay, with ``schedule_id`` null."""
+    session.delete(schedule)
+    session.commit()
+
+
+def list_schedules(session: Session) -> list[Schedule]:
+    return list(session.scalars(select(Schedule).order_by(Schedule.id)))
+
+
+def get_schedule(session: Session, *, schedule_id: int) -> Schedule:
+    row = session.get(Schedule, schedule_id)
+    if row is None:
+        raise ApiError(404, f"no schedule with id {schedule_id}")
+    return row
+
+
+def list_runs(session: Session, *, schedule_id: int, limit: int = 50,
+              offset: int = 0) -> tuple[list[ScheduleRun], int]:
+    """A schedule's runs, newest first, and how many there are."""
+    where = ScheduleRun.schedule_id == schedule_id
+    total = session.scalar(select(func.count(ScheduleRun.id)).where(where)) or 0
+    rows = session.scalars(select(ScheduleRun).where(where).order_by(ScheduleRun.id.desc())
+                           .limit(limit).offset(offset))
+    return list(rows), total
+
+
+def get_run(session: Session, *, run_id: int) -> ScheduleRun:
+    row = session.get(ScheduleRun, run_id)
+    if row is None:
+        raise ApiError(404, f"no schedule run with id {run_id}")
+    return row
+
+
+def queue_run(session: Session, *, schedule: Schedule) -> ScheduleRun:
+    """A queued run of ``schedule``, for a scheduler process to pick up ("run now")."""
+    run = ScheduleRun(schedule_id=schedule.id, stage=schedule.stage, filter=dict(schedule.filter or {}),
+                      state="queued", report={}, started_at=utcnow())
+    session.add(run)
+    session.flush()
+    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": "queued"})
+    session.commit()
+    return run
+
+
+# ------------------------------------------------------------------ which materials a run re-processes
+
+
+def fit_error(model: FittedModel | None) -> float | None:
+    """The fit error a model reports (relative, the paper's eq. 7 normalised), if it reports one.
+
+    Read from ``diagnostics``: ``fit_error``, else ``relative_rms``, else the error of the
+    chosen lobe count in ``lobe_errors`` (as ``paintlab fit`` writes it).
+    """
+    if model is None:
+        return None
+    for source in (model.diagnostics or {}, model.parameters or {}):
+        for key in ("fit_error", "relative_rms"):
+            value = source.get(key)
+            if isinstance(value, int | float) and math.isfinite(value):
+                return float(value)
+        errors, count = source.get("lobe_errors"), source.get("lobe_count")
+        if isinstance(errors, dict) and count is not None:
+            value = errors.get(str(count))
+            if isinstance(value, int | float) and math.isfinite(value):
+                return float(value)
+    return None
+
+
+def _older(pipeline_version: str, below: str) -> bool:
+    try:
+        return Version(pipeline_version) < Version(below)
+    except InvalidVersion:
+        return pipeline_version < below
+
+
+def latest_model(session: Session, *, material_id: int) -> FittedModel | None:
+    return session.scalar(select(FittedModel).where(FittedModel.material_id == material_id)
+                          .order_by(FittedModel.version.desc()).limit(1))
+
+
+def select_materials(session: Session, *, filter: MaterialFilter | dict[str, Any]) -> list[Material]:
+    """The materials matching every condition of ``filter``, oldest first."""
+    spec = filter if isinstance(filter, MaterialFilter) else MaterialFilter.model_validate(filter)
+    query = select(Material).order_by(Material.id)
+    if spec.material_ids is not None:
+        query = query.where(Material.id.in_(spec.material_ids))
+    for tag in dict.fromkeys(spec.tags):
+        query = query.where(exists().where(MaterialTag.material_id == Material.id, MaterialTag.tag == tag))
+    if spec.paint_code:
+        query = query.where(func.lower(Material.paint_code) == spec.paint_code.lower())
+    if spec.manufacturer:
+        query = query.where(func.lower(Material.manufacturer) == spec.manufacturer.lower())
+    if spec.q:
+        needle = spec.q.lower()
+        query = query.where(or_(func.lower(Material.name).contains(needle, autoescape=True),
+                                func.lower(Material.notes).contains(needle, autoescape=True)))
+    materials = list(session.scalars(query))
+    if spec.pipeline_version_below is None and spec.fit_error_above is None:
+        return materials
+    selected = []
+    for material in materials:
+        model = latest_model(session, material_id=material.id)
+        if spec.pipeline_version_below is not None and model is not None \
+                and not _older(model.pipeline_version, spec.pipeline_version_below):
+            continue
+        if spec.fit_error_above is not None:
+            error = fit_error(model)
+            if error is None or error <= spec.fit_error_above:
+                continue
+        selected.append(material)
+    return selected

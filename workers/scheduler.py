@@ -1,0 +1,311 @@
+"""Scheduled batch reprocessing: run a stage for every material a filter selects, and report what changed.
+
+:func:`run_schedule` selects the materials, submits the stage's job for each (the ``fit``
+stage: :func:`workers.pipeline.refit`, a new fitted-model version), waits for the jobs on
+the workers, and writes the run's report: per material the version, pipeline version and
+fit error before and after, and what changed. A job's key is its inputs, so a material
+whose inputs were fitted already is reported unchanged, with no new version.
+
+:func:`serve` is ``paintlab scheduler``: it claims due schedules and queued runs ("run
+now" from the API) and runs them. Claims are conditional UPDATEs (a due schedule's
+``next_run_at`` moves on only if it still has the value read; a queued run turns
+``running`` only if it is still queued), so two schedulers never start the same run twice.
+It also prunes old live events (``PAINTLAB_EVENTS_RETENTION_DAYS``).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from server.db import utcnow
+from server.events.bus import prune_events, publish
+from server.events.settings import EventSettings
+from server.models import FittedModel, Job, Schedule, ScheduleRun
+from server.schedules.cron import next_time
+from server.schedules.schemas import STAGE_NAMES, MaterialFilter
+from server.schedules.service import CHANNEL, fit_error, latest_model, select_materials
+
+log = logging.getLogger("paintlab.scheduler")
+
+FINAL_STATES = ("succeeded", "failed", "cancelled")
+DEFAULT_WAIT_S = 24 * 3600.0
+PRUNE_EVERY_S = 3600.0
+
+
+class SchedulerError(ValueError):
+    """A run that cannot start: unknown schedule or stage, a bad filter."""
+
+
+# ------------------------------------------------------------------ stages
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A stage a schedule can re-run: ``submit(session, material_id) -> Job`` (idempotent, commits)."""
+
+    name: str
+    submit: Callable[[Session, int], Job]
+    description: str
+
+
+def _refit(session: Session, material_id: int) -> Job:
+    from workers import pipeline  # imported when used: it loads the science stack
+
+    return pipeline.refit(session, material_id)
+
+
+STAGES: dict[str, Stage] = {
+    "fit": Stage("fit", _refit, "re-fit the model to the material's latest bundle: a new fitted-model version"),
+}
+assert set(STAGES) == set(STAGE_NAMES), "server.schedules.schemas.STAGE_NAMES lists the stages of STAGES"
+
+
+def get_stage(name: str) -> Stage:
+    if name not in STAGES:
+        raise SchedulerError(f"unknown stage {name!r}; valid stages: {', '.join(STAGES)}")
+    return STAGES[name]
+
+
+# ------------------------------------------------------------------ one run
+
+
+def snapshot(model: FittedModel | None) -> dict[str, Any] | None:
+    """What the report keeps of a material's latest model."""
+    if model is None:
+        return None
+    return {"version": model.version, "fitted_model_id": model.id, "pipeline_version": model.pipeline_version,
+            "fit_error": fit_error(model)}
+
+
+def describe_change(before: dict | None, after: dict | None) -> str:
+    """In words: the version, pipeline and fit error before and after."""
+    if after is None:
+        return "no fitted model"
+    if before is None:
+        error = f", fit error {after['fit_error']:.4g}" if after["fit_error"] is not None else ""
+        return f"first version {after['version']} (pipeline {after['pipeline_version']}){error}"
+    if after["version"] == before["version"]:
+        return f"unchanged: still version {after['version']}"
+    parts = [f"version {before['version']} -> {after['version']}"]
+    if before["pipeline_version"] != after["pipeline_version"]:
+        parts.append(f"pipeline {before['pipeline_version']} -> {after['pipeline_version']}")
+    b, a = before["fit_error"], after["fit_error"]
+    if b is not None and a is not None:
+        relative = f" ({(a - b) / b * 100:+.1f}%)" if b > 0 else ""
+        parts.append(f"fit error {b:.4g} -> {a:.4g}{relative}")
+    return "; ".join(parts)
+
+
+def _resolve(session: Session, target, stage: str | None) -> tuple[int | None, str, dict[str, Any]]:
+    """(schedule id, stage, filter) of a schedule (row or id) or a one-off filter."""
+    if isinstance(target, Schedule | int) and not isinstance(target, bool):
+        schedule_id = target.id if isinstance(target, Schedule) else target
+        schedule = session.get(Schedule, schedule_id)
+        if schedule is None:
+            raise SchedulerError(f"no schedule with id {schedule_id}")
+        return schedule.id, stage or schedule.stage, dict(schedule.filter or {})
+    spec = target if isinstance(target, MaterialFilter) else MaterialFilter.model_validate(target or {})
+    return None, stage or "fit", spec.as_json()
+
+
+def _publish_run(session: Session, run: ScheduleRun, **extra: Any) -> None:
+    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": run.schedule_id, "state": run.state,
+                                      **extra})
+
+
+def run_schedule(session_factory: sessionmaker[Session], schedule_or_filter: Schedule | int | dict | MaterialFilter,
+                 *, stage: str | None = None, run_id: int | None = None, wait_s: float = DEFAULT_WAIT_S,
+                 poll_s: float = 0.5, stop: threading.Event | None = None) -> ScheduleRun:
+    """Run a schedule (or a one-off filter, with ``stage``) now, wait for its jobs, and return the finished run.
+
+    ``run_id``: a run row already claimed by :func:`claim_queued_runs` (else a new row is
+    made). The run ends ``succeeded`` (every matched material re-ran or was already current),
+    ``partial`` (some failed), or ``failed`` (all failed, or the run itself could not go on:
+    its report's ``error`` says why). Jobs still unfinished after ``wait_s``, or when
+    ``stop`` is set, are reported failed here; they go on on the workers.
+    """
+    with session_factory() as session:
+        if run_id is None:
+            schedule_id, stage_name, filter_json = _resolve(session, schedule_or_filter, stage)
+            get_stage(stage_name)
+            run = ScheduleRun(schedule_id=schedule_id, stage=stage_name, filter=filter_json, state="running",
+                              report={}, started_at=utcnow())
+            session.add(run)
+            session.flush()
+        else:
+            run = session.get(ScheduleRun, run_id)
+            if run is None:
+                raise SchedulerError(f"no schedule run with id {run_id}")
+        _publish_run(session, run)
+        session.commit()
+        try:
+            materials = _start_jobs(session, run)
+            _wait(session, materials, wait_s=wait_s, poll_s=poll_s, stop=stop)
+            _finish(session, run, materials)
+        except Exception as error:  # noqa: BLE001 - the run records why it failed, then the caller sees it
+            session.rollback()
+            log.exception("schedule run %s failed", run.id)
+            run.state, run.finished_at = "failed", utcnow()
+            run.report = {**(run.report or {}), "error": f"{type(error).__name__}: {error}"}
+            _publish_run(session, run, error=str(error))
+            session.commit()
+        return run
+
+
+def _start_jobs(session: Session, run: ScheduleRun) -> list[dict[str, Any]]:
+    stage = get_stage(run.stage)
+    entries = []
+    for material in select_materials(session, filter=run.filter or {}):
+        entry: dict[str, Any] = {"material_id": material.id, "name": material.name, "job_id": None,
+                                 "job_state": None, "before": snapshot(latest_model(session, material_id=material.id)),
+                                 "after": None, "outcome": "skipped", "change": "", "error": None}
+        try:
+            job = stage.submit(session, material.id)
+        except ValueError as error:  # the queue's JobError: nothing to re-run from, or refused
+            session.rollback()
+            entry["error"] = str(error)
+            entry["change"] = f"skipped: {error}"
+        else:
+            entry["job_id"], entry["job_state"] = job.id, job.state
+        entries.append(entry)
+    run.report = {"materials": entries, "summary": {"matched": len(entries)}}
+    _publish_run(session, run, matched=len(entries))
+    session.commit()
+    return entries
+
+
+def _wait(session: Session, entries: list[dict[str, Any]], *, wait_s: float, poll_s: float,
+          stop: threading.Event | None) -> None:
+    job_ids = [e["job_id"] for e in entries if e["job_id"] is not None]
+    deadline = time.monotonic() + wait_s
+    while job_ids:
+        session.expire_all()
+        states = dict(session.execute(select(Job.id, Job.state).where(Job.id.in_(job_ids))).all())
+        session.rollback()  # end the read transaction: the workers' commits show on the next poll
+        for entry in entries:
+            if entry["job_id"] in states:
+                entry["job_state"] = states[entry["job_id"]]
+        if all(state in FINAL_STATES for state in states.values()) or time.monotonic() > deadline:
+            return
+        if stop is not None and stop.is_set():
+            return
+        time.sleep(poll_s)
+
+
+def _finish(session: Session, run: ScheduleRun, entries: list[dict[str, Any]]) -> None:
+    counts = {"matched": len(entries), "refitted": 0, "unchanged": 0, "failed": 0, "skipped": 0}
+    for entry in entries:
+        if entry["job_id"] is None:
+            entry["after"] = entry["before"]
+            counts["skipped"] += 1
+            continue
+        job = session.get(Job, entry["job_id"])
+        entry["after"] = snapshot(latest_model(session, material_id=entry["material_id"]))
+        if job.state == "succeeded":
+            changed = entry["after"] is not None and (entry["before"] is None
+                                                      or entry["after"]["version"] != entry["before"]["version"])
+            entry["outcome"] = "refitted" if changed else "unchanged"
+            entry["change"] = describe_change(entry["before"], entry["after"])
+            if not changed:
+                entry["change"] += f" (job {job.id} had fitted these inputs already)"
+        else:
+            entry["outcome"] = "failed"
+            entry["error"] = job.error or f"job {job.id} is still {job.state} (the run stopped waiting)"
+            entry["change"] = f"failed: {entry['error']}"
+        counts[entry["outcome"]] += 1
+    failed = counts["failed"]
+    run.state = "succeeded" if failed == 0 else ("failed" if failed == len(entries) else "partial")
+    run.report = {"materials": entries, "summary": counts}
+    run.finished_at = utcnow()
+    _publish_run(session, run, summary=counts)
+    session.commit()
+
+
+# ------------------------------------------------------------------ the scheduler process
+
+
+def due_schedules(session: Session, *, now: dt.datetime) -> list[tuple[int, dt.datetime]]:
+    """(id, next_run_at) of the enabled schedules due at ``now``."""
+    rows = session.execute(select(Schedule.id, Schedule.next_run_at)
+                           .where(Schedule.enabled.is_(True), Schedule.next_run_at <= now)
+                           .order_by(Schedule.next_run_at)).all()
+    session.rollback()
+    return [(row.id, row.next_run_at) for row in rows]
+
+
+def claim_schedule(session: Session, *, schedule_id: int, seen_next_run_at: dt.datetime,
+                   now: dt.datetime) -> bool:
+    """Move a due schedule's ``next_run_at`` on, if no one else has: True for the one scheduler that did."""
+    schedule = session.get(Schedule, schedule_id)
+    if schedule is None:
+        return False
+    following = next_time(schedule.cron, now=now)
+    session.rollback()
+    result = session.execute(update(Schedule)
+                             .where(Schedule.id == schedule_id, Schedule.next_run_at == seen_next_run_at,
+                                    Schedule.enabled.is_(True))
+                             .values(next_run_at=following, last_run_at=now))
+    session.commit()
+    return result.rowcount == 1
+
+
+def claim_queued_runs(session: Session) -> list[int]:
+    """The queued runs ("run now") this scheduler claimed, each turned ``running``."""
+    claimed = []
+    for run_id in list(session.scalars(select(ScheduleRun.id).where(ScheduleRun.state == "queued")
+                                       .order_by(ScheduleRun.id))):
+        result = session.execute(update(ScheduleRun).where(ScheduleRun.id == run_id, ScheduleRun.state == "queued")
+                                 .values(state="running", started_at=utcnow()))
+        session.commit()
+        if result.rowcount == 1:
+            claimed.append(run_id)
+    return claimed
+
+
+def tick(session_factory: sessionmaker[Session], *, now: dt.datetime | None = None,
+         stop: threading.Event | None = None, wait_s: float = DEFAULT_WAIT_S) -> list[ScheduleRun]:
+    """One pass of the scheduler: run what it claims (queued runs first, then due schedules)."""
+    now = now or utcnow()
+    runs = []
+    with session_factory() as session:
+        queued = claim_queued_runs(session)
+        due = [schedule_id for schedule_id, seen in due_schedules(session, now=now)
+               if claim_schedule(session, schedule_id=schedule_id, seen_next_run_at=seen, now=now)]
+    for run_id in queued:
+        runs.append(run_schedule(session_factory, None, run_id=run_id, stop=stop, wait_s=wait_s))
+    for schedule_id in due:
+        if stop is not None and stop.is_set():
+            break
+        log.info("schedule %s is due: running it", schedule_id)
+        runs.append(run_schedule(session_factory, schedule_id, stop=stop, wait_s=wait_s))
+    return runs
+
+
+def serve(session_factory: sessionmaker[Session], *, poll_s: float = 5.0, once: bool = False,
+          stop: threading.Event | None = None, events: EventSettings | None = None) -> int:
+    """``paintlab scheduler``: tick every ``poll_s`` until ``stop`` is set (or once); prune old events hourly."""
+    stop = stop or threading.Event()
+    retention = dt.timedelta(days=(events or EventSettings()).retention_days)
+    last_prune = -float("inf")
+    while not stop.is_set():
+        tick(session_factory, stop=stop)
+        if time.monotonic() - last_prune > PRUNE_EVERY_S:
+            with session_factory() as session:
+                pruned = prune_events(session, older_than=retention)
+            if pruned:
+                log.info("pruned %d events older than %s", pruned, retention)
+            last_prune = time.monotonic()
+        if once:
+            break
+        stop.wait(poll_s)
+    return 0
+
