@@ -14,15 +14,20 @@ from fastapi import FastAPI
 from sqlalchemy import Engine
 from sqlalchemy.exc import SQLAlchemyError
 
-from server import __version__
+from server import __version__, rig_monitor
 from server.artifacts.routes import router as artifacts_router
 from server.auth import SCOPES
 from server.blobs import BlobStore
+from server.calibrations.routes import router as calibrations_router
 from server.db import check_schema, make_engine, session_factory
 from server.errors import install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
+from server.jobs.routes import router as jobs_router
+from server.login import router as login_router
 from server.materials.routes import router as materials_router
+from server.measurements.routes import router as measurements_router
+from server.rigs.routes import router as rigs_router
 from server.schedules.routes import router as schedules_router
 from server.settings import Settings, get_settings
 from server.web import mount_dashboard
@@ -61,7 +66,8 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        yield
+        async with rig_monitor.lifespan(app):
+            yield
         app.state.engine.dispose()
 
     app = FastAPI(title="paintlab", version=__version__, description=DESCRIPTION, openapi_url="/openapi.json",
@@ -72,7 +78,8 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.blobs = BlobStore(settings.blob_path)
     install_handlers(app)
 
-    for router in (health_router, materials_router, artifacts_router, events_router, schedules_router):
+    for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
+                   calibrations_router, measurements_router, jobs_router, schedules_router):
         app.include_router(router, prefix=API_PREFIX)
     mount_dashboard(app)  # last: the API routes above are matched first
     return app

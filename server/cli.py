@@ -1,4 +1,4 @@
-"""``paintlab serve | db upgrade | db current | apikey create | apikey list | apikey revoke``.
+"""``paintlab serve | db upgrade | db current | apikey create | apikey list | apikey revoke | user create``.
 
 Heavy imports (FastAPI, SQLAlchemy, Alembic) happen inside the commands, so the other
 ``paintlab`` commands start as fast as before.
@@ -153,6 +153,46 @@ def _apikey_revoke(args) -> int:
     return 0
 
 
+def _read_password(args) -> str:
+    """The new password: one line of stdin with --password-stdin, else typed twice at a prompt."""
+    import getpass
+
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\r\n")
+    else:
+        if not sys.stdin.isatty():
+            raise ServerCommandError("no terminal to ask for a password on: pipe it in with --password-stdin")
+        password = getpass.getpass(f"password for {args.name}: ")
+        if getpass.getpass("again: ") != password:
+            raise ServerCommandError("the two passwords differ; nothing was changed")
+    if len(password) < 8:
+        raise ServerCommandError("a password is at least 8 characters")
+    return password
+
+
+def _user_create(args) -> int:
+    from sqlalchemy import select
+
+    from server.auth import AuthError, get_or_create_user, hash_password
+    from server.db import session_scope
+    from server.models import User
+
+    password = _read_password(args)
+    engine = _engine_checked(_settings())
+    try:
+        with session_scope(engine) as session:
+            if session.scalar(select(User).where(User.name == args.name)) is not None:
+                raise AuthError(f"user {args.name!r} exists already")
+            user = get_or_create_user(session, name=args.name, role=args.role)
+            user.password_hash = hash_password(password)
+    except AuthError as error:
+        raise ServerCommandError(str(error)) from None
+    finally:
+        engine.dispose()
+    print(f"user {args.name} created, role {args.role}; they log in at POST /api/v1/login (or the dashboard)")
+    return 0
+
+
 ROLES = ("viewer", "designer", "technician", "admin")  # server.auth.ROLES, repeated to keep imports light
 
 
@@ -184,3 +224,11 @@ def add_commands(sub) -> None:
     p = keys.add_parser("revoke", help="revoke a key by its prefix")
     p.add_argument("prefix")
     p.set_defaults(run=_apikey_revoke)
+
+    users = sub.add_parser("user", help="users who log in with a password (the dashboard)").add_subparsers(
+        dest="user_command", metavar="USER_COMMAND")
+    p = users.add_parser("create", help="create a user with a password (asked for twice, or --password-stdin)")
+    p.add_argument("name")
+    p.add_argument("--role", required=True, choices=ROLES)
+    p.add_argument("--password-stdin", action="store_true", help="read the password from the first line of stdin")
+    p.set_defaults(run=_user_create)

@@ -11,9 +11,10 @@ from collections.abc import Iterator
 from typing import Annotated
 
 from fastapi import Depends, Path, Request, Security
-from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security import APIKeyCookie, APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from server import sessions
 from server.auth import SCOPES, Principal, authenticate_key
 from server.blobs import BlobStore
 from server.errors import ApiError
@@ -43,13 +44,35 @@ _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="
 _bearer = HTTPBearer(auto_error=False, scheme_name="BearerKey",
                      description="the same API key as `Authorization: Bearer pl_<prefix>_<secret>`")
 
+_session_cookie = APIKeyCookie(name=sessions.COOKIE_NAME, auto_error=False, scheme_name="SessionCookie",
+                               description="the browser session set by `POST /api/v1/login`; requests that change "
+                                           f"something must also send `{sessions.CSRF_HEADER}`")
+
 _UNAUTHENTICATED = ("this route needs a credential: send an API key as 'Authorization: Bearer pl_...' or "
-                    "'X-API-Key: pl_...' (create one with `paintlab apikey create`)")
+                    "'X-API-Key: pl_...' (create one with `paintlab apikey create`), or log in (POST /api/v1/login)")
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 
-def authenticate(session: SessionDep, header_key: Annotated[str | None, Security(_api_key_header)] = None,
-                 bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None) -> Principal:
+def _from_cookie(request: Request, session: Session, token: str) -> Principal:
+    principal = sessions.read_session(session, request.app.state.settings.secret_key.get_secret_value(), token)
+    if principal is None:
+        raise ApiError(401, "the session has expired or ended: log in again (POST /api/v1/login)",
+                       headers={"WWW-Authenticate": "Bearer"})
+    if request.method not in SAFE_METHODS and not request.headers.get(sessions.CSRF_HEADER):
+        raise ApiError(403, f"a browser session must send the header {sessions.CSRF_HEADER} (e.g. "
+                            f"'{sessions.CSRF_HEADER}: paintlab') with {request.method} requests, against cross-site "
+                            f"request forgery; scripts should use an API key", code="csrf")
+    return principal
+
+
+def authenticate(request: Request, session: SessionDep,
+                 header_key: Annotated[str | None, Security(_api_key_header)] = None,
+                 bearer: Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)] = None,
+                 cookie: Annotated[str | None, Security(_session_cookie)] = None) -> Principal:
+    """The caller, by API key (header or bearer) or else by session cookie; 401 without either."""
     key = header_key or (bearer.credentials if bearer is not None else None)
+    if not key and cookie:
+        return _from_cookie(request, session, cookie)
     if not key:
         raise ApiError(401, _UNAUTHENTICATED, headers={"WWW-Authenticate": "Bearer"})
     principal = authenticate_key(session, key)

@@ -47,6 +47,8 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=64 * 2**30, gt=0, description="largest artifact upload accepted")
     db_connect_timeout_s: float = Field(default=5.0, gt=0)
     check_schema: bool = Field(default=True, description="refuse to start on a schema behind the migrations")
+    rig_monitor: bool = Field(default=False, description="watch every rig daemon: events, measurement state")
+    rig_timeout_s: float = Field(default=3.0, gt=0, description="how long a rig daemon has to answer a command")
 
     @field_validator("database_url")
     @classmethod

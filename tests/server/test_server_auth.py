@@ -3,26 +3,45 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import re
 
 import pytest
 from sqlalchemy import select
 
 from server import auth, db
-from server.models import ApiKey, User
+from server.models import ApiKey, Job, Measurement, User
 
-PUBLIC = {("get", "/api/v1/health")}
+PUBLIC = {("get", "/api/v1/health"), ("post", "/api/v1/login"), ("post", "/api/v1/logout")}
+RESPONSE_JSON = json.dumps({"format": "paintlab-response", "version": 1, "method": "debevec", "cameras": {
+    "c000": {"camera": "c000", "method": "debevec", "saturation_dn": 4095, "noise_dn": 2.0, "inverse": [[0.0]]}}})
+# Routes that ask a rig daemon: the seeded rig's daemon is down, so a caller who passed auth gets this clear 503.
+ASKS_THE_RIG = {("get", "/api/v1/rigs/{rig_id}/status")}
 
 
 @pytest.fixture
-def seeded(api, fit_body, sample_materials):
-    """A material with one fitted model and one artifact, so every path can name real ids."""
+def seeded(api, engine, fit_body, sample_materials):
+    """A material with one fitted model and one artifact, a rig (its daemon down) with a calibration, a failed
+    measurement and its failed job, so every path can name real ids."""
     headers = api.as_admin()
     material = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=headers).json()
     api.client.post(f"/api/v1/materials/{material['id']}/models", json=fit_body(), headers=headers)
     artifact = api.client.post(f"/api/v1/materials/{material['id']}/artifacts?kind=other", content=b"abc",
                                headers=headers).json()
-    return {"material_id": material["id"], "version": 1, "artifact_id": artifact["id"]}
+    rig = api.client.post("/api/v1/rigs", json={"name": "dome", "daemon_host": "127.0.0.1", "daemon_port": 9},
+                          headers=headers).json()
+    calibration = api.client.post(f"/api/v1/rigs/{rig['id']}/calibrations?kind=radiometric", content=RESPONSE_JSON,
+                                  headers=headers).json()
+    with db.session_scope(engine) as session:
+        measurement = Measurement(material_id=material["id"], rig_id=rig["id"], state="failed", error="test")
+        session.add(measurement)
+        session.flush()
+        job = Job(key="k" * 64, kind="fit", state="failed", measurement_id=measurement.id, error="test")
+        session.add(job)
+        session.flush()
+        ids = {"measurement_id": measurement.id, "job_id": job.id}
+    return {"material_id": material["id"], "version": 1, "artifact_id": artifact["id"], "rig_id": rig["id"],
+            "calibration_id": calibration["id"], **ids}
 
 
 def operations(api) -> list[tuple[str, str, list[str] | None]]:
@@ -32,11 +51,14 @@ def operations(api) -> list[tuple[str, str, list[str] | None]]:
 
 
 def call(api, method: str, path: str, ids: dict, headers: dict | None = None):
-    url = re.sub(r"\{(\w+)\}", lambda m: str(ids[m.group(1)]), path)
+    url = re.sub(r"\{(\w+)\}", lambda m: str(ids.get(m.group(1), 999999)), path)
     kwargs = {"headers": headers or {}}
     if path.endswith("/artifacts") and method == "post":
         url += "?kind=other"
         kwargs["content"] = b"payload"
+    elif path.endswith("/calibrations") and method == "post":
+        url += "?kind=radiometric"
+        kwargs["content"] = RESPONSE_JSON.encode()
     elif method in ("post", "put", "patch"):
         kwargs["json"] = {}
     return api.client.request(method.upper(), url, **kwargs)
@@ -77,7 +99,9 @@ def test_every_route_enforces_its_scope_for_every_role(api, seeded, role):
         response = call(api, method, path, seeded, api.headers(role))
         allowed = set(scopes or ()) <= auth.ROLE_SCOPES[role]
         where = f"{role}: {method.upper()} {path} -> {response.status_code} {response.text[:200]}"
-        if allowed:
+        if allowed and (method, path) in ASKS_THE_RIG:
+            assert response.status_code == 503 and response.json()["error"]["code"] == "rig_unreachable", where
+        elif allowed:
             assert response.status_code not in (401, 403) and response.status_code < 500, where
         else:
             assert response.status_code == 403, where

@@ -1,0 +1,1 @@
+"""Rig calibrations, geometric and radiometric: versioned per rig and kind, the one in force at a date."""

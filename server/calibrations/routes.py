@@ -1,0 +1,115 @@
+"""Routes of calibrations: upload and list under ``/api/v1/rigs/{id}/calibrations``, one by id, its file."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi.responses import FileResponse
+from starlette.concurrency import run_in_threadpool
+
+from server.calibrations import service
+from server.calibrations.schemas import CalibrationKind, CalibrationPublic
+from server.db import utcnow
+from server.deps import MAX_ID, BlobsDep, SessionDep, requires
+from server.errors import ApiError, error_responses
+from server.rigs.routes import RigDep
+
+router = APIRouter(tags=["calibrations"])
+
+READ = requires("materials:read")
+CONTROL = requires("rig:control")
+MAX_CALIBRATION_BYTES = 256 * 2**20  # 151 response curves of 3 x 4096 numbers are ~20 MB
+UPLOAD_BODY = {"requestBody": {"required": True, "description": "the calibration file itself: geometry.json "
+                                                                "(geometric) or response.json (radiometric)",
+                               "content": {"application/json": {"schema": {"type": "object"}, "example": {
+                                   "format": "paintlab-response", "version": 1, "method": "debevec",
+                                   "cameras": {"c000": {"camera": "c000", "method": "debevec",
+                                                        "saturation_dn": 4095, "noise_dn": 2.1,
+                                                        "inverse": [[0.0, 0.0, 0.0]]}}}}}}}
+
+
+def _utc(value: dt.datetime | None) -> dt.datetime | None:
+    """Query datetimes without an offset are taken as UTC."""
+    if value is None:
+        return None
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+
+
+@router.post("/rigs/{rig_id}/calibrations", status_code=201, summary="Upload a calibration as the next version",
+             description="The body is the file (geometry.json or response.json as `paintlab calibrate-*` writes it). "
+                         "It is checked, stored in the blob store, and its headline figures extracted into "
+                         "`summary`. It is in force from `valid_from` (default now) until a later version's.",
+             responses=error_responses(401, 403, 404, 413, 422, 507),
+             dependencies=CONTROL["dependencies"], openapi_extra={**CONTROL["openapi_extra"], **UPLOAD_BODY})
+async def upload_calibration(
+    request: Request,
+    rig: RigDep,
+    session: SessionDep,
+    blobs: BlobsDep,
+    response: Response,
+    kind: Annotated[CalibrationKind, Query(description="geometric or radiometric")],
+    valid_from: Annotated[dt.datetime | None, Query(description="in force from (ISO 8601; UTC if no offset); "
+                                                                "default now")] = None,
+    content_length: Annotated[int | None, Header(ge=0)] = None,
+) -> CalibrationPublic:
+    if content_length is not None and content_length > MAX_CALIBRATION_BYTES:
+        raise ApiError(413, f"the file is {content_length} bytes; a calibration is at most {MAX_CALIBRATION_BYTES}")
+    content = bytearray()
+    async for chunk in request.stream():
+        content += chunk
+        if len(content) > MAX_CALIBRATION_BYTES:
+            raise ApiError(413, f"a calibration file is at most {MAX_CALIBRATION_BYTES} bytes")
+    row = await run_in_threadpool(service.add_calibration, session, blobs=blobs, rig=rig, kind=kind,
+                                  content=bytes(content), valid_from=_utc(valid_from) or utcnow())
+    response.headers["Location"] = f"/api/v1/calibrations/{row.id}"
+    return CalibrationPublic.from_row(row)
+
+
+@router.get("/rigs/{rig_id}/calibrations", summary="Every calibration version of a rig, by kind and version",
+            responses=error_responses(401, 403, 404, 422), **READ)
+def list_calibrations(rig: RigDep, session: SessionDep,
+                      kind: Annotated[CalibrationKind | None, Query(description="only this kind")] = None,
+                      ) -> list[CalibrationPublic]:
+    return [CalibrationPublic.from_row(c) for c in service.list_calibrations(session, rig_id=rig.id, kind=kind)]
+
+
+@router.get("/rigs/{rig_id}/calibrations/in-force", summary="The calibration in force at a time",
+            description="The version with the latest `valid_from` not after `at` (default now); 404 if none was.",
+            responses=error_responses(401, 403, 404, 422), **READ)
+def calibration_in_force(rig: RigDep, session: SessionDep,
+                         kind: Annotated[CalibrationKind, Query(description="geometric or radiometric")],
+                         at: Annotated[dt.datetime | None, Query(description="ISO 8601; UTC if no offset; "
+                                                                             "default now")] = None,
+                         ) -> CalibrationPublic:
+    when = _utc(at) or utcnow()
+    row = service.in_force(session, rig_id=rig.id, kind=kind, at=when)
+    if row is None:
+        raise ApiError(404, f"rig {rig.id} has no {kind.value} calibration in force at {when.isoformat()}")
+    return CalibrationPublic.from_row(row)
+
+
+CalibrationId = Annotated[int, Path(ge=1, le=MAX_ID, description="calibration id")]
+
+
+@router.get("/calibrations/{calibration_id}", summary="One calibration version",
+            responses=error_responses(401, 403, 404), **READ)
+def get_calibration(calibration_id: CalibrationId, session: SessionDep) -> CalibrationPublic:
+    return CalibrationPublic.from_row(service.get_calibration(session, calibration_id=calibration_id))
+
+
+@router.get("/calibrations/{calibration_id}/content", summary="Download a calibration file",
+            response_class=FileResponse,
+            responses={200: {"content": {"application/json": {"schema": {"type": "object"}}},
+                             "description": "the calibration file as uploaded"},
+                       **error_responses(401, 403, 404, 503)}, **READ)
+def download_calibration(calibration_id: CalibrationId, session: SessionDep, blobs: BlobsDep) -> Response:
+    row = service.get_calibration(session, calibration_id=calibration_id)
+    path = blobs.path_for(row.sha256)
+    if not path.is_file():
+        raise ApiError(503, f"the file of calibration {row.id} (sha256 {row.sha256}) is missing from the blob store",
+                       code="storage_unavailable")
+    name = "geometry.json" if row.kind == "geometric" else "response.json"
+    return FileResponse(path, media_type="application/json", filename=f"rig{row.rig_id}-v{row.version}-{name}",
+                        headers={"ETag": f'"{row.sha256}"'})

@@ -1,0 +1,70 @@
+"""Service functions of calibrations: the file is committed to the blob store before its record."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.blobs import BlobStore
+from server.calibrations.schemas import CalibrationFileError, CalibrationKind, summarise
+from server.errors import ApiError
+from server.models import Calibration, Rig
+
+
+def parse_file(*, kind: CalibrationKind, content: bytes) -> dict:
+    """The summary of an uploaded calibration file, or a 422 saying what is wrong with it."""
+    try:
+        document = json.loads(content)
+    except (ValueError, UnicodeDecodeError) as error:
+        raise ApiError(422, f"the calibration file is not JSON: {error}", code="validation_error") from None
+    try:
+        return summarise(kind, document)
+    except CalibrationFileError as error:
+        raise ApiError(422, f"not a {kind.value} calibration: {error}", code="validation_error") from None
+
+
+def add_calibration(session: Session, *, blobs: BlobStore, rig: Rig, kind: CalibrationKind, content: bytes,
+                    valid_from: dt.datetime, job_id: int | None = None) -> Calibration:
+    """Store a calibration file as the rig's next version of ``kind``; earlier versions are kept."""
+    summary = parse_file(kind=kind, content=content)
+    blob = blobs.put(content)
+    rig_id = rig.id
+    for _attempt in range(5):  # two uploads racing for the same next version: the loser takes the one after
+        version = (session.scalar(select(func.max(Calibration.version))
+                                  .where(Calibration.rig_id == rig_id, Calibration.kind == kind.value)) or 0) + 1
+        row = Calibration(rig_id=rig_id, kind=kind.value, version=version, valid_from=valid_from, sha256=blob.sha256,
+                          summary=summary, job_id=job_id)
+        session.add(row)
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            continue
+        return row
+    raise ApiError(409, f"could not allocate the next {kind.value} calibration version of rig {rig_id}; try again")
+
+
+def list_calibrations(session: Session, *, rig_id: int, kind: CalibrationKind | None) -> list[Calibration]:
+    query = select(Calibration).where(Calibration.rig_id == rig_id)
+    if kind is not None:
+        query = query.where(Calibration.kind == kind.value)
+    return list(session.scalars(query.order_by(Calibration.kind, Calibration.version)))
+
+
+def in_force(session: Session, *, rig_id: int, kind: CalibrationKind, at: dt.datetime) -> Calibration | None:
+    """The calibration in force at ``at``: the latest ``valid_from`` not after it (the newer version on a tie)."""
+    return session.scalar(select(Calibration)
+                          .where(Calibration.rig_id == rig_id, Calibration.kind == kind.value,
+                                 Calibration.valid_from <= at)
+                          .order_by(Calibration.valid_from.desc(), Calibration.version.desc()).limit(1))
+
+
+def get_calibration(session: Session, *, calibration_id: int) -> Calibration:
+    row = session.get(Calibration, calibration_id)
+    if row is None:
+        raise ApiError(404, f"no calibration with id {calibration_id}")
+    return row

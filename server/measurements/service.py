@@ -1,0 +1,223 @@
+"""Service functions of measurements: start and control through the rig daemon, and the daemon's events applied.
+
+The row is written before the daemon is asked, so nothing is lost when the daemon does
+not answer: a start the daemon refused or could not receive fails the measurement with
+the reason; a start whose reply never came leaves it ``pending`` with a warning (the
+daemon may have started it: the monitor attaches its events, or ``abort`` clears it).
+
+Which measurement a daemon event belongs to: the rig's active one (the newest in
+``pending``, ``capturing`` or ``paused``). A daemon runs one capture at a time, and
+refuses a second ``start``, so there is at most one.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import logging
+from pathlib import Path
+
+from pydantic import JsonValue
+from sqlalchemy import Select, func, select
+from sqlalchemy.orm import Session
+
+from server import rig_client
+from server.db import utcnow
+from server.errors import ApiError
+from server.events.bus import publish
+from server.measurements.schemas import MeasurementCreate
+from server.models import Job, Material, Measurement, Rig, User
+
+log = logging.getLogger("paintlab.server.measurements")
+
+ACTIVE_STATES = ("pending", "capturing", "paused")
+ENDED_BY_RIG = {"aborted": "aborted", "failed": "failed"}  # daemon state -> measurement state
+CONTROL_STATES = {"pause": ("capturing",), "resume": ("paused",), "abort": ACTIVE_STATES}
+
+
+def capture_name(measurement_id: int) -> str:
+    """The capture directory's name on the daemon: ``m-<id>``."""
+    return f"m-{measurement_id}"
+
+
+def active_measurement(session: Session, *, rig_id: int) -> Measurement | None:
+    return session.scalar(select(Measurement).where(Measurement.rig_id == rig_id,
+                                                    Measurement.state.in_(ACTIVE_STATES))
+                          .order_by(Measurement.id.desc()).limit(1))
+
+
+def operator_names(session: Session, rows: list[Measurement]) -> dict[int, str]:
+    ids = {r.operator_id for r in rows if r.operator_id is not None}
+    if not ids:
+        return {}
+    return {user_id: name for user_id, name in session.execute(select(User.id, User.name).where(User.id.in_(ids)))}
+
+
+def _end(session: Session, measurement: Measurement, *, state: str, error: str) -> None:
+    measurement.state, measurement.error, measurement.finished_at = state, error, utcnow()
+    session.commit()
+
+
+def create_measurement(session: Session, *, data: MeasurementCreate, operator_id: int | None,
+                       timeout_s: float) -> Measurement:
+    """Record the measurement, then send ``start`` to its rig's daemon (capture ``m-<id>``)."""
+    if session.get(Material, data.material_id) is None:
+        raise ApiError(422, f"material_id: no material with id {data.material_id}", code="validation_error")
+    rig = session.get(Rig, data.rig_id)
+    if rig is None:
+        raise ApiError(422, f"rig_id: no rig with id {data.rig_id}", code="validation_error")
+    busy = active_measurement(session, rig_id=rig.id)
+    if busy is not None:
+        raise ApiError(409, f"rig {rig.id} is busy with measurement {busy.id} ({busy.state}); pause, resume or "
+                            f"abort it first")
+    plan = data.plan.model_dump(exclude_none=True)
+    measurement = Measurement(material_id=data.material_id, rig_id=rig.id, plan=plan, state="pending",
+                              operator_id=operator_id)
+    session.add(measurement)
+    session.commit()
+    request: dict[str, JsonValue] = {"cmd": "start", "plan": data.plan.name, "capture": capture_name(measurement.id)}
+    if data.plan.lights is not None:
+        request["lights"] = list(data.plan.lights)
+    try:
+        reply = rig_client.command(rig.daemon_host, rig.daemon_port, request, timeout_s=timeout_s)
+    except rig_client.RigTimeout as error:
+        measurement.error = f"start not confirmed: {error.message}; abort it if the rig did not start"
+        session.commit()
+        raise
+    except rig_client.RigError as error:
+        _end(session, measurement, state="failed", error=f"the rig did not start: {error.message}")
+        raise
+    measurement.state = "capturing"
+    measurement.capture_path = str(reply.get("capture") or "") or None
+    session.commit()
+    return measurement
+
+
+def control(session: Session, *, measurement: Measurement, command: str, timeout_s: float) -> str:
+    """Relay pause, resume or abort to the measurement's rig; returns the engine state the daemon replied."""
+    allowed = CONTROL_STATES[command]
+    if measurement.state not in allowed:
+        raise ApiError(409, f"measurement {measurement.id} is {measurement.state}; only a measurement that is "
+                            f"{' or '.join(allowed)} can be {'paused' if command == 'pause' else command + 'd'}")
+    rig = session.get(Rig, measurement.rig_id) if measurement.rig_id is not None else None
+    if rig is None:
+        raise ApiError(409, f"measurement {measurement.id} has no rig any more")
+    try:
+        reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": command}, timeout_s=timeout_s)
+    except rig_client.RigRefused as error:
+        if command == "abort" and measurement.state == "pending":  # the start never reached a running capture
+            _end(session, measurement, state="aborted", error="aborted before the rig started it")
+            return "idle"
+        raise ApiError(409, error.message, code="rig_refused") from None
+    rig_state = str(reply.get("state") or "unknown")
+    if command == "resume" and rig_state == "running":
+        measurement.state = "capturing"
+        session.commit()
+    return rig_state
+
+
+def _filtered(query: Select, *, state: str | None, material_id: int | None, rig_id: int | None) -> Select:
+    for column, value in ((Measurement.state, state), (Measurement.material_id, material_id),
+                          (Measurement.rig_id, rig_id)):
+        if value is not None:
+            query = query.where(column == value)
+    return query
+
+
+def list_measurements(session: Session, *, state: str | None = None, material_id: int | None = None,
+                      rig_id: int | None = None, limit: int = 50, offset: int = 0) -> tuple[list[Measurement], int]:
+    """Measurements matching every filter, newest first, and their total count."""
+    filters = dict(state=state, material_id=material_id, rig_id=rig_id)
+    total = session.scalar(_filtered(select(func.count(Measurement.id)), **filters)) or 0
+    rows = session.scalars(_filtered(select(Measurement), **filters)
+                           .order_by(Measurement.created_at.desc(), Measurement.id.desc()).limit(limit).offset(offset))
+    return list(rows), total
+
+
+def jobs_of(session: Session, *, measurement_id: int) -> list[Job]:
+    return list(session.scalars(select(Job).where(Job.measurement_id == measurement_id).order_by(Job.id)))
+
+
+# ------------------------------------------------------------------ the daemon's events (the rig monitor)
+
+
+def read_manifest(capture_path: str | None) -> dict[str, JsonValue]:
+    """The capture's manifest.json, when this machine can read the capture directory; else ``{}``."""
+    if not capture_path:
+        return {}
+    try:
+        manifest = json.loads((Path(capture_path) / "manifest.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return manifest if isinstance(manifest, dict) else {}
+
+
+def _submit_processing(session: Session, measurement: Measurement) -> None:
+    """Queue the measurement's processing (:func:`workers.pipeline.submit_measurement`)."""
+    try:
+        from workers.pipeline import submit_measurement
+    except ImportError as error:
+        log.error("measurement %s captured, but its processing cannot be queued: %s", measurement.id, error)
+        return
+    try:
+        submit_measurement(session, measurement.id)
+    except Exception as error:  # the pipeline's refusal is the measurement's failure, not the monitor's
+        log.exception("queueing the processing of measurement %s failed", measurement.id)
+        session.rollback()
+        _end(session, measurement, state="failed", error=f"the capture completed but its processing could not be "
+                                                         f"queued: {error}")
+
+
+def _progress(event: dict, current: float) -> float:
+    done, total = event.get("done"), event.get("total")
+    if isinstance(done, int) and isinstance(total, int) and total > 0:
+        return min(1.0, max(0.0, done / total))
+    return current
+
+
+def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue], replayed: bool = False,
+                    now: dt.datetime | None = None) -> Measurement | None:
+    """Record one event of rig ``rig_id``'s daemon and apply it to the rig's active measurement.
+
+    Publishes an event (:func:`server.events.bus.publish`) on ``rig:<id>`` (type ``rig``) and, when a measurement is
+    active, on ``measurement:<id>`` (type ``measurement``, with ``measurement_id``).
+    ``running`` / ``suspended`` / progress: capturing (``started_at`` set once); ``paused``:
+    paused; ``complete``: processing (``captured_at``, the manifest) and the processing
+    queued; ``aborted`` / ``failed``: so, with the daemon's message as ``error``.
+
+    ``replayed`` marks the state the daemon sends when a connection opens: an *end* state
+    replayed to a measurement never seen capturing is an earlier capture's, and ignored.
+    Returns the measurement the event was applied to.
+    """
+    now = now or utcnow()
+    publish(session, f"rig:{rig_id}", "rig", event)
+    measurement = active_measurement(session, rig_id=rig_id)
+    kind, state = event.get("event"), event.get("state") if event.get("event") == "state" else None
+    if measurement is None or kind not in ("state", "progress", "fault", "connection") or \
+            (replayed and state in ("complete", "aborted", "failed") and measurement.started_at is None):
+        session.commit()
+        return None
+    publish(session, f"measurement:{measurement.id}", "measurement", {**event, "measurement_id": measurement.id})
+    if kind == "connection":
+        session.commit()
+        return measurement
+    measurement.progress = _progress(event, measurement.progress)
+    if kind == "progress" or state in ("running", "suspended"):
+        measurement.started_at = measurement.started_at or now
+        if measurement.state == "pending":
+            measurement.error = None  # its start was not confirmed, but here it runs
+        if measurement.state == "pending" or state == "running":
+            measurement.state = "capturing"
+    if state == "paused":
+        measurement.state = "paused"
+    elif state in ENDED_BY_RIG:
+        measurement.state, measurement.finished_at = ENDED_BY_RIG[state], now
+        measurement.error = str(event.get("message") or f"the capture was {state} on the rig")
+    elif state == "complete":
+        measurement.state, measurement.captured_at, measurement.progress = "processing", now, 1.0
+    if state in ("complete", "aborted", "failed"):  # the daemon writes the manifest before it says so
+        measurement.manifest = read_manifest(measurement.capture_path)
+    session.commit()
+    if state == "complete":
+        _submit_processing(session, measurement)
+    return measurement
