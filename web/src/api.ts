@@ -6,6 +6,9 @@
 
 export const API = "/api/v1";
 const KEY_STORAGE = "paintlab.api_key";
+// A browser session must send this header on requests that change something (server/sessions.py: against
+// cross-site request forgery); sent on every call, it costs nothing.
+const CSRF = { "X-Requested-With": "paintlab-dashboard" };
 
 /** An error answer of the API: {"error": {"code", "message"}} with its HTTP status. */
 export class ApiError extends Error {
@@ -30,7 +33,7 @@ export function setApiKey(key: string | null): void {
 
 export function authHeaders(): Record<string, string> {
   const key = apiKey();
-  return key ? { "X-API-Key": key } : {};
+  return key ? { ...CSRF, "X-API-Key": key } : { ...CSRF };
 }
 
 export type Query = Record<string, string | number | string[] | null | undefined>;
@@ -60,7 +63,7 @@ async function errorOf(response: Response): Promise<ApiError> {
 /** One API call; resolves to the JSON body (null for 204), rejects with ApiError. */
 export async function request<T>(method: string, path: string, options: { query?: Query; body?: unknown } = {}):
     Promise<T> {
-  const headers: Record<string, string> = { Accept: "application/json", ...authHeaders() };
+  const headers: Record<string, string> = { Accept: "application/json", ...CSRF, ...authHeaders() };
   let body: string | undefined;
   if (options.body !== undefined) {
     headers["Content-Type"] = "application/json";

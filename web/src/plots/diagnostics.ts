@@ -32,12 +32,12 @@ function modelPlot(fit: Fit, samples: Samples | null): SVGSVGElement {
   if (samples) {
     const x = samples.theta_h_rad.map((v) => v / DEG);
     const gloss = samples.set?.map((s) => (s === "S_s" ? "#ff7f0e" : "#9a9a9a")) ?? "#9a9a9a";
-    chart.points(x, samples.intensity, { colour: gloss, name: "samples (grey S_d, orange S_s)", r: 1.6,
+    chart.points(x, samples.model, { colour: "#d62728", name: "model at each sample", r: 0.9, cls: "model-points" });
+    chart.points(x, samples.intensity, { colour: gloss, name: "samples: S_d grey, S_s orange", r: 1.5,
                                          cls: "samples" });
-    chart.points(x, samples.model, { colour: "#d62728", name: "model at the samples", r: 1, cls: "model-points" });
   }
   curves.forEach((ys, i) => chart.line(thetaH, ys, { colour: CURVE_COLOURS[i], cls: "model-curve",
-                                                      name: `model, theta_d = ${THETA_D_CURVES_DEG[i]} deg` }));
+                                                      name: `model, theta_d ${THETA_D_CURVES_DEG[i]} deg` }));
   return chart.legend();
 }
 
@@ -69,18 +69,23 @@ function lobePlot(fit: Fit): SVGSVGElement {
 /** The Maxwell triangle: a chromaticity (r, g, b summing to 1) as the weighted mean of the corners R, G, B. */
 function trianglePlot(table: ColourTable): SVGSVGElement {
   const { chi, thetaH } = chiPoints(table);
+  const width = 520;
   const size = 300;
-  const corners = { r: [20, size - 20], g: [size / 2, 30], b: [size - 20, size - 20] };
+  const side = size - 50;
+  const left = (width - side) / 2;
+  const corners = { r: [left, size - 20], g: [width / 2, size - 20 - side * Math.sqrt(3) / 2],
+                    b: [left + side, size - 20] };
   const place = (rgb: number[]) => {
     const sum = rgb[0] + rgb[1] + rgb[2];
     const [r, g, b] = rgb.map((v) => v / sum);
     return [r * corners.r[0] + g * corners.g[0] + b * corners.b[0], r * corners.r[1] + g * corners.g[1] + b *
             corners.b[1]];
   };
-  const el = svg("svg", { id: "plot-triangle", class: "chart", viewBox: `0 0 ${size} ${size}`, role: "img",
+  const el = svg("svg", { id: "plot-triangle", class: "chart", viewBox: `0 0 ${width} ${size}`, role: "img",
                           "aria-label": "Colour table in the colour triangle" },
     svg("title", {}, "Colour table in the colour triangle"),
-    svg("text", { x: size / 2, y: 16, "text-anchor": "middle", class: "chart-title" }, "Colour triangle (chi)"),
+    svg("text", { x: width / 2, y: 16, "text-anchor": "middle", class: "chart-title" },
+        "Colour table chi in the colour triangle (by theta_h)"),
     svg("polygon", { points: [corners.r, corners.g, corners.b].map((p) => p.join(",")).join(" "), class: "frame" }),
     svg("text", { x: corners.r[0], y: corners.r[1] + 14 }, "R"),
     svg("text", { x: corners.g[0] - 4, y: corners.g[1] - 4 }, "G"),

@@ -176,11 +176,16 @@ export class Chart {
   }
 
   legend(): SVGSVGElement {
+    const width = 8 + 6.2 * Math.max(0, ...this.legendItems.map(([name]) => name.length)) + 18;
+    const x = this.w - this.m.right - width - 4;
+    if (this.legendItems.length) {
+      this.el.append(svg("rect", { x, y: this.m.top + 4, width, height: this.legendItems.length * 15 + 6,
+                                   class: "legend-box" }));
+    }
     this.legendItems.forEach(([name, colour], i) => {
-      const y = this.m.top + 12 + i * 15;
-      const x = this.w - this.m.right - 150;
-      this.el.append(svg("rect", { x, y: y - 8, width: 10, height: 10, fill: colour }),
-        svg("text", { x: x + 14, y: y + 1, class: "legend" }, name));
+      const y = this.m.top + 16 + i * 15;
+      this.el.append(svg("rect", { x: x + 6, y: y - 8, width: 10, height: 10, fill: colour }),
+        svg("text", { x: x + 20, y: y + 1, class: "legend" }, name));
     });
     return this.el;
   }

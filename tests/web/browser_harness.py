@@ -1,0 +1,209 @@
+"""The browser tests' harness: a real ``paintlab serve`` on a free port, Chromium's launch, real fitted models.
+
+The server is the production command in a process of its own, on a temporary data
+directory migrated with ``paintlab db upgrade``, serving the dashboard's real build
+(``web/dist``, made by ``scripts/setup.sh``). Users and keys come from the CLI
+(``paintlab user create``, ``paintlab apikey create``). Playwright never downloads a
+browser: it launches ``/usr/bin/chromium`` (``PAINTLAB_TEST_CHROMIUM`` overrides).
+
+Without a build or without Chromium the tests skip, except under CI (``CI`` set), where
+they fail: CI's set-up makes both. The fixtures are in ``conftest.py``; this module has a
+name of its own so that tests import it unambiguously.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+DIST = ROOT / "web" / "dist"
+CHROMIUM = Path(os.environ.get("PAINTLAB_TEST_CHROMIUM", "/usr/bin/chromium"))
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+PASSWORD = "correct horse battery"
+STARTUP_S = 30
+
+
+def missing(what: str) -> None:
+    if os.environ.get("CI"):
+        pytest.fail(f"{what} (CI's set-up, scripts/setup.sh, should have made it)")
+    pytest.skip(what)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def paintlab(*args: str, env: dict[str, str], stdin: str | None = None) -> subprocess.CompletedProcess:
+    """Run a ``paintlab`` command; fails the test with its output if it fails."""
+    done = subprocess.run([sys.executable, "-m", "paintlab.cli", *args], env=env, input=stdin, capture_output=True,
+                          text=True, timeout=120, cwd=ROOT)
+    if done.returncode != 0:
+        pytest.fail(f"paintlab {' '.join(args)} failed ({done.returncode}): {done.stderr.strip() or done.stdout}")
+    return done
+
+
+@dataclass
+class Server:
+    """A running ``paintlab serve``: its URL, environment, and an admin API key for setting up test data."""
+
+    url: str
+    env: dict[str, str]
+    admin_key: str
+    process: subprocess.Popen
+
+    def api(self, method: str, path: str, body: object | None = None, *, key: str | None = None) -> tuple[int, dict]:
+        """One API call as the admin (or ``key``): (status, JSON body)."""
+        data = None if body is None else json.dumps(body).encode()
+        request = urllib.request.Request(f"{self.url}/api/v1{path}", data=data, method=method,
+                                         headers={"X-API-Key": key or self.admin_key,
+                                                  "Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(request, timeout=30) as response:
+                raw = response.read()
+                return response.status, json.loads(raw) if raw else {}
+        except urllib.error.HTTPError as error:
+            return error.code, json.loads(error.read() or b"{}")
+
+    def has_route(self, method: str, path: str) -> bool:
+        """Whether this server has the route (its OpenAPI lists it): endpoints others write may not be there yet."""
+        with urllib.request.urlopen(f"{self.url}/openapi.json", timeout=10) as response:
+            paths = json.loads(response.read())["paths"]
+        return method.lower() in paths.get(f"/api/v1{path}", {})
+
+    def key(self, name: str, role: str) -> str:
+        """A new API key of a new (or existing) user of that role."""
+        return paintlab("apikey", "create", "--name", name, "--role", role, env=self.env).stdout.strip()
+
+    def user(self, name: str, role: str, password: str = PASSWORD) -> bool:
+        """A user who logs in with a password; False where this server has no ``paintlab user create`` yet."""
+        probe = subprocess.run([sys.executable, "-m", "paintlab.cli", "user", "create", "--help"], env=self.env,
+                               capture_output=True, text=True, timeout=60, cwd=ROOT)
+        if probe.returncode != 0:
+            return False
+        paintlab("user", "create", name, "--role", role, "--password-stdin", env=self.env, stdin=password + "\n")
+        return True
+
+
+def _wait_healthy(url: str, process: subprocess.Popen) -> None:
+    deadline = time.monotonic() + STARTUP_S
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            out = process.stdout.read() if process.stdout else ""
+            pytest.fail(f"paintlab serve exited with status {process.returncode}: {out[-2000:]}")
+        try:
+            with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.2)
+    pytest.fail(f"paintlab serve did not answer {url}/api/v1/health within {STARTUP_S} s")
+
+
+def start_server(data_dir: Path, **extra_env: str) -> Server:
+    if not (DIST / "index.html").is_file():
+        missing(f"the dashboard is not built ({DIST}/index.html missing): run `bash scripts/setup.sh`, or "
+                 f"`cd web && npm ci && npm run build`")
+    port = free_port()
+    env = {**os.environ, "PAINTLAB_DATA_DIR": str(data_dir), "PAINTLAB_ENVIRONMENT": "development",
+           "PAINTLAB_WEB_DIST": str(DIST), **extra_env}
+    for name in ("PAINTLAB_DATABASE_URL", "PAINTLAB_BLOB_DIR"):
+        env.pop(name, None)  # everything embedded under the temporary data directory
+    paintlab("db", "upgrade", env=env)
+    admin_key = paintlab("apikey", "create", "--name", "test-admin", "--role", "admin", env=env).stdout.strip()
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve", "--host", "127.0.0.1", "--port",
+                                str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               cwd=ROOT)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        _wait_healthy(url, process)
+    except BaseException:
+        process.kill()
+        process.wait(timeout=10)
+        raise
+    return Server(url, env, admin_key, process)
+
+
+def stop_server(server: Server) -> None:
+    server.process.terminate()
+    try:
+        server.process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        server.process.kill()
+        server.process.wait(timeout=5)
+    if server.process.stdout:
+        server.process.stdout.close()
+
+
+# Fitted models, from real fits of rendered bundles (tests/conftest.py make_bundle), as the pipeline stores them.
+
+DIAGNOSTIC_SAMPLES = {"S_d": 1500, "S_s": 500}  # at most this many of each set go into the diagnostics
+
+
+def diagnostic_samples(samples, result, *, seed: int = 0) -> dict[str, list]:
+    """``diagnostics["samples"]`` as the dashboard plots it: a subsample of S_d and S_s with the model beside each.
+
+    For each sample: theta_h and theta_d (radians, carpaint.frame.half_diff), its intensity
+    (R + G + B) / 3 and the fitted f_CT there (both 1/sr), and its set.
+    """
+    import numpy as np
+
+    from carpaint.frame import half_diff
+
+    rng = np.random.default_rng(seed)
+    out: dict[str, list] = {"theta_h_rad": [], "theta_d_rad": [], "intensity": [], "model": [], "set": []}
+    for name, sample_set in (("S_d", samples.diffuse), ("S_s", samples.gloss)):
+        keep = rng.permutation(sample_set.size)[:DIAGNOSTIC_SAMPLES[name]]
+        wi, wo = sample_set.wi[keep], sample_set.wo[keep]
+        theta_h, theta_d = half_diff(wi, wo)
+        values = [theta_h, theta_d, sample_set.rgb[keep].mean(axis=-1), result.brdf(wi, wo)]
+        ok = np.all([np.isfinite(v) for v in values], axis=0)
+        for field, value in zip(("theta_h_rad", "theta_d_rad", "intensity", "model"), values, strict=True):
+            out[field].extend(float(v) for v in value[ok])
+        out["set"].extend([name] * int(ok.sum()))
+    return out
+
+
+@dataclass(frozen=True)
+class Fitted:
+    """A real fit of a rendered bundle: ``paintlab fit``'s JSON, the model body the API takes, and the fit."""
+
+    preset: str
+    fit_json: dict
+    model_body: dict
+    success: bool
+
+
+def fitted(make_bundle, preset: str, **bundle_args) -> Fitted:
+    import hashlib
+
+    from carpaint import extract
+    from carpaint.fit import FitOptions, fit_samples
+
+    bundle = make_bundle(preset, **bundle_args)
+    samples = extract.extract(bundle)
+    result = fit_samples(samples, FitOptions())
+    fit_json = json.loads(json.dumps(result.to_json()))  # what `paintlab fit` writes
+    diagnostics = {key: fit_json[key] for key in ("success", "status", "message", "lobe_errors", "colour_errors",
+                                                  "residuals", "sample_counts", "warnings")}
+    if result.success:
+        diagnostics["samples"] = diagnostic_samples(samples, result)
+    manifest = Path(bundle.root) / "manifest.json"
+    body = {"parameters": fit_json, "diagnostics": diagnostics, "pipeline_version": "0.1.0",
+            "provenance": {"inputs": [{"role": "bundle", "sha256": hashlib.sha256(manifest.read_bytes()).hexdigest()}],
+                           "options": {"method": result.method}, "producer": "paintlab fit (tests/web)"}}
+    return Fitted(preset, fit_json, body, result.success)

@@ -1,0 +1,56 @@
+"""Fixtures of the browser tests: the server, Chromium, a fresh page per test, real fits (``browser_harness``)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+
+import pytest
+from browser_harness import CHROMIUM, CHROMIUM_ARGS, Fitted, Server, fitted, missing, start_server, stop_server
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory) -> Iterator[Server]:
+    running = start_server(tmp_path_factory.mktemp("paintlab-data"))
+    yield running
+    stop_server(running)
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[object]:
+    if not CHROMIUM.is_file():
+        missing(f"no Chromium at {CHROMIUM}: scripts/setup.sh installs Debian's chromium (as root)")
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is a test dependency: pip install -e "
+                                                                 "'.[test]'")
+    playwright = sync_api.sync_playwright().start()
+    chromium = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    yield chromium
+    chromium.close()
+    playwright.stop()
+
+
+@pytest.fixture
+def page(browser) -> Iterator[object]:
+    """A fresh browser context per test (no cookies, no sessionStorage), console errors collected."""
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    context.set_default_timeout(15_000)
+    tab = context.new_page()
+    errors: list[str] = []
+    tab.on("pageerror", lambda error: errors.append(str(error)))
+    yield tab
+    context.close()
+    if errors:
+        pytest.fail(f"the page threw: {errors}")
+
+
+@pytest.fixture(scope="session")
+def pearl_fit(make_bundle) -> Fitted:
+    """A successful fit: green-blue-pearl, 40 cameras, 32 x 32 (K = 2, a half-diff colour table)."""
+    return fitted(make_bundle, "green-blue-pearl")
+
+
+@pytest.fixture(scope="session")
+def failed_fit(make_bundle) -> Fitted:
+    """A failed fit: a 20-camera dome sees no usable highlight at 24 x 24 ("no-gloss")."""
+    return fitted(make_bundle, "green-blue-pearl", cameras=20, resolution=24)

@@ -1,0 +1,200 @@
+"""The dashboard in a real browser against a real server: sign-in, materials, a fitted material's plots, rigs, jobs.
+
+Every page is the production build (``web/dist``) served by ``paintlab serve``; the data
+come through the REST API from real fits (``conftest.py``). Pages for endpoints that a
+server lacks must say so ("not available on this server") rather than break.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+from browser_harness import PASSWORD, Server, free_port
+
+pytestmark = pytest.mark.timeout(180)
+
+
+@pytest.fixture(scope="module")
+def keys(server: Server) -> dict[str, str]:
+    """An API key per role that the tests sign in with (made once: each is a `paintlab apikey create`)."""
+    return {"technician": keys["technician"], "viewer": keys["viewer"]}
+
+
+def sign_in_with_key(page, server: Server, key: str, path: str = "/materials") -> None:
+    page.goto(f"{server.url}{path}")
+    page.wait_for_url(re.compile(r"/login\?next="))
+    page.fill("#login-key", key)
+    page.click("#key-form button")
+    page.wait_for_url(f"{server.url}{path}")
+
+
+@pytest.fixture(scope="module")
+def catalogue(server: Server, pearl_fit, failed_fit) -> dict[str, int]:
+    """Materials in the server: two fitted (one successfully, one failed), three not."""
+    ids = {}
+    for name, code, tags in [("Green-blue pearl, panel 1", "GBP1", ["pearl", "green"]),
+                             ("Failed pearl", "GBP2", ["pearl"]),
+                             ("Silver metallic 7", "LY7W", ["metallic", "silver"]),
+                             ("Dark blue metallic", "DB55", ["metallic", "blue"]),
+                             ("Solid white", "W001", ["solid"])]:
+        status, body = server.api("POST", "/materials", {"name": name, "paint_code": code, "tags": tags,
+                                                         "manufacturer": "Reflex Coatings"})
+        assert status == 201, body
+        ids[name] = body["id"]
+    for name, fit in (("Green-blue pearl, panel 1", pearl_fit), ("Failed pearl", failed_fit)):
+        status, body = server.api("POST", f"/materials/{ids[name]}/models", fit.model_body)
+        assert status == 201, body
+    return ids
+
+
+def test_signed_out_visitor_goes_to_login_and_a_wrong_key_is_refused(page, server: Server):
+    page.goto(f"{server.url}/materials?q=pearl")
+    page.wait_for_url(re.compile(r"/login\?next=%2Fmaterials%3Fq%3Dpearl"))
+    page.fill("#login-key", "pl_00000000_notakey")
+    page.click("#key-form button")
+    page.wait_for_selector("#login-message .notice.error")
+    assert "not valid" in page.inner_text("#login-message")
+    assert "/login" in page.url
+
+
+def test_key_sign_in_lists_and_searches_materials(page, server: Server, keys, catalogue):
+    sign_in_with_key(page, server, keys["technician"])
+    assert page.inner_text("#whoami") == "tina (technician)"
+    page.wait_for_selector("#material-table")
+    assert page.inner_text("#material-count").startswith(f"{len(catalogue)} materials")
+    assert page.locator("#material-table tbody tr").count() == len(catalogue)
+
+    page.fill("#search-q", "metallic")
+    page.click("#material-search button")
+    page.wait_for_url(re.compile(r"/materials\?q=metallic$"))
+    page.wait_for_selector("#material-count")
+    names = page.locator("#material-table tbody tr td:first-child").all_inner_texts()
+    assert sorted(names) == ["Dark blue metallic", "Silver metallic 7"]
+
+    page.fill("#search-q", "")
+    page.fill("#search-tag", "pearl")
+    page.click("#material-search button")
+    page.wait_for_url(re.compile(r"/materials\?tag=pearl$"))
+    page.wait_for_function("document.querySelector('#material-count')?.textContent.startsWith('2 materials')")
+    assert sorted(page.locator("#material-table tbody tr td:first-child").all_inner_texts()) == [
+        "Failed pearl", "Green-blue pearl, panel 1"]
+
+    page.fill("#search-tag", "")
+    page.fill("#search-paint-code", "nothing-like-this")
+    page.click("#material-search button")
+    page.wait_for_selector("#material-results .notice")
+    assert "No material matches" in page.inner_text("#material-results")
+
+    page.reload()  # a deep link: the server answers index.html, the router draws the page (key kept in the tab)
+    page.wait_for_selector("#material-results .notice")
+    assert page.input_value("#search-paint-code") == "nothing-like-this"
+
+
+def test_material_page_shows_quality_report_and_plots(page, server: Server, keys, catalogue, pearl_fit):
+    fit = pearl_fit.fit_json
+    assert pearl_fit.success, fit["message"]
+    sign_in_with_key(page, server, keys["viewer"], "/materials")
+    page.click("text=Green-blue pearl, panel 1")
+    page.wait_for_url(f"{server.url}/materials/{catalogue['Green-blue pearl, panel 1']}")
+    page.wait_for_selector("#plots")
+
+    assert page.inner_text("#material-name") == "Green-blue pearl, panel 1"
+    status = page.inner_text("#quality-status")
+    assert status.startswith("Fit succeeded (ok)") and fit["message"] in status
+    for warning in fit["warnings"]:
+        assert warning in page.inner_text("#quality-warnings")
+    lobes = page.locator("#lobe-table tbody tr")
+    assert lobes.count() == fit["lobe_count"] == len(fit["brdf"]["lobes"])
+    for row, lobe in zip(lobes.all(), fit["brdf"]["lobes"], strict=True):
+        ks, m, f0 = (float(text) for text in row.locator("td").all_inner_texts()[1:])
+        assert ks == pytest.approx(lobe["ks"], rel=1e-3) and m == pytest.approx(lobe["m"], rel=1e-3)
+        assert f0 == pytest.approx(lobe["F0"], rel=1e-3)
+    report = page.inner_text("#quality")
+    for k, error in fit["lobe_errors"].items():
+        assert f"{k}: {100 * error:.2f}%" in report
+
+    # samples against the model along theta_h: one curve per theta_d, every plotted sample in range drawn
+    samples = pearl_fit.model_body["diagnostics"]["samples"]
+    assert page.locator("#plot-theta-h path.model-curve").count() == 3
+    drawn = page.locator("#plot-theta-h g.samples circle").count()
+    in_range = sum(1 for t in samples["theta_h_rad"] if t <= 85 * 3.141592653589793 / 180)
+    assert 0.9 * in_range <= drawn <= in_range
+    assert page.locator("#plot-residuals g.residuals circle").count() == drawn
+    # the held-out error per K, the chosen K highlighted
+    assert page.locator("#plot-lobes rect.bar").count() == len(fit["lobe_errors"])
+    # the colour table: one point per chi node in the triangle and in the chromaticity plot
+    table = fit["colour_table"]
+    nodes = len(table["theta_h_nodes_rad"]) * len(table["theta_d_nodes_rad"])
+    assert page.locator("#plot-triangle g.chi-points circle").count() == nodes
+    assert page.locator("#plot-chromaticity g.chi-points circle").count() == nodes
+    assert page.locator("#diagnostics .notice").count() == 0  # nothing the plots need is missing
+    box = page.locator("#plot-theta-h").bounding_box()
+    assert box["width"] > 300 and box["height"] > 150
+
+
+def test_material_page_of_a_failed_fit_says_why(page, server: Server, keys, catalogue, failed_fit):
+    fit = failed_fit.fit_json
+    assert not failed_fit.success, "this bundle was chosen to fail: see conftest.failed_fit"
+    sign_in_with_key(page, server, keys["viewer"], f"/materials/{catalogue['Failed pearl']}")
+    page.wait_for_selector("#quality-status")
+    assert page.inner_text("#quality-status") == f"Fit FAILED ({fit['status']}): {fit['message']}"
+    notes = page.inner_text("#diagnostics")
+    assert "no fitted BRDF" in notes and "no samples" in notes
+    assert page.locator("#plot-theta-h").count() == 0
+
+
+def test_material_that_is_not_there(page, server: Server, keys, catalogue):
+    sign_in_with_key(page, server, keys["viewer"], "/materials/999999")
+    page.wait_for_selector(".notice.error")
+    assert "no material with id 999999" in page.inner_text("main")
+
+
+def test_password_sign_in_and_sign_out(page, server: Server, catalogue):
+    if not server.has_route("post", "/login") or not server.user("paula", "technician"):
+        pytest.skip("this server has no password login yet (POST /api/v1/login, paintlab user create)")
+    page.goto(f"{server.url}/materials")
+    page.wait_for_url(re.compile(r"/login"))
+    page.fill("#login-name", "paula")
+    page.fill("#login-password", "wrong password")
+    page.click("#login-form button")
+    page.wait_for_selector("#login-message .notice.error")
+    assert "wrong user name or password" in page.inner_text("#login-message")
+
+    page.fill("#login-password", PASSWORD)
+    page.click("#login-form button")
+    page.wait_for_url(f"{server.url}/materials")
+    assert page.inner_text("#whoami") == "paula (technician)"
+    page.wait_for_selector("#material-table")
+    assert page.evaluate("sessionStorage.length") == 0  # the cookie carries the session, not a stored key
+
+    page.click("#sign-out")
+    page.wait_for_url(re.compile(r"/login"))
+    page.goto(f"{server.url}/materials")
+    page.wait_for_url(re.compile(r"/login\?next="))  # the cookie is gone
+
+
+def test_rig_page_shows_an_unreachable_daemon(page, server: Server, keys):
+    if not server.has_route("post", "/rigs"):
+        pytest.skip("this server has no rigs API yet (POST /api/v1/rigs)")
+    status, rig = server.api("POST", "/rigs", {"name": "dome-nowhere", "daemon_host": "127.0.0.1",
+                                               "daemon_port": free_port(), "simulated": True})
+    assert status == 201, rig
+    sign_in_with_key(page, server, keys["technician"], "/rigs")
+    page.wait_for_selector("#rig-table")
+    row = page.locator("#rig-table tr", has_text="dome-nowhere")
+    row.locator(".state-unreachable").wait_for()
+    row.locator("a").click()
+    page.wait_for_url(f"{server.url}/rigs/{rig['id']}")
+    page.wait_for_selector("#rig-status .state-unreachable")
+    assert page.locator("#start-form").count() == 1  # a technician may start measurements
+
+
+def test_jobs_page_lists_or_says_unavailable(page, server: Server, keys):
+    sign_in_with_key(page, server, keys["technician"], "/jobs")
+    page.wait_for_selector("#job-list .notice, #job-table")
+    text = page.inner_text("#job-list")
+    if server.has_route("get", "/jobs"):
+        assert "No job yet" in text or page.locator("#job-table").count() == 1
+    else:
+        assert "not available on this server" in text
