@@ -18,7 +18,7 @@ pytestmark = pytest.mark.timeout(180)
 @pytest.fixture(scope="module")
 def keys(server: Server) -> dict[str, str]:
     """An API key per role that the tests sign in with (made once: each is a `paintlab apikey create`)."""
-    return {"technician": keys["technician"], "viewer": keys["viewer"]}
+    return {"technician": server.key("tina", "technician"), "viewer": server.key("vera", "viewer")}
 
 
 def sign_in_with_key(page, server: Server, key: str, path: str = "/materials") -> None:
