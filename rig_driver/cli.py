@@ -112,6 +112,8 @@ async def _daemon(args) -> int:
         if daemon.run_task:
             await daemon.run_task
     server.close()
+    daemon.close_clients()
+    await server.wait_closed()
     return 0
 
 

@@ -123,10 +123,15 @@ class RigDaemon:
                              "error": str(error)}
                 writer.write((json.dumps(reply) + "\n").encode())
                 await writer.drain()
-        except ConnectionError:
-            pass
+        except (ConnectionError, asyncio.CancelledError):
+            pass  # the client went away, or the daemon is stopping: either way this connection ends here
         finally:
             self._clients.discard(writer)
+            writer.close()
+
+    def close_clients(self) -> None:
+        """Hang up on every client (the daemon is stopping): each sees the connection end."""
+        for writer in list(self._clients):
             writer.close()
 
     async def serve(self, host: str, port: int) -> asyncio.Server:

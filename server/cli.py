@@ -39,9 +39,8 @@ def _engine_checked(settings):
 
 
 def _serve(args) -> int:
-    import uvicorn
-
     from server.app import create_app
+    from server.serving import serve
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
     settings = _settings(**overrides)
@@ -49,7 +48,7 @@ def _serve(args) -> int:
     app = create_app(settings, engine=engine)
     print(f"paintlab serving http://{settings.host}:{settings.port}/ (API under /api/v1, docs at /docs; "
           f"Ctrl-C stops)", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level="info" if args.verbose else "warning")
+    serve(app, host=settings.host, port=settings.port, log_level="info" if args.verbose else "warning")
     return 0
 
 

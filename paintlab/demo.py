@@ -1,0 +1,325 @@
+"""``paintlab demo``: the whole lab on one machine, on embedded defaults, with a measurement run end to end.
+
+What runs (each a real process, as in production, on loopback):
+
+- the simulated dome: ``paintlab rig sim`` (a Modbus TCP controller and virtual cameras
+  that spool frames) and ``paintlab rig daemon`` driving it;
+- local workers: ``paintlab worker`` on the jobs table (no Redis);
+- the server, in this process: the REST API, live events, the dashboard, and the rig
+  monitor that follows the daemon and hands a finished capture to the pipeline.
+
+Then, as a technician would, it calibrates the dome (the LED board in eight poses and an
+exposure series, rendered by the same simulator, calibrated and uploaded as the rig's
+calibration in force) and starts one measurement through the API; progress is printed
+here and shown live on the dashboard. Ctrl-C stops everything.
+
+Everything lives under one data directory (``--data-dir``; by default ``demo/`` in the
+paintlab data directory), which is emptied at the start of each run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+DEMO_MARKER = ".paintlab-demo"  # only a directory holding this is ever emptied
+DEMO_USER = "demo"
+SEED = 7
+
+
+class DemoError(RuntimeError):
+    """The demo could not start or run; the message says why."""
+
+
+@dataclass
+class DemoOptions:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    data_dir: Path | None = None
+    cameras: int = 40  # the fewest dome positions with mirror pairs on the sample (a gloss fit)
+    frame: str = "160x120"  # the smallest frame the board detection calibrates from
+    workers: int = 2
+    timing_scale: float = 0.25  # the controller's delays, against a real dome's
+    measure: bool = True
+
+
+@dataclass
+class Children:
+    """The demo's child processes, stopped together."""
+
+    processes: dict[str, subprocess.Popen] = field(default_factory=dict)
+
+    def start(self, name: str, args: list[str], *, env: dict, log: Path) -> subprocess.Popen:
+        out = open(log, "ab")  # noqa: SIM115 - the child keeps it for its life
+        process = subprocess.Popen([sys.executable, "-m", "paintlab", *args], env=env, stdout=out,
+                                   stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        out.close()
+        self.processes[name] = process
+        return process
+
+    def dead(self) -> list[str]:
+        return [name for name, p in self.processes.items() if p.poll() is not None]
+
+    def stop(self, grace_s: float = 15.0) -> None:
+        for process in self.processes.values():
+            if process.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for process in self.processes.values():
+            try:
+                process.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(host: str, port: int, *, timeout_s: float, process: subprocess.Popen, name: str, log: Path):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise DemoError(f"{name} exited with status {process.returncode}; its log: {log}")
+        with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=0.5):
+            return
+        time.sleep(0.1)
+    raise DemoError(f"{name} did not open {host}:{port} within {timeout_s:.0f} s; its log: {log}")
+
+
+def prepare_data_dir(path: Path) -> Path:
+    """Empty the demo's directory (only if it is one of ours), then lay it out."""
+    path = path.expanduser().resolve()
+    if path.exists() and any(path.iterdir()):
+        if not (path / DEMO_MARKER).exists():
+            raise DemoError(f"{path} is not empty and is not a demo directory (no {DEMO_MARKER}); choose another "
+                            "--data-dir")
+        shutil.rmtree(path)
+    for sub in ("spool", "captures", "logs", "calibration-session"):
+        (path / sub).mkdir(parents=True, exist_ok=True)
+    (path / DEMO_MARKER).write_text("made by `paintlab demo`; emptied at the start of each run\n")
+    return path
+
+
+def calibrate_simulated_dome(options: DemoOptions, root: Path, say) -> tuple[Path, Path]:
+    """What a technician does before measuring: the board in eight poses and an exposure
+    series on the same (simulated) dome, calibrated into geometry.json and response.json."""
+    from carpaint import geometric, radiometric
+    from carpaint.raw_capture import RawCapture
+    from rig_driver.cli import _frame_size
+    from rig_driver.sim.session import simulate_session
+
+    session = root / "calibration-session"
+    say(f"calibration: rendering the LED board in 8 poses and an exposure series ({options.cameras} cameras)")
+    simulate_session(session, cameras=options.cameras, frame_size=_frame_size(options.frame), seed=SEED,
+                     skip=lambda step: step.kind not in ("led-board", "exposure-series"))
+    shutil.rmtree(session / "measurement", ignore_errors=True)  # the real measurement goes through the rig
+    boards = [RawCapture(session / f"led-board-{pose}") for pose in range(8)]
+    geometry = geometric.calibrate_from_captures(boards)
+    if geometry.failed:
+        raise DemoError(f"geometric calibration failed for cameras {', '.join(sorted(geometry.failed))}")
+    geometry_path = session / "geometry.json"
+    geometry.save(geometry_path)
+    curves = radiometric.calibrate_responses(RawCapture(session / "exposure-series").require("exposure-series"))
+    response_path = session / "response.json"
+    radiometric.save_responses(response_path, curves)
+    say(f"calibration: {len(geometry.cameras)} cameras placed, response curves for {len(curves)} cameras")
+    return geometry_path, response_path
+
+
+def create_demo_login(engine) -> tuple[str, str]:
+    """The demo's login (an admin, so every page works) and an API key for the demo's own driver."""
+    from server.auth import create_api_key, get_or_create_user, hash_password
+    from server.db import session_scope
+
+    password = secrets.token_urlsafe(9)
+    with session_scope(engine) as session:
+        user = get_or_create_user(session, name=DEMO_USER, role="admin")
+        user.password_hash = hash_password(password)
+        _, key = create_api_key(session, owner=user, name="paintlab demo driver")
+    return password, key
+
+
+class Driver(threading.Thread):
+    """Does through the API what a technician does on the dashboard: registers the dome,
+    uploads its calibration, starts a measurement, and follows it to the material."""
+
+    def __init__(self, options: DemoOptions, data: Path, key: str, rig_port: int, children: Children, say):
+        super().__init__(name="demo-driver", daemon=True)
+        self.options, self.data, self.key, self.rig_port, self.children, self.say = (options, data, key, rig_port,
+                                                                                     children, say)
+        self.base = f"http://{options.host}:{options.port}"
+        self.failed: str | None = None
+        self.finished = threading.Event()
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        try:
+            self._run()
+        except DemoError as error:
+            self.failed = str(error)
+            self.say(f"demo: {error}")
+        except Exception as error:  # a bug: say it, keep serving what there is
+            self.failed = f"{type(error).__name__}: {error}"
+            self.say(f"demo: the demo's measurement stopped: {self.failed}")
+        finally:
+            self.finished.set()
+
+    def _client(self):
+        import httpx
+
+        return httpx.Client(base_url=self.base + "/api/v1", headers={"X-API-Key": self.key}, timeout=30.0)
+
+    def _check(self, response, what: str):
+        if response.status_code >= 400:
+            try:
+                message = response.json()["error"]["message"]
+            except (ValueError, KeyError, TypeError):
+                message = response.text[:200]
+            raise DemoError(f"{what}: HTTP {response.status_code}: {message}")
+        return response.json()
+
+    def _run(self) -> None:
+        started = time.monotonic()
+        with self._client() as api:
+            self._wait_healthy(api)
+            rig = self._check(api.post("/rigs", json={
+                "name": "simulated dome", "daemon_host": "127.0.0.1", "daemon_port": self.rig_port,
+                "simulated": True, "notes": f"paintlab demo: {self.options.cameras} cameras at {self.options.frame}"}),
+                "registering the rig")
+            geometry, response = calibrate_simulated_dome(self.options, self.data, self.say)
+            for kind, path in (("geometric", geometry), ("radiometric", response)):
+                self._check(api.post(f"/rigs/{rig['id']}/calibrations", params={"kind": kind},
+                                     content=path.read_bytes(), headers={"Content-Type": "application/json"}),
+                            f"uploading the {kind} calibration")
+            if not self.options.measure:
+                return
+            material = self._check(api.post("/materials", json={
+                "name": "Demo silver metallic", "paint_code": "DEMO-SILVER", "manufacturer": "paintlab virtual paint",
+                "tags": ["demo", "metallic"], "notes": "measured on the simulated dome by `paintlab demo`"}),
+                "creating the material")
+            measurement = self._check(api.post("/measurements", json={
+                "material_id": material["id"], "rig_id": rig["id"], "plan": {"name": "measurement"}}),
+                "starting the measurement")
+            self.say(f"measurement {measurement['id']}: started on the simulated dome "
+                     f"(watch it at {self.base}/measurements/{measurement['id']})")
+            self._follow(api, measurement["id"], material["id"], started)
+
+    def _wait_healthy(self, api) -> None:
+        import httpx
+
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not self.stop.is_set():
+            with contextlib.suppress(httpx.HTTPError):
+                if api.get("/health").status_code == 200:
+                    return
+            time.sleep(0.2)
+        raise DemoError("the server did not answer /api/v1/health within 60 s")
+
+    def _follow(self, api, measurement_id: int, material_id: int, started: float) -> None:
+        last = None
+        while not self.stop.is_set():
+            dead = self.children.dead()
+            if dead:
+                raise DemoError(f"{', '.join(dead)} stopped unexpectedly; logs in {self.data / 'logs'}")
+            m = self._check(api.get(f"/measurements/{measurement_id}"), "reading the measurement")
+            line = f"measurement {measurement_id}: {m['state']}"
+            if m["state"] in ("capturing", "paused"):
+                line += f" {int(m['progress'] * 10) * 10}%"  # a line per tenth, not per step
+            elif m["state"] == "processing":
+                jobs = m.get("jobs") or []
+                done = sum(j["state"] == "succeeded" for j in jobs)
+                line += f" ({done}/{len(jobs)} jobs done)" if jobs else ""
+            if line != last:
+                self.say(line)
+                last = line
+            if m["state"] == "completed":
+                self.say(f"measurement {measurement_id}: done in {time.monotonic() - started:.0f} s; the material: "
+                         f"{self.base}/materials/{material_id}")
+                return
+            if m["state"] in ("failed", "aborted"):
+                raise DemoError(f"measurement {measurement_id} {m['state']}: {m.get('error') or 'no reason given'}")
+            self.stop.wait(1.0)
+
+
+def run_demo(options: DemoOptions, say=print) -> int:
+    from server import db
+    from server.app import create_app
+    from server.serving import serve
+    from server.settings import default_data_dir, get_settings
+
+    data = prepare_data_dir(options.data_dir or default_data_dir() / "demo")
+    database_url = f"sqlite:///{data / 'paintlab.db'}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
+    env.update(PAINTLAB_DATA_DIR=str(data), PAINTLAB_DATABASE_URL=database_url, PAINTLAB_ENVIRONMENT="development")
+    settings = get_settings(environment="development", data_dir=data, database_url=database_url, host=options.host,
+                            port=options.port, rig_monitor=True)
+    with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
+        raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")
+    db.upgrade(database_url)
+    engine = db.make_engine(database_url)
+    password, key = create_demo_login(engine)
+
+    children = Children()
+    logs = data / "logs"
+    modbus_port, rig_port = free_port(), free_port()
+    try:
+        sim = children.start("simulated dome", [
+            "rig", "sim", "--tcp", f"127.0.0.1:{modbus_port}", "--spool", str(data / "spool"),
+            "--cameras", str(options.cameras), "--frame", options.frame, "--seed", str(SEED),
+            "--timing-scale", str(options.timing_scale)], env=env, log=logs / "dome-sim.log")
+        wait_for_port("127.0.0.1", modbus_port, timeout_s=60, process=sim, name="the simulated dome",
+                      log=logs / "dome-sim.log")
+        daemon = children.start("rig daemon", [
+            "rig", "daemon", "--controller", f"tcp://127.0.0.1:{modbus_port}", "--spool", str(data / "spool"),
+            "--captures", str(data / "captures"), "--cameras", str(options.cameras),
+            "--listen", f"127.0.0.1:{rig_port}"], env=env, log=logs / "rig-daemon.log")
+        wait_for_port("127.0.0.1", rig_port, timeout_s=60, process=daemon, name="the rig daemon",
+                      log=logs / "rig-daemon.log")
+        children.start("workers", ["worker", "--processes", str(options.workers)], env=env, log=logs / "workers.log")
+
+        app = create_app(settings, engine=engine)
+        driver = Driver(options, data, key, rig_port, children, say)
+        say(f"paintlab demo: http://{options.host}:{options.port}/  log in as {DEMO_USER!r} with password "
+            f"{password!r}")
+        say(f"  data and logs in {data}; API under /api/v1, docs at /docs; Ctrl-C stops")
+        driver.start()
+        serve(app, host=options.host, port=options.port)  # until Ctrl-C or SIGTERM, then a graceful shutdown
+        driver.stop.set()
+    finally:
+        say("paintlab demo: stopping")
+        children.stop()
+        engine.dispose()
+    return 0
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser("demo", help="the whole lab on embedded defaults: server, dashboard, local workers, the "
+                                    "simulated dome, and one measurement end to end")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port to serve on (default 8000)")
+    p.add_argument("--data-dir", type=Path, help="where the demo keeps everything (emptied at start; default "
+                                                  "demo/ in the paintlab data directory)")
+    p.add_argument("--cameras", type=int, default=40, help="cameras (and flashes) of the simulated dome (default 40)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--no-measurement", action="store_true", help="calibrate and serve, but start no measurement")
+    p.set_defaults(run=lambda args: run_demo(DemoOptions(
+        host=args.host, port=args.port, data_dir=args.data_dir, cameras=args.cameras, workers=args.workers,
+        measure=not args.no_measurement)))
+
+
+USER_ERRORS = (DemoError,)
