@@ -39,6 +39,7 @@ log = logging.getLogger("paintlab.scheduler")
 FINAL_STATES = ("succeeded", "failed", "cancelled")
 DEFAULT_WAIT_S = 24 * 3600.0
 PRUNE_EVERY_S = 3600.0
+STALL_S = 30.0  # a chain whose jobs all ended this long ago without its final kind has stopped
 
 
 class SchedulerError(ValueError):
@@ -50,10 +51,16 @@ class SchedulerError(ValueError):
 
 @dataclass(frozen=True)
 class Stage:
-    """A stage a schedule can re-run: ``submit(session, material_id) -> Job`` (idempotent, commits)."""
+    """A stage a schedule can re-run.
+
+    ``submit(session, material_id) -> Job`` starts it (idempotent, commits). The stage may
+    be a chain of jobs, each the parent of the next: it is done when a job of
+    ``final_kind`` in that chain has succeeded (``None``: the submitted job itself).
+    """
 
     name: str
     submit: Callable[[Session, int], Job]
+    final_kind: str | None
     description: str
 
 
@@ -64,7 +71,9 @@ def _refit(session: Session, material_id: int) -> Job:
 
 
 STAGES: dict[str, Stage] = {
-    "fit": Stage("fit", _refit, "re-fit the model to the material's latest bundle: a new fitted-model version"),
+    # pipeline.fit -> pipeline.difference -> pipeline.record (which writes the new version)
+    "fit": Stage("fit", _refit, "pipeline.record",
+                 "re-fit the model to the material's latest bundle: a new fitted-model version"),
 }
 assert set(STAGES) == set(STAGE_NAMES), "server.schedules.schemas.STAGE_NAMES lists the stages of STAGES"
 
@@ -149,7 +158,7 @@ def run_schedule(session_factory: sessionmaker[Session], schedule_or_filter: Sch
         session.commit()
         try:
             materials = _start_jobs(session, run)
-            _wait(session, materials, wait_s=wait_s, poll_s=poll_s, stop=stop)
+            _wait(session, run, materials, wait_s=wait_s, poll_s=poll_s, stop=stop)
             _finish(session, run, materials)
         except Exception as error:  # noqa: BLE001 - the run records why it failed, then the caller sees it
             session.rollback()
@@ -165,9 +174,10 @@ def _start_jobs(session: Session, run: ScheduleRun) -> list[dict[str, Any]]:
     stage = get_stage(run.stage)
     entries = []
     for material in select_materials(session, filter=run.filter or {}):
+        before = snapshot(latest_model(session, material_id=material.id))
         entry: dict[str, Any] = {"material_id": material.id, "name": material.name, "job_id": None,
-                                 "job_state": None, "before": snapshot(latest_model(session, material_id=material.id)),
-                                 "after": None, "outcome": "skipped", "change": "", "error": None}
+                                 "job_state": None, "jobs": [], "before": before, "after": None,
+                                 "outcome": "skipped", "change": "", "error": None}
         try:
             job = stage.submit(session, material.id)
         except ValueError as error:  # the queue's JobError: nothing to re-run from, or refused
@@ -183,20 +193,49 @@ def _start_jobs(session: Session, run: ScheduleRun) -> list[dict[str, Any]]:
     return entries
 
 
-def _wait(session: Session, entries: list[dict[str, Any]], *, wait_s: float, poll_s: float,
+def _chain(session: Session, root_id: int) -> list[Job]:
+    """The job ``root_id`` and every job descended from it (through ``parent_id``), oldest first."""
+    jobs = list(session.scalars(select(Job).where(Job.id == root_id)))
+    frontier = [root_id]
+    while frontier:
+        children = list(session.scalars(select(Job).where(Job.parent_id.in_(frontier)).order_by(Job.id)))
+        jobs += children
+        frontier = [job.id for job in children]
+    return jobs
+
+
+def _chain_state(stage: Stage, jobs: list[Job], *, now: dt.datetime) -> tuple[str, str | None]:
+    """("succeeded" | "failed" | "running", error) of a stage's chain of jobs."""
+    for job in jobs:
+        if job.state in ("failed", "cancelled"):
+            return "failed", f"{job.kind} job {job.id} {job.state}: {job.error}"
+    final_kind = stage.final_kind or jobs[0].kind
+    if any(job.kind == final_kind and job.state == "succeeded" for job in jobs):
+        return "succeeded", None
+    if jobs and all(job.state in FINAL_STATES for job in jobs):
+        # each job submits the next when it ends; a chain that ends short of its final kind has stopped
+        last = max(jobs, key=lambda job: job.finished_at or now)
+        if (now - (last.finished_at or now)).total_seconds() > STALL_S:
+            return "failed", f"the chain stopped after {last.kind} job {last.id}: no {final_kind} job followed"
+    return "running", None
+
+
+def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, wait_s: float, poll_s: float,
           stop: threading.Event | None) -> None:
-    job_ids = [e["job_id"] for e in entries if e["job_id"] is not None]
+    stage = get_stage(run.stage)
     deadline = time.monotonic() + wait_s
-    while job_ids:
+    pending = [e for e in entries if e["job_id"] is not None]
+    while pending:
         session.expire_all()
-        states = dict(session.execute(select(Job.id, Job.state).where(Job.id.in_(job_ids))).all())
+        now = utcnow()
+        for entry in list(pending):
+            jobs = _chain(session, entry["job_id"])
+            entry["jobs"] = [{"id": job.id, "kind": job.kind, "state": job.state} for job in jobs]
+            entry["job_state"], entry["error"] = _chain_state(stage, jobs, now=now)
+            if entry["job_state"] != "running":
+                pending.remove(entry)
         session.rollback()  # end the read transaction: the workers' commits show on the next poll
-        for entry in entries:
-            if entry["job_id"] in states:
-                entry["job_state"] = states[entry["job_id"]]
-        if all(state in FINAL_STATES for state in states.values()) or time.monotonic() > deadline:
-            return
-        if stop is not None and stop.is_set():
+        if not pending or time.monotonic() > deadline or (stop is not None and stop.is_set()):
             return
         time.sleep(poll_s)
 
@@ -208,18 +247,18 @@ def _finish(session: Session, run: ScheduleRun, entries: list[dict[str, Any]]) -
             entry["after"] = entry["before"]
             counts["skipped"] += 1
             continue
-        job = session.get(Job, entry["job_id"])
         entry["after"] = snapshot(latest_model(session, material_id=entry["material_id"]))
-        if job.state == "succeeded":
+        if entry["job_state"] == "succeeded":
             changed = entry["after"] is not None and (entry["before"] is None
                                                       or entry["after"]["version"] != entry["before"]["version"])
             entry["outcome"] = "refitted" if changed else "unchanged"
             entry["change"] = describe_change(entry["before"], entry["after"])
             if not changed:
-                entry["change"] += f" (job {job.id} had fitted these inputs already)"
+                entry["change"] += f" (job {entry['job_id']} had run on these inputs already)"
         else:
             entry["outcome"] = "failed"
-            entry["error"] = job.error or f"job {job.id} is still {job.state} (the run stopped waiting)"
+            if entry["job_state"] == "running":
+                entry["error"] = f"job {entry['job_id']} had not finished when the run stopped waiting"
             entry["change"] = f"failed: {entry['error']}"
         counts[entry["outcome"]] += 1
     failed = counts["failed"]

@@ -132,14 +132,21 @@ class ScheduleRunPage(BaseModel):
     offset: int
 
 
+class JobRef(BaseModel):
+    id: int
+    kind: str
+    state: str
+
+
 class MaterialChange(BaseModel):
     """What a run did to one material."""
 
     material_id: int
     name: str
     outcome: str = Field(description="refitted | unchanged | failed | skipped")
-    job_id: int | None
-    job_state: str | None
+    job_id: int | None = Field(description="the stage's first job")
+    job_state: str | None = Field(description="of the stage's whole chain of jobs: running, succeeded or failed")
+    jobs: list[JobRef] = Field(default_factory=list, description="the chain of jobs the stage ran")
     before: dict[str, Any] | None = Field(description="version, pipeline_version, fit_error before the run")
     after: dict[str, Any] | None = Field(description="the same after the run")
     change: str = Field(description="what changed, in words")

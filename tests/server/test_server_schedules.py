@@ -4,14 +4,19 @@ the scheduler's claims (two schedulers start a due schedule once), ``paintlab re
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
+import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import tarfile
 import threading
 from pathlib import Path
 
 import pytest
+from packaging.version import Version
 from sqlalchemy import func, select, update
 
 from paintlab.cli import main
@@ -319,3 +324,100 @@ def test_reprocess_prints_the_report(env, engine, capsys):
     assert report["state"] == "succeeded" and report["schedule_id"] is None and report["materials"] == []
     with db.session_scope(engine) as session:
         assert session.scalar(select(func.count(ScheduleRun.id))) == 1
+
+
+# ------------------------------------------------------------------ a real re-fit, on a real worker
+
+
+@pytest.fixture(scope="session")
+def bundle_tar(tmp_path_factory) -> bytes:
+    """A small rectified bundle of a virtual solid paint (paintlab synth), as the tar the pipeline stores."""
+    root = tmp_path_factory.mktemp("bundle") / "solid"
+    subprocess.run([sys.executable, "-m", "paintlab.cli", "synth", "solid-1-lobe", "-o", str(root), "--cameras", "40",
+                    "--resolution", "16", "--seed", "3"], cwd=REPO, check=True, capture_output=True)
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w", format=tarfile.PAX_FORMAT) as tar:
+        for path in sorted(p for p in root.rglob("*") if p.is_file()):
+            tar.add(path, arcname=path.relative_to(root).as_posix())
+    return buffer.getvalue()
+
+
+@pytest.fixture
+def worker(api, settings):
+    """One embedded worker process (``paintlab worker``) on the test database and blob store."""
+    env = {k: v for k, v in os.environ.items() if k != "PAINTLAB_REDIS_URL"}
+    env.update(PAINTLAB_DATABASE_URL=settings.database_url, PAINTLAB_DATA_DIR=str(settings.data_dir),
+               PAINTLAB_BLOB_DIR=str(settings.blob_path), PAINTLAB_JOB_POLL_S="0.2")
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "worker"], cwd=REPO, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield process
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(30)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def _material_with_fit(api, body: dict, fit: dict, bundle: bytes | None = None) -> int:
+    material_id = api.client.post("/api/v1/materials", json=body, headers=api.headers("technician")).json()["id"]
+    if bundle is not None:
+        response = api.client.post(f"/api/v1/materials/{material_id}/artifacts", params={"kind": "bundle"},
+                                   content=bundle, headers=api.headers("technician", **{"Content-Type":
+                                                                                      "application/x-tar"}))
+        assert response.status_code == 201, response.text
+    response = api.client.post(f"/api/v1/materials/{material_id}/models", json=fit, headers=api.headers("technician"))
+    assert response.status_code == 201, response.text
+    return material_id
+
+
+def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker, bundle_tar, sample_materials,
+                                                             fit_body):
+    from workers.pipeline import PIPELINE_VERSION
+
+    old = f"0.{PIPELINE_VERSION}" if PIPELINE_VERSION != "0" else "0.0.1"  # a version below the pipeline's
+    assert Version(old) < Version(PIPELINE_VERSION)
+    bundle_sha = hashlib.sha256(bundle_tar).hexdigest()
+    fit = fit_body(pipeline=old, bundle_sha=bundle_sha)
+    fit["diagnostics"] = {"relative_rms": 0.05}
+    silver = _material_with_fit(api, sample_materials["silver"], fit, bundle_tar)
+    red = _material_with_fit(api, sample_materials["red"], fit_body(pipeline=old))  # no bundle to fit
+    current = fit_body(pipeline=PIPELINE_VERSION)
+    _material_with_fit(api, sample_materials["pearl"], current)  # fitted by the current pipeline: not selected
+    sessions = db.session_factory(engine)
+
+    run = scheduler.run_schedule(sessions, {"pipeline_version_below": PIPELINE_VERSION}, stage="fit", wait_s=300,
+                                 poll_s=0.2)
+    public = api.client.get(f"/api/v1/schedule-runs/{run.id}", headers=api.headers("technician")).json()
+    assert public["state"] == "succeeded", public
+    assert public["summary"] == {"matched": 2, "refitted": 1, "unchanged": 0, "failed": 0, "skipped": 1}
+    by_id = {m["material_id"]: m for m in public["materials"]}
+    assert set(by_id) == {silver, red}
+    assert by_id[red]["outcome"] == "skipped" and "no bundle" in by_id[red]["error"]
+
+    entry = by_id[silver]
+    assert entry["outcome"] == "refitted" and entry["job_state"] == "succeeded"
+    assert [(j["kind"], j["state"]) for j in entry["jobs"]] == [
+        ("pipeline.fit", "succeeded"), ("pipeline.difference", "succeeded"), ("pipeline.record", "succeeded")]
+    assert entry["before"]["version"] == 1 and entry["before"]["pipeline_version"] == old
+    assert entry["before"]["fit_error"] == 0.05
+    models = api.client.get(f"/api/v1/materials/{silver}/models", headers=api.headers("viewer")).json()
+    assert [m["version"] for m in models] == [1, 2]  # the old version is kept
+    new = models[1]
+    assert models[0]["pipeline_version"] == old and new["pipeline_version"] == PIPELINE_VERSION
+    new_error = new["parameters"]["lobe_errors"][str(new["parameters"]["lobe_count"])]
+    assert entry["after"] == {"version": 2, "fitted_model_id": new["id"], "pipeline_version": PIPELINE_VERSION,
+                              "fit_error": new_error}
+    assert 0 < new_error < 0.05  # a noiseless solid paint: the model family fits it closely
+    assert entry["change"].startswith(f"version 1 -> 2; pipeline {old} -> {PIPELINE_VERSION}; fit error 0.05 -> ")
+
+    # the same inputs again: the job is found, not re-run, and no version is added
+    again = scheduler.run_schedule(sessions, {"material_ids": [silver]}, stage="fit", wait_s=120, poll_s=0.2)
+    assert again.state == "succeeded"
+    (entry,) = again.report["materials"]
+    assert entry["outcome"] == "unchanged" and entry["after"]["version"] == 2
+    assert "already" in entry["change"]
+    with db.session_scope(engine) as session:
+        states = [e.data["state"] for e in session.scalars(select(Event).where(Event.channel == "schedules")
+                                                             .order_by(Event.id))]
+    assert states == ["running", "running", "succeeded"] * 2  # started, jobs submitted, finished
