@@ -46,8 +46,8 @@ def page(browser) -> Iterator[object]:
 
 @pytest.fixture(scope="session")
 def pearl_fit(make_bundle) -> Fitted:
-    """A successful fit: green-blue-pearl, 40 cameras, 32 x 32 (K = 2, a half-diff colour table)."""
-    return fitted(make_bundle, "green-blue-pearl")
+    """A successful fit: green-blue-pearl, 40 cameras, 24 x 24 (K = 2, a half-diff colour table)."""
+    return fitted(make_bundle, "green-blue-pearl", resolution=24)
 
 
 @pytest.fixture(scope="session")
