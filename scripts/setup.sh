@@ -31,3 +31,25 @@ if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev
         && (apt-get install -y -qq docker-compose || (apt-get update -qq && apt-get install -y -qq docker-compose)); } \
         || true
 fi
+# The dashboard (web/): npm ci + npm run build into web/dist, which `paintlab serve` serves at /. Skipped at once
+# when the lockfile and the sources are those of the last build; without Node.js the server says how to build it.
+if command -v npm >/dev/null; then
+    web_hash=$(cd web && find package.json package-lock.json index.html tsconfig.json vite.config.ts src -type f \
+        -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -d' ' -f1)
+    if [ ! -f web/dist/index.html ] || [ "$(cat web/dist/.paintlab-build 2>/dev/null)" != "$web_hash" ]; then
+        lock_hash=$(sha256sum web/package-lock.json | cut -d' ' -f1)
+        if [ "$(cat web/node_modules/.paintlab-lock 2>/dev/null)" != "$lock_hash" ]; then
+            echo "setup: installing the dashboard's npm packages (web/node_modules)" >&2
+            (cd web && npm ci --no-audit --no-fund --loglevel=error) && echo "$lock_hash" > web/node_modules/.paintlab-lock
+        fi
+        echo "setup: building the dashboard (web/dist)" >&2
+        (cd web && npm run --silent build >/dev/null) && echo "$web_hash" > web/dist/.paintlab-build
+    fi
+else
+    echo "setup: no Node.js/npm: the dashboard (web/) is not built; the API works, / says how to build it" >&2
+fi
+# Debian's Chromium for the dashboard's browser tests (Playwright drives it; it never downloads a browser).
+if [ ! -x /usr/bin/chromium ]; then
+    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing chromium" >&2 \
+        && (apt-get install -y -qq chromium || (apt-get update -qq && apt-get install -y -qq chromium)); } || true
+fi
