@@ -73,17 +73,19 @@ def test_a_measurement_runs_on_the_rig_and_reaches_processing(monitored_api, rig
     assert started["state"] == "capturing" and started["operator"] == "technician-user"
     assert started["capture_path"] == str(rig_daemon.captures / f"m-{mid}")
 
-    final = wait_for(api, mid, lambda m: m["state"] != "capturing")
+    final = wait_for(api, mid, lambda m: m["state"] != "capturing" and (m["state"] != "processing" or m["jobs"]))
     assert final["state"] == "processing", final
-    assert final["progress"] == 1.0 and final["error"] is None
+    assert final["error"] is None  # progress now counts processing (workers.pipeline), from 0
+    assert [(j["kind"], j["state"]) for j in final["jobs"]] == [("pipeline.calibrate", "queued")]  # no worker here
     assert final["started_at"] and final["captured_at"] and final["started_at"] <= final["captured_at"]
     assert final["manifest"]["status"] == "complete" and final["manifest"]["steps_completed"] == 8
     assert final["plan"] == {"name": "measurement", "lights": [0, 1]}
 
     mine = events(engine, f"measurement:{mid}")
     assert all(e["measurement_id"] == mid for e in mine)
-    assert [e["done"] for e in mine if e["event"] == "progress"] == list(range(1, 9))  # 2 lights x 4 loops
-    assert {e.get("state") for e in mine if e["event"] == "state"} >= {"running", "complete"}
+    assert any(e.get("job_id") == final["jobs"][0]["id"] for e in mine)  # the pipeline's job, on the same channel
+    assert [e["done"] for e in mine if e.get("event") == "progress"] == list(range(1, 9))  # 2 lights x 4 loops
+    assert {e.get("state") for e in mine if e.get("event") == "state"} >= {"running", "complete"}
     rig_events = events(engine, f"rig:{rig_id}")
     assert {"event": "connection", "state": "connected", "daemon": f"127.0.0.1:{rig_daemon.port}"} in rig_events
     assert sum(e["event"] == "progress" for e in rig_events) == 8
@@ -119,7 +121,7 @@ def test_pause_resume_and_abort_are_relayed_to_the_rig(monitored_api, rig_daemon
     assert aborted["finished_at"] and "abort" in aborted["error"] and 0 < aborted["progress"] < 1
     assert api.client.post(f"/api/v1/measurements/{mid}/pause", headers=tech).status_code == 409
     assert aborted["manifest"]["status"] == "aborted"  # the steps captured before the abort are kept
-    states = [e.get("state") for e in events(engine, f"measurement:{mid}") if e["event"] == "state"]
+    states = [e.get("state") for e in events(engine, f"measurement:{mid}") if e.get("event") == "state"]
     assert states.index("paused") < states.index("aborted")
 
 
@@ -154,8 +156,8 @@ def test_a_daemon_that_stops_answering_gives_a_clear_error_and_loses_nothing(mon
     # The pause that timed out was in the daemon's socket all along: it takes effect now, and the monitor sees it.
     wait_for(api, mid, lambda m: m["state"] == "paused")
     assert api.client.post(f"/api/v1/measurements/{mid}/resume", headers=tech).status_code == 202
-    final = wait_for(api, mid, lambda m: m["state"] == "processing")
-    assert final["progress"] == 1.0 and final["manifest"]["steps_completed"] == final["manifest"]["steps_planned"]
+    final = wait_for(api, mid, lambda m: m["state"] == "processing" and m["jobs"])
+    assert final["manifest"]["steps_completed"] == final["manifest"]["steps_planned"] and final["jobs"]
     unreachable = [e for e in events(engine, f"measurement:{mid}") if e.get("state") == "unreachable"]
     assert unreachable and "does not answer" in unreachable[0]["message"]
     connections = [e["state"] for e in events(engine, f"rig:{rig_id}") if e["event"] == "connection"]
