@@ -207,3 +207,30 @@ def fitted(make_bundle, preset: str, **bundle_args) -> Fitted:
             "provenance": {"inputs": [{"role": "bundle", "sha256": hashlib.sha256(manifest.read_bytes()).hexdigest()}],
                            "options": {"method": result.method}, "producer": "paintlab fit (tests/web)"}}
     return Fitted(preset, fit_json, body, result.success)
+
+
+SUBMIT_FAILING_JOB = """
+import sys
+from server.db import make_engine, session_factory
+from server.settings import get_settings
+from workers import queue
+engine = make_engine(get_settings().database_url)
+with session_factory(engine)() as session:
+    job = queue.submit(session, "diag.fail", {"message": sys.argv[1]}, max_attempts=1)
+    print(job.id)
+engine.dispose()
+"""
+
+
+def failing_job(server: Server, message: str) -> tuple[int, subprocess.Popen]:
+    """Queue a ``diag.fail`` job (workers/diagnostic.py) and start ``paintlab worker --burst`` to run it.
+
+    Returns the job's id and the worker process: once it exits, the job has failed with ``message``.
+    """
+    done = subprocess.run([sys.executable, "-c", SUBMIT_FAILING_JOB, message], env=server.env, capture_output=True,
+                          text=True, timeout=60, cwd=ROOT)
+    if done.returncode != 0:
+        pytest.fail(f"queueing a diag.fail job failed: {done.stderr.strip()[-2000:]}")
+    worker = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "worker", "--burst"], env=server.env,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    return int(done.stdout.strip()), worker

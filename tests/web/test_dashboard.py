@@ -10,7 +10,7 @@ from __future__ import annotations
 import re
 
 import pytest
-from browser_harness import PASSWORD, Server, free_port
+from browser_harness import PASSWORD, Server, failing_job, free_port
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -188,6 +188,42 @@ def test_rig_page_shows_an_unreachable_daemon(page, server: Server, keys):
     page.wait_for_url(f"{server.url}/rigs/{rig['id']}")
     page.wait_for_selector("#rig-status .state-unreachable")
     assert page.locator("#start-form").count() == 1  # a technician may start measurements
+
+
+def test_jobs_page_shows_a_failure_its_log_and_retries_it(page, server: Server, keys):
+    if not server.has_route("post", "/jobs/{job_id}/retry"):
+        pytest.skip("this server has no jobs API yet (GET /api/v1/jobs, POST /api/v1/jobs/{id}/retry)")
+    job_id, worker = failing_job(server, "the bundle has no valid pixels")
+    sign_in_with_key(page, server, keys["technician"], "/jobs")
+    assert worker.wait(timeout=120) == 0, worker.stdout.read()
+    worker.stdout.close()
+    page.select_option("#job-state", "failed")
+    page.wait_for_url(f"{server.url}/jobs?state=failed")
+    row = page.locator("#job-table tbody tr", has_text=f"#{job_id}")
+    row.wait_for()
+    assert "diag.fail" in row.inner_text() and "the bundle has no valid pixels" in row.inner_text()
+
+    row.locator("a", has_text=f"#{job_id}").click()
+    page.wait_for_url(f"{server.url}/jobs/{job_id}")
+    assert page.inner_text("#job-status").startswith("failed")
+    assert "RuntimeError: the bundle has no valid pixels" in page.inner_text("#job-log")
+    page.click("button.job-retry")
+    page.wait_for_function("document.querySelector('#job-status')?.textContent.startsWith('queued')")
+    status, job = server.api("GET", f"/jobs/{job_id}")
+    assert status == 200 and job["state"] == "queued"
+    assert page.locator("button.job-retry").count() == 0 and page.locator("button.job-cancel").count() == 1
+
+    page.click("button.job-cancel")
+    page.wait_for_function("document.querySelector('#job-status')?.textContent.startsWith('cancelled')")
+    assert server.api("GET", f"/jobs/{job_id}")[1]["state"] == "cancelled"
+
+    viewer = page.context.browser.new_page()  # a context of its own: no key of the technician's
+    try:
+        sign_in_with_key(viewer, server, keys["viewer"], "/jobs?state=cancelled")
+        viewer.locator("#job-table tbody tr", has_text=f"#{job_id}").wait_for()
+        assert viewer.locator("button.job-retry").count() == 0  # jobs:run is the technician's
+    finally:
+        viewer.context.close()
 
 
 def test_jobs_page_lists_or_says_unavailable(page, server: Server, keys):
