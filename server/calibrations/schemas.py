@@ -64,7 +64,11 @@ def summarise(kind: CalibrationKind, document: object) -> dict[str, JsonValue]:
     if document.get("version") != expected_version:
         raise CalibrationFileError(f"{expected_format} version {document.get('version')!r} is not supported "
                                    f"(this server knows version {expected_version})")
-    return {"format": expected_format, "version": expected_version, **_SUMMARIES[kind](document)}
+    try:
+        figures = _SUMMARIES[kind](document)
+    except (TypeError, ValueError, OverflowError, AttributeError) as error:
+        raise CalibrationFileError(f"malformed {expected_format} file ({error})") from None
+    return {"format": expected_format, "version": expected_version, **figures}
 
 
 class CalibrationPublic(BaseModel):

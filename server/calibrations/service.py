@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
@@ -15,10 +16,21 @@ from server.errors import ApiError
 from server.models import Calibration, Rig
 
 
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text} is not a finite number")
+    return value
+
+
 def parse_file(*, kind: CalibrationKind, content: bytes) -> dict:
     """The summary of an uploaded calibration file, or a 422 saying what is wrong with it."""
     try:
-        document = json.loads(content)
+        document = json.loads(content, parse_constant=_no_constant, parse_float=_finite)
     except (ValueError, UnicodeDecodeError) as error:
         raise ApiError(422, f"the calibration file is not JSON: {error}", code="validation_error") from None
     try:

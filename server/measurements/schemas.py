@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
@@ -20,7 +20,7 @@ class Plan(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: PlanName = Field(default="measurement", description="the capture plan the rig daemon runs")
-    lights: list[int] | None = Field(default=None, min_length=1, max_length=1000,
+    lights: list[Annotated[int, Field(ge=0, le=9999)]] | None = Field(default=None, min_length=1, max_length=1000,
                                      description="light indices to measure (measurement plan only); default all")
 
     @model_validator(mode="after")
@@ -28,8 +28,8 @@ class Plan(BaseModel):
         if self.lights is not None:
             if self.name != "measurement":
                 raise ValueError("lights are for the measurement plan only")
-            if any(light < 0 for light in self.lights) or len(set(self.lights)) != len(self.lights):
-                raise ValueError("lights are distinct, non-negative light indices")
+            if len(set(self.lights)) != len(self.lights):
+                raise ValueError("lights are distinct light indices")
         return self
 
 

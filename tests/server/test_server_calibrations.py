@@ -97,6 +97,10 @@ def test_the_calibration_in_force_is_the_latest_valid_from_not_after_the_date(ap
     ("geometric", b'{"format": "paintlab-geometry", "version": 7, "cameras": []}', "version 7 is not supported"),
     ("geometric", b'{"format": "paintlab-geometry", "version": 1, "cameras": {}}', "'cameras' must be a list"),
     ("radiometric", b'{"format": "paintlab-response", "version": 1, "cameras": []}', "'cameras' must be an object"),
+    ("geometric", b'{"format": "paintlab-geometry", "version": 1, "cameras": [{"id": "c0", "rms_px": NaN}]}',
+     "NaN is not a JSON number"),
+    ("geometric", b'{"format": "paintlab-geometry", "version": 1, "cameras": [{"id": "c0", "rms_px": 1e999}]}',
+     "not a finite number"),
 ])
 def test_bad_files_are_refused_with_the_reason_and_nothing_is_stored(api, rig_id, kind, content, message):
     response = upload(api, rig_id, kind, content)

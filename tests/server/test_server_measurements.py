@@ -190,7 +190,9 @@ def test_start_validates_its_body(api, sample_materials):
              ({"material_id": material_id, "rig_id": rig_id, "plan": {"name": "fly"}}, 422, "plan.name"),
              ({"material_id": material_id, "rig_id": rig_id, "plan": {"name": "led-board", "lights": [1]}}, 422,
               "measurement plan only"),
-             ({"material_id": material_id, "rig_id": rig_id, "plan": {"lights": [1, 1]}}, 422, "distinct")]
+             ({"material_id": material_id, "rig_id": rig_id, "plan": {"lights": [1, 1]}}, 422, "distinct"),
+             ({"material_id": material_id, "rig_id": rig_id, "plan": {"lights": [10000]}}, 422, "plan.lights.0"),
+             ({"material_id": material_id, "rig_id": rig_id, "plan": {"lights": [-1]}}, 422, "plan.lights.0")]
     for body, status, text in cases:
         response = api.client.post("/api/v1/measurements", json=body, headers=tech)
         assert response.status_code == status and text in response.json()["error"]["message"], response.text
