@@ -37,7 +37,9 @@ API_PREFIX = "/api/v1"
 DESCRIPTION = f"""Materials, fitted car-paint models and their artifacts, for material databases and the lab.
 
 Every route except `/api/v1/health` needs an API key, sent as `Authorization: Bearer pl_...`
-or `X-API-Key: pl_...`; each operation lists the scope it needs as `x-required-scopes`.
+or `X-API-Key: pl_...`, or a browser session from `POST /api/v1/login` (the cookie, plus the header
+`X-Requested-With` on requests that change something); each operation lists the scope it needs as
+`x-required-scopes`.
 Scopes: {", ".join(f"`{s}` ({d})" for s, d in SCOPES.items())}.
 
 Errors are JSON: `{{"error": {{"code": "...", "message": "..."}}}}`.

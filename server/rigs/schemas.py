@@ -57,7 +57,7 @@ class RigStatus(BaseModel):
     """What the rig daemon says now (``status``), with the interlocks that hold a capture."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
-        "rig_id": 1, "daemon": "127.0.0.1:7020", "state": "suspended", "done": 40, "total": 604,
+        "rig_id": 1, "daemon": "127.0.0.1:7020", "state": "suspended", "done": None, "total": None,
         "interlocks": ["DOOR_OPEN"], "message": None,
         "last_event": {"event": "state", "state": "suspended", "reason": "DOOR_OPEN"},
         "last_report": None}]})
