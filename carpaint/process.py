@@ -113,6 +113,23 @@ class ViewMaps:
     standard_visible: list[bool]
 
 
+def _standard_samples(model: CameraModel) -> tuple[list[np.ndarray], list[np.ndarray], list[bool]]:
+    """Per standard: the image points sampled on it, their sample-plane points, whether any is in view."""
+    w, h = model.image_size
+    s_uv, s_pts, s_vis = [], [], []
+    offsets = (np.arange(STANDARD_GRID) + 0.5) / STANDARD_GRID - 0.5
+    for cx, cy in rig_layout.STANDARDS_CENTRES_M:
+        gx, gy = np.meshgrid(cx + offsets * STANDARD_INNER * rig_layout.STANDARD_SIZE_M,
+                             cy + offsets * STANDARD_INNER * rig_layout.STANDARD_SIZE_M)
+        points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=-1)
+        suv = model.project(points)
+        seen = (suv[:, 0] >= 0) & (suv[:, 0] <= w - 1) & (suv[:, 1] >= 0) & (suv[:, 1] <= h - 1)
+        s_uv.append(suv[seen])
+        s_pts.append(points[seen])
+        s_vis.append(bool(seen.any()))
+    return s_uv, s_pts, s_vis
+
+
 def view_maps(model: CameraModel, texels_m: np.ndarray, *, size_m=rig_layout.SAMPLE_SIZE_M) -> ViewMaps:
     w, h = model.image_size
     uv = model.project(texels_m)
@@ -130,17 +147,7 @@ def view_maps(model: CameraModel, texels_m: np.ndarray, *, size_m=rig_layout.SAM
                  & (directions[..., 2] < 0)).astype(np.float32)
     coverage = _sample(np.repeat(on_sample[..., None], 3, axis=-1), uv)[..., 0]
     valid &= np.nan_to_num(coverage, nan=0.0) > 0.999
-    s_uv, s_pts, s_vis = [], [], []
-    offsets = (np.arange(STANDARD_GRID) + 0.5) / STANDARD_GRID - 0.5
-    for cx, cy in rig_layout.STANDARDS_CENTRES_M:
-        gx, gy = np.meshgrid(cx + offsets * STANDARD_INNER * rig_layout.STANDARD_SIZE_M,
-                             cy + offsets * STANDARD_INNER * rig_layout.STANDARD_SIZE_M)
-        points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=-1)
-        suv = model.project(points)
-        seen = (suv[:, 0] >= 0) & (suv[:, 0] <= w - 1) & (suv[:, 1] >= 0) & (suv[:, 1] <= h - 1)
-        s_uv.append(suv[seen])
-        s_pts.append(points[seen])
-        s_vis.append(bool(seen.any()))
+    s_uv, s_pts, s_vis = _standard_samples(model)
     return ViewMaps(uv, valid, s_uv, s_pts, s_vis)
 
 
@@ -187,138 +194,317 @@ def _steps_by_light(capture: RawCapture) -> dict[int, dict[int, object]]:
     return by_light
 
 
-def process_capture(capture: RawCapture, geometry: DomeCalibration, responses: dict, out_dir: str | Path, *,
-                    resolution: tuple[int, int] = (64, 64), progress: Progress | None = None,
-                    metadata: dict | None = None) -> ProcessReport:
-    """Process a measurement capture into a bundle; returns the report (also in the
-    bundle's metadata)."""
+@dataclass
+class ProcessPlan:
+    """What a capture will be processed into: the cameras and lights that can be, and why others cannot.
+
+    It is plain JSON (:meth:`to_json`), so that workers can hand it from job to job."""
+
+    cameras: list[str]  # every camera of the capture; light n is the flash of cameras[n]
+    usable: list[str]  # calibrated, with a reflectance standard in view
+    lights: list[int]
+    loops_planned: list[int]
+    resolution: tuple[int, int]
+    skipped: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def light_ids(self) -> list[str]:
+        return [f"l{light:03d}" for light in self.lights]
+
+    def to_json(self) -> dict:
+        return {"cameras": self.cameras, "usable": self.usable, "lights": self.lights,
+                "loops_planned": self.loops_planned, "resolution": list(self.resolution),
+                "skipped": self.skipped, "warnings": self.warnings}
+
+    @classmethod
+    def from_json(cls, data: dict) -> ProcessPlan:
+        return cls(list(data["cameras"]), list(data["usable"]), [int(x) for x in data["lights"]],
+                   [int(x) for x in data["loops_planned"]], tuple(data["resolution"]), list(data["skipped"]),
+                   list(data["warnings"]))
+
+
+def _standards_visible(model: CameraModel) -> bool:
+    return any(_standard_samples(model)[2])
+
+
+def plan_processing(capture: RawCapture, geometry: DomeCalibration, responses: dict, *,
+                    resolution: tuple[int, int] = (64, 64)) -> ProcessPlan:
+    """Check a measurement capture against the calibration and decide which cameras and lights
+    are processed; :class:`ProcessError` if none can be."""
     capture.require("measurement")
-    report = ProcessReport()
-    if not capture.complete:
-        report.warnings.append(f"partial capture: {capture.describe()}")
-    loops_planned = sorted({s["loop"] for s in capture.header["plan"]["steps"]})
     cameras = list(capture.cameras)
+    plan = ProcessPlan(cameras=cameras, usable=[], lights=[], resolution=tuple(int(r) for r in resolution),
+                       loops_planned=sorted({s["loop"] for s in capture.header["plan"]["steps"]}))
+    if not capture.complete:
+        plan.warnings.append(f"partial capture: {capture.describe()}")
     usable = []
     for cam in cameras:
         if cam in geometry.failed:
-            report.skipped.append(f"{cam}: not calibrated ({geometry.failed[cam]})")
+            plan.skipped.append(f"{cam}: not calibrated ({geometry.failed[cam]})")
         elif cam not in geometry.cameras:
-            report.skipped.append(f"{cam}: not in the geometric calibration")
+            plan.skipped.append(f"{cam}: not in the geometric calibration")
         elif cam not in responses:
-            report.skipped.append(f"{cam}: no response curve")
+            plan.skipped.append(f"{cam}: no response curve")
         else:
             model = geometry.cameras[cam]
             if model.status == "poor":
-                report.warnings.append(f"{cam}: poorly calibrated ({model.message})")
+                plan.warnings.append(f"{cam}: poorly calibrated ({model.message})")
             usable.append(cam)
     if not usable:
         raise ProcessError("no camera is both geometrically and radiometrically calibrated: "
-                           + "; ".join(report.skipped[:5]))
+                           + "; ".join(plan.skipped[:5]))
     frame_hw = capture.frame_shape()
     for cam in usable:
         if tuple(geometry.cameras[cam].image_size) != (frame_hw[1], frame_hw[0]):
             raise ProcessError(f"{cam}: calibrated for {geometry.cameras[cam].image_size[0]}x"
                                f"{geometry.cameras[cam].image_size[1]} images, the capture has "
                                f"{frame_hw[1]}x{frame_hw[0]}")
-    index = {cam: cameras.index(cam) for cam in usable}
-    texels = pixel_centres_m(rig_layout.SAMPLE_SIZE_M, resolution)
-    t0 = time.perf_counter()
-    maps = {cam: view_maps(geometry.cameras[cam], texels) for cam in usable}
-    report.seconds["view maps"] += time.perf_counter() - t0
     for cam in usable:
-        if not any(maps[cam].standard_visible):
-            report.skipped.append(f"{cam}: no reflectance standard in its view, so its images cannot be scaled")
-    usable = [c for c in usable if any(maps[c].standard_visible)]
+        if not _standards_visible(geometry.cameras[cam]):
+            plan.skipped.append(f"{cam}: no reflectance standard in its view, so its images cannot be scaled")
+    plan.usable = [c for c in usable if _standards_visible(geometry.cameras[c])]
     by_light = _steps_by_light(capture)
-    lights = [light for light in sorted(by_light) if light < len(cameras) and cameras[light] in usable]
+    plan.lights = [light for light in sorted(by_light) if light < len(cameras) and cameras[light] in plan.usable]
     for light in sorted(by_light):
-        if light not in lights:
+        if light not in plan.lights:
             owner = cameras[light] if light < len(cameras) else f"#{light}"
-            report.skipped.append(f"light l{light:03d}: its camera {owner} is not calibrated, so the flash "
-                                  f"position is unknown")
-    if not lights:
+            plan.skipped.append(f"light l{light:03d}: its camera {owner} is not calibrated, so the flash "
+                                f"position is unknown")
+    if not plan.lights:
         raise ProcessError("no light of the capture belongs to a calibrated camera")
-    light_ids = [f"l{light:03d}" for light in lights]
-    writer = BundleWriter(out_dir, size_m=rig_layout.SAMPLE_SIZE_M, resolution=resolution, camera_ids=usable,
-                          cameras_m=np.array([geometry.cameras[c].position_m for c in usable]),
-                          light_ids=light_ids, lights_m=np.array([geometry.cameras[cameras[li]].light_m
-                                                                 for li in lights]),
-                          metadata={})
-    report.cameras, report.lights = list(usable), light_ids
-    saturation = {c: responses[c].saturation_dn for c in usable}
-    noise = {c: responses[c].noise_dn for c in usable}
+    return plan
+
+
+def _light_stacks(capture: RawCapture, plan: ProcessPlan, light: int, steps: dict, report: ProcessReport | None):
+    lid = f"l{light:03d}"
+    missing = [k for k in plan.loops_planned if k not in steps]
+    if missing and report is not None:
+        report.warnings.append(f"{lid}: loop(s) {', '.join(map(str, missing))} missing; merged from "
+                               f"{len(steps)} loop(s)")
+    loops = sorted(steps)
+    try:
+        return loops, [capture.frames(steps[k]) for k in loops]
+    except CaptureError as exc:
+        raise ProcessError(f"{lid}: {exc}") from None
+
+
+def light_factors(plan: ProcessPlan, responses: dict, light: int, loops: list[int], stacks: list[np.ndarray]):
+    """The exposure factors of one light's loops, from every usable camera's subsampled pixels
+    (``hdr.estimate_factors``); returns the factors and the factors by planned loop (NaN where missing)."""
+    lid = f"l{light:03d}"
+    index = {cam: plan.cameras.index(cam) for cam in plan.usable}
+    sub = np.s_[::FACTOR_SUBSAMPLE, ::FACTOR_SUBSAMPLE]
+    samples = []
+    for k in range(len(loops)):
+        dn = np.concatenate([stacks[k][index[c]][sub].ravel() for c in plan.usable])
+        lin = np.concatenate([responses[c].linearize(stacks[k][index[c]][sub]).ravel() for c in plan.usable])
+        samples.append((dn, lin))
+    per_sample = stacks[0][0][sub].size
+    sat = np.repeat([responses[c].saturation_dn for c in plan.usable], per_sample)
+    noi = np.repeat([responses[c].noise_dn for c in plan.usable], per_sample)
+    factors = hdr.estimate_factors(samples, saturation_dn=sat, noise_dn=noi,
+                                   loops=[f"{lid} loop {k}" for k in loops])
+    by_loop = [float("nan")] * (max(plan.loops_planned + loops) + 1)
+    for k, f in zip(loops, factors.factors, strict=True):
+        by_loop[k] = float(f)
+    return factors, by_loop
+
+
+def exposure_factors(capture: RawCapture, plan: ProcessPlan, responses: dict, *,
+                     progress: Progress | None = None) -> dict:
+    """Every light's exposure factors (one pass over the capture), as JSON: ``{"factors": {lid: [by
+    planned loop]}, "warnings": [...], "raw_images": n}``. The per-view jobs start from it."""
+    out = {"factors": {}, "warnings": [], "raw_images": 0}
+    report = ProcessReport()
+    by_light = _steps_by_light(capture)
+    for n, light in enumerate(plan.lights):
+        loops, stacks = _light_stacks(capture, plan, light, by_light[light], report)
+        factors, by_loop = light_factors(plan, responses, light, loops, stacks)
+        out["factors"][f"l{light:03d}"] = by_loop
+        report.warnings.extend(factors.warnings)
+        out["raw_images"] += len(loops) * len(plan.cameras)
+        if progress is not None:
+            progress("exposure factors", n + 1, len(plan.lights))
+    out["warnings"] = report.warnings
+    return out
+
+
+def process_image(dn: list[np.ndarray], curve, factors: np.ndarray, maps: ViewMaps, light_m: np.ndarray,
+                  texels: np.ndarray, seconds: dict[str, float]) -> tuple[np.ndarray, np.ndarray, float]:
+    """One camera's image under one light: linearise, HDR merge, scale from the standards, rectify.
+    Returns the BRDF (H, W, 3), the scale per channel and the standards' disagreement;
+    :class:`ProcessError` when no standard can scale it."""
+    t0 = time.perf_counter()
+    linear = [curve.linearize(d) for d in dn]
+    seconds["linearise"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    merged = hdr.merge(dn, linear, factors, saturation_dn=curve.saturation_dn, noise_dn=curve.noise_dn)
+    seconds["merge"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scale, linearity = standards_scale(merged, maps, light_m)
+    seconds["white balance"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    brdf = rectify(merged, maps, scale, light_m, texels)
+    seconds["rectify"] += time.perf_counter() - t0
+    return brdf, scale, linearity
+
+
+def _record_image(report: ProcessReport, wb, cam: str, lid: str, outcome) -> np.ndarray | None:
+    """Account for one processed image in the report; the BRDF if it is to be written."""
+    if isinstance(outcome, ProcessError):
+        report.skipped.append(f"{cam}/{lid}: {outcome}")
+        return None
+    brdf, scale, linearity = outcome
+    report.standards_linearity.append(linearity)
+    if linearity > LINEARITY_WARN:
+        report.warnings.append(f"{cam}/{lid}: the four standards disagree by {linearity:.1%} "
+                               f"with one scale (response or geometry off?)")
+    wb[cam].append(scale / scale.mean())
+    if not np.isfinite(brdf).any():
+        report.skipped.append(f"{cam}/{lid}: no valid texel (the sample is out of view or saturated)")
+        return None
+    return brdf
+
+
+def process_view(capture: RawCapture, plan: ProcessPlan, geometry: DomeCalibration, responses: dict,
+                 factors: dict, camera: str, out_dir: str | Path, *, progress: Progress | None = None) -> dict:
+    """One camera's images under every light (the per-view job): each rectified BRDF is saved as
+    ``OUT/<light>.npy`` (float32). Returns the view's part of the report, as JSON."""
+    if camera not in plan.usable:
+        raise ProcessError(f"{camera} is not one of the cameras to process")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    report = ProcessReport()
     wb = defaultdict(list)
-    for n, light in enumerate(lights):
+    c = plan.cameras.index(camera)
+    texels = pixel_centres_m(rig_layout.SAMPLE_SIZE_M, plan.resolution)
+    t0 = time.perf_counter()
+    maps = view_maps(geometry.cameras[camera], texels)
+    report.seconds["view maps"] += time.perf_counter() - t0
+    by_light = _steps_by_light(capture)
+    images = []
+    for n, light in enumerate(plan.lights):
         lid = f"l{light:03d}"
         steps = by_light[light]
-        missing = [k for k in loops_planned if k not in steps]
-        if missing:
-            report.warnings.append(f"{lid}: loop(s) {', '.join(map(str, missing))} missing; merged from "
-                                   f"{len(steps)} loop(s)")
         loops = sorted(steps)
         t0 = time.perf_counter()
         try:
-            stacks = [capture.frames(steps[k]) for k in loops]
+            dn = [capture.frames(steps[k])[c] for k in loops]  # the step file holds every camera
         except CaptureError as exc:
-            raise ProcessError(f"{lid}: {exc}") from None
+            raise ProcessError(f"{camera}/{lid}: {exc}") from None
+        report.seconds["read"] += time.perf_counter() - t0
+        f = np.array([factors["factors"][lid][k] for k in loops], float)
+        try:
+            outcome = process_image(dn, responses[camera], f, maps, model_light(geometry, plan.cameras, light),
+                                    texels, report.seconds)
+        except ProcessError as exc:
+            outcome = exc
+        brdf = _record_image(report, wb, camera, lid, outcome)
+        if brdf is not None:
+            np.save(out / f"{lid}.npy", brdf)
+            images.append(lid)
+        if progress is not None:
+            progress("view", n + 1, len(plan.lights))
+    return {"camera": camera, "images": images, "skipped": report.skipped, "warnings": report.warnings,
+            "standards_linearity": report.standards_linearity,
+            "white_balance": np.mean(wb[camera], axis=0).round(5).tolist() if wb[camera] else None,
+            "seconds": dict(report.seconds)}
+
+
+def assemble_bundle(plan: ProcessPlan, geometry: DomeCalibration, responses: dict, factors: dict,
+                    views: list[tuple[dict, str | Path]], out_dir: str | Path, *, capture_root: str = "",
+                    metadata: dict | None = None) -> ProcessReport:
+    """The reducer: the views' images (``(summary, directory)`` of each :func:`process_view`) into one
+    bundle, with the whole report. Cameras appear in the plan's order, whichever view ended first."""
+    report = ProcessReport(skipped=list(plan.skipped), warnings=list(plan.warnings) + list(factors["warnings"]))
+    report.raw_images = int(factors["raw_images"])
+    report.exposure_factors = {lid: list(v) for lid, v in factors["factors"].items()}
+    by_camera = {summary["camera"]: (summary, Path(where)) for summary, where in views}
+    missing = [c for c in plan.usable if c not in by_camera]
+    if missing:
+        raise ProcessError(f"views missing for camera(s) {', '.join(missing)}")
+    cameras = list(plan.usable)
+    writer = BundleWriter(out_dir, size_m=rig_layout.SAMPLE_SIZE_M, resolution=plan.resolution, camera_ids=cameras,
+                          cameras_m=np.array([geometry.cameras[c].position_m for c in cameras]),
+                          light_ids=plan.light_ids,
+                          lights_m=np.array([geometry.cameras[plan.cameras[li]].light_m for li in plan.lights]),
+                          metadata={})
+    report.cameras, report.lights = cameras, plan.light_ids
+    for cam in cameras:
+        summary, _ = by_camera[cam]
+        report.skipped.extend(summary["skipped"])
+        report.warnings.extend(summary["warnings"])
+        report.standards_linearity.extend(summary["standards_linearity"])
+        for stage, value in summary["seconds"].items():
+            report.seconds[stage] += value
+        if summary["white_balance"] is not None:
+            report.white_balance[cam] = summary["white_balance"]
+    for lid in plan.light_ids:
+        for cam in cameras:
+            summary, where = by_camera[cam]
+            if lid in summary["images"]:
+                t0 = time.perf_counter()
+                writer.add(cam, lid, np.load(where / f"{lid}.npy"))
+                report.images += 1
+                report.seconds["write"] += time.perf_counter() - t0
+    report.dynamic_range_db = _dynamic_range(report, [responses[c] for c in cameras])
+    if not report.images:
+        raise ProcessError("no image could be processed: " + "; ".join(report.skipped[:5]))
+    writer.close(metadata={"source": "paintlab process", "capture": capture_root,
+                           "process": report.to_json(), **(metadata or {})})
+    return report
+
+
+def process_capture(capture: RawCapture, geometry: DomeCalibration, responses: dict, out_dir: str | Path, *,
+                    resolution: tuple[int, int] = (64, 64), progress: Progress | None = None,
+                    metadata: dict | None = None) -> ProcessReport:
+    """Process a measurement capture into a bundle in one pass, one light at a time; returns the
+    report (also in the bundle's metadata). Workers split the same steps per view
+    (:func:`plan_processing`, :func:`exposure_factors`, :func:`process_view`, :func:`assemble_bundle`)."""
+    plan = plan_processing(capture, geometry, responses, resolution=resolution)
+    report = ProcessReport(skipped=list(plan.skipped), warnings=list(plan.warnings))
+    usable, cameras = plan.usable, plan.cameras
+    index = {cam: cameras.index(cam) for cam in usable}
+    texels = pixel_centres_m(rig_layout.SAMPLE_SIZE_M, plan.resolution)
+    t0 = time.perf_counter()
+    maps = {cam: view_maps(geometry.cameras[cam], texels) for cam in usable}
+    report.seconds["view maps"] += time.perf_counter() - t0
+    writer = BundleWriter(out_dir, size_m=rig_layout.SAMPLE_SIZE_M, resolution=plan.resolution, camera_ids=usable,
+                          cameras_m=np.array([geometry.cameras[c].position_m for c in usable]),
+                          light_ids=plan.light_ids, lights_m=np.array([geometry.cameras[cameras[li]].light_m
+                                                                      for li in plan.lights]),
+                          metadata={})
+    report.cameras, report.lights = list(usable), plan.light_ids
+    wb = defaultdict(list)
+    by_light = _steps_by_light(capture)
+    for n, light in enumerate(plan.lights):
+        lid = f"l{light:03d}"
+        t0 = time.perf_counter()
+        loops, stacks = _light_stacks(capture, plan, light, by_light[light], report)
         report.raw_images += len(loops) * len(cameras)
         report.seconds["read"] += time.perf_counter() - t0
-        # Exposure factors from every camera's subsampled pixels.
         t0 = time.perf_counter()
-        sub = np.s_[::FACTOR_SUBSAMPLE, ::FACTOR_SUBSAMPLE]
-        samples = []
-        for k in range(len(loops)):
-            dn = np.concatenate([stacks[k][index[c]][sub].ravel() for c in usable])
-            lin = np.concatenate([responses[c].linearize(stacks[k][index[c]][sub]).ravel() for c in usable])
-            samples.append((dn, lin))
-        per_sample = stacks[0][0][sub].size
-        sat = np.repeat([saturation[c] for c in usable], per_sample)
-        noi = np.repeat([noise[c] for c in usable], per_sample)
-        factors = hdr.estimate_factors(samples, saturation_dn=sat, noise_dn=noi,
-                                       loops=[f"{lid} loop {k}" for k in loops])
-        del samples
+        factors, by_loop = light_factors(plan, responses, light, loops, stacks)
         report.warnings.extend(factors.warnings)
-        by_loop = [float("nan")] * (max(loops_planned + loops) + 1)
-        for k, f in zip(loops, factors.factors, strict=True):
-            by_loop[k] = float(f)
         report.exposure_factors[lid] = by_loop  # per planned loop; NaN where missing or left out
         report.seconds["exposure factors"] += time.perf_counter() - t0
         for cam in usable:
-            c = index[cam]
-            curve = responses[cam]
-            t0 = time.perf_counter()
-            dn = [stacks[k][c] for k in range(len(loops))]
-            linear = [curve.linearize(d) for d in dn]
-            report.seconds["linearise"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            merged = hdr.merge(dn, linear, factors.factors, saturation_dn=curve.saturation_dn,
-                               noise_dn=curve.noise_dn)
-            report.seconds["merge"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            model = geometry.cameras[cam]
+            dn = [stacks[k][index[cam]] for k in range(len(loops))]
             try:
-                scale, linearity = standards_scale(merged, maps[cam], model_light(geometry, cameras, light))
+                outcome = process_image(dn, responses[cam], factors.factors, maps[cam],
+                                        model_light(geometry, cameras, light), texels, report.seconds)
             except ProcessError as exc:
-                report.skipped.append(f"{cam}/{lid}: {exc}")
-                continue
-            report.standards_linearity.append(linearity)
-            if linearity > LINEARITY_WARN:
-                report.warnings.append(f"{cam}/{lid}: the four standards disagree by {linearity:.1%} "
-                                       f"with one scale (response or geometry off?)")
-            wb[cam].append(scale / scale.mean())
-            report.seconds["white balance"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            brdf = rectify(merged, maps[cam], scale, model_light(geometry, cameras, light), texels)
-            report.seconds["rectify"] += time.perf_counter() - t0
-            if not np.isfinite(brdf).any():
-                report.skipped.append(f"{cam}/{lid}: no valid texel (the sample is out of view or saturated)")
+                outcome = exc
+            brdf = _record_image(report, wb, cam, lid, outcome)
+            if brdf is None:
                 continue
             t0 = time.perf_counter()
             writer.add(cam, lid, brdf)
             report.images += 1
             report.seconds["write"] += time.perf_counter() - t0
         if progress is not None:
-            progress("process", n + 1, len(lights))
+            progress("process", n + 1, len(plan.lights))
     report.dynamic_range_db = _dynamic_range(report, [responses[c] for c in usable])
     report.white_balance = {c: np.mean(v, axis=0).round(5).tolist() for c, v in wb.items()}
     if not report.images:
