@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -234,3 +237,57 @@ def failing_job(server: Server, message: str) -> tuple[int, subprocess.Popen]:
     worker = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "worker", "--burst"], env=server.env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     return int(done.stdout.strip()), worker
+
+
+@dataclass
+class Demo:
+    """A running ``paintlab demo --no-measurement``: the lab on loopback with a calibrated simulated dome."""
+
+    url: str
+    password: str
+    process: subprocess.Popen
+    data_dir: Path
+    lines: list[str]
+
+    def follow(self) -> None:
+        """Keep reading what the demo prints (a full pipe would stall it); ``lines`` has it all."""
+        def read() -> None:
+            for line in self.process.stdout:
+                self.lines.append(line)
+
+        threading.Thread(target=read, name="demo-output", daemon=True).start()
+
+    def output(self) -> str:
+        return "".join(self.lines)[-4000:]
+
+    def stop(self) -> None:
+        self.process.send_signal(signal.SIGINT)
+        try:
+            self.process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait(timeout=10)
+
+
+def start_demo(data_dir: Path, *, cameras: int = 40, workers: int = 2) -> Demo:
+    """``paintlab demo --no-measurement`` on a free port; returns once it has printed its login."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "demo", "--no-measurement", "--port", str(port),
+                                "--data-dir", str(data_dir), "--cameras", str(cameras), "--workers", str(workers)],
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    deadline = time.monotonic() + STARTUP_S
+    seen = []
+    while time.monotonic() < deadline:
+        line = process.stdout.readline()
+        seen.append(line)
+        found = re.search(r"log in as '([^']+)' with password '([^']+)'", line)
+        if found:
+            demo = Demo(f"http://127.0.0.1:{port}", found.group(2), process, data_dir, seen)
+            demo.follow()
+            return demo
+        if not line and process.poll() is not None:
+            break
+    process.kill()
+    process.wait(timeout=10)
+    pytest.fail(f"paintlab demo did not print its login within {STARTUP_S} s: {''.join(seen)[-3000:]}")

@@ -139,7 +139,8 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
 
   root.append(h("p", {}, link(m.rig_id ? `/rigs/${m.rig_id}` : "/rigs", "Back to the rig")),
     h("h1", {}, `Measurement #${m.id}`),
-    h("p", {}, "Material ", link(`/materials/${m.material_id}`, `#${m.material_id}`),
+    h("p", {}, "Material ", h("a", { id: "measurement-material", href: `/materials/${m.material_id}`,
+                                   "data-route": true }, `#${m.material_id}`),
       `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
     h("section", { class: "card" }, state, bar, counts, interlock, controls, message, live),
     h("h2", {}, "Progress per loop and light"), grid.el,

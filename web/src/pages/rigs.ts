@@ -136,6 +136,30 @@ function startForm(rig: Rig): HTMLElement {
   return h("div", {}, form, message);
 }
 
+interface Calibration {
+  id: number;
+  kind: string;
+  version: number;
+  valid_from: string;
+  summary: Record<string, unknown>;
+}
+
+/** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
+async function calibrations(rigId: number): Promise<HTMLElement> {
+  let rows: Calibration[];
+  try {
+    rows = await get<Calibration[]>(`/rigs/${rigId}/calibrations`);
+  } catch (error) {
+    return notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
+                  describe(error, "cannot list calibrations"));
+  }
+  const latest = new Map<string, Calibration>();
+  for (const c of rows) if ((latest.get(c.kind)?.version ?? 0) < c.version) latest.set(c.kind, c);
+  if (!latest.size) return notice("info", "No calibration yet: processing needs a geometric and a radiometric one.");
+  return table(["Kind", "Version", "Valid from", "Cameras"], [...latest.values()].map((c) => [c.kind,
+    `v${c.version}`, fmtDate(c.valid_from), String(c.summary?.cameras ?? "-")]), { id: "rig-calibrations" });
+}
+
 async function recentMeasurements(rigId: number): Promise<HTMLElement> {
   try {
     const page = await get<Page<Measurement>>("/measurements", { rig_id: rigId, limit: 10 });
@@ -164,6 +188,7 @@ export async function rigPage(root: HTMLElement, params: Params): Promise<Cleanu
   root.append(h("p", {}, link("/rigs", "All rigs")), h("h1", {}, rig.name),
     h("p", { class: "hint" }, `${rig.daemon_host}:${rig.daemon_port}${rig.simulated ? ", simulated" : ""}`),
     h("section", { class: "card" }, h("h2", {}, "Status and interlocks"), status, live),
+    h("h2", {}, "Calibrations"), await calibrations(rig.id),
     can("rig:control") ? startForm(rig) : notice("info", "Starting a measurement needs the rig:control scope."),
     h("h2", {}, "Recent measurements"), await recentMeasurements(rig.id));
   await refresh();
