@@ -75,11 +75,8 @@ def create_measurement(session: Session, *, data: MeasurementCreate, operator_id
                               operator_id=operator_id)
     session.add(measurement)
     session.commit()
-    request: dict[str, JsonValue] = {"cmd": "start", "plan": data.plan.name, "capture": capture_name(measurement.id)}
-    if data.plan.lights is not None:
-        request["lights"] = list(data.plan.lights)
     try:
-        reply = rig_client.command(rig.daemon_host, rig.daemon_port, request, timeout_s=timeout_s)
+        reply = rig_client.command(rig.daemon_host, rig.daemon_port, start_request(measurement), timeout_s=timeout_s)
     except rig_client.RigTimeout as error:
         measurement.error = f"start not confirmed: {error.message}; abort it if the rig did not start"
         session.commit()
@@ -93,8 +90,27 @@ def create_measurement(session: Session, *, data: MeasurementCreate, operator_id
     return measurement
 
 
+def start_request(measurement: Measurement) -> dict[str, JsonValue]:
+    """The daemon's ``start`` for ``measurement``: its plan into capture ``m-<id>`` (which resumes a journal there)."""
+    request: dict[str, JsonValue] = {"cmd": "start", "plan": measurement.plan.get("name", "measurement"),
+                                     "capture": capture_name(measurement.id)}
+    if measurement.plan.get("lights") is not None:
+        request["lights"] = measurement.plan["lights"]
+    return request
+
+
+def _rig_runs_a_capture(rig: Rig, *, timeout_s: float) -> bool:
+    reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": "status"}, timeout_s=timeout_s)
+    return reply.get("state") in ("running", "paused", "suspended")
+
+
 def control(session: Session, *, measurement: Measurement, command: str, timeout_s: float) -> str:
-    """Relay pause, resume or abort to the measurement's rig; returns the engine state the daemon replied."""
+    """Relay pause, resume or abort to the measurement's rig; returns the engine state the daemon replied.
+
+    When the daemon runs no capture (it was restarted mid-capture), ``resume`` starts the
+    measurement's capture again, which the daemon resumes from its journal at the first
+    incomplete step, and ``abort`` ends the measurement here.
+    """
     allowed = CONTROL_STATES[command]
     if measurement.state not in allowed:
         raise ApiError(409, f"measurement {measurement.id} is {measurement.state}; only a measurement that is "
@@ -105,10 +121,17 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
     try:
         reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": command}, timeout_s=timeout_s)
     except rig_client.RigRefused as error:
-        if command == "abort" and measurement.state == "pending":  # the start never reached a running capture
-            _end(session, measurement, state="aborted", error="aborted before the rig started it")
+        if command == "pause" or _rig_runs_a_capture(rig, timeout_s=timeout_s):
+            raise ApiError(409, error.message, code="rig_refused") from None
+        if command == "abort":
+            _end(session, measurement, state="aborted", error="aborted; the rig was not running its capture"
+                 if measurement.state != "pending" else "aborted before the rig started it")
             return "idle"
-        raise ApiError(409, error.message, code="rig_refused") from None
+        reply = rig_client.command(rig.daemon_host, rig.daemon_port, start_request(measurement), timeout_s=timeout_s)
+        measurement.state, measurement.error = "capturing", None
+        measurement.capture_path = str(reply.get("capture") or measurement.capture_path)
+        session.commit()
+        return "running"
     rig_state = str(reply.get("state") or "unknown")
     if command == "resume" and rig_state == "running":
         measurement.state = "capturing"
@@ -183,7 +206,8 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
     active, on ``measurement:<id>`` (type ``measurement``, with ``measurement_id``).
     ``running`` / ``suspended`` / progress: capturing (``started_at`` set once); ``paused``:
     paused; ``complete``: processing (``captured_at``, the manifest) and the processing
-    queued; ``aborted`` / ``failed``: so, with the daemon's message as ``error``.
+    queued; ``aborted`` / ``failed``: so, with the daemon's message as ``error``; ``idle``
+    replayed to a measurement seen capturing (the daemon restarted): paused, with a note.
 
     ``replayed`` marks the state the daemon sends when a connection opens: an *end* state
     replayed to a measurement never seen capturing is an earlier capture's, and ignored.
@@ -194,7 +218,7 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
     measurement = active_measurement(session, rig_id=rig_id)
     kind, state = event.get("event"), event.get("state") if event.get("event") == "state" else None
     if measurement is None or kind not in ("state", "progress", "fault", "connection") or \
-            (replayed and state in ("complete", "aborted", "failed") and measurement.started_at is None):
+            (replayed and state in ("complete", "aborted", "failed", "idle") and measurement.started_at is None):
         session.commit()
         return None
     publish(session, f"measurement:{measurement.id}", "measurement", {**event, "measurement_id": measurement.id})
@@ -210,6 +234,10 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
             measurement.state = "capturing"
     if state == "paused":
         measurement.state = "paused"
+    elif state == "idle" and replayed:  # a daemon that restarted mid-capture: the journal on disk is intact
+        measurement.state = "paused"
+        measurement.error = ("the rig daemon restarted and is not running this capture; resume continues it from "
+                             "its journal at the first step not yet captured, abort ends it")
     elif state in ENDED_BY_RIG:
         measurement.state, measurement.finished_at = ENDED_BY_RIG[state], now
         measurement.error = str(event.get("message") or f"the capture was {state} on the rig")

@@ -47,7 +47,17 @@ class RigProcesses:
     captures: Path
     sim: subprocess.Popen
     daemon: subprocess.Popen
+    daemon_args: list[str] = field(default_factory=list)
     frozen: bool = field(default=False)
+
+    def kill_daemon(self) -> None:
+        """kill -9 the daemon (mid-capture, it leaves the journal as a crash does)."""
+        self.daemon.kill()
+        self.daemon.wait(timeout=10)
+        self.daemon.stdout.close()
+
+    def restart_daemon(self) -> None:
+        self.daemon = _start_daemon(self.daemon_args)
 
     def freeze(self) -> None:
         os.kill(self.daemon.pid, signal.SIGSTOP)
@@ -83,18 +93,28 @@ def start_rig(tmp: Path, *, cameras: int = 4, timing_scale: float = 0.05) -> Rig
     daemon = None
     try:
         _wait_for_line(sim, "simulated dome")
-        daemon = subprocess.Popen(paintlab("rig", "daemon", "--controller", f"tcp://127.0.0.1:{modbus_port}",
-                                           "--spool", str(spool), "--cameras", str(cameras), "--captures",
-                                           str(captures), "--listen", f"127.0.0.1:{daemon_port}"),
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        _wait_for_line(daemon, "rig daemon listening")
+        daemon_args = paintlab("rig", "daemon", "--controller", f"tcp://127.0.0.1:{modbus_port}", "--spool",
+                               str(spool), "--cameras", str(cameras), "--captures", str(captures), "--listen",
+                               f"127.0.0.1:{daemon_port}")
+        daemon = _start_daemon(daemon_args)
     except BaseException:
         for proc in (daemon, sim):
             if proc is not None:
                 proc.kill()
                 proc.wait(timeout=5)
         raise
-    return RigProcesses("127.0.0.1", daemon_port, captures, sim, daemon)
+    return RigProcesses("127.0.0.1", daemon_port, captures, sim, daemon, daemon_args)
+
+
+def _start_daemon(args: list[str]) -> subprocess.Popen:
+    daemon = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for_line(daemon, "rig daemon listening")
+    except BaseException:
+        daemon.kill()
+        daemon.wait(timeout=5)
+        raise
+    return daemon
 
 
 class InProcessRig:

@@ -218,3 +218,28 @@ def test_list_filters_and_paginates(api, engine, sample_materials):
                           headers=viewer).json()["total"] == 1
     assert api.client.get("/api/v1/measurements?state=sleeping", headers=viewer).status_code == 422
     assert api.client.get("/api/v1/measurements/999999", headers=viewer).status_code == 404
+
+
+def test_a_daemon_killed_mid_capture_leaves_the_measurement_resumable_from_its_journal(monitored_api, rig_daemon,
+                                                                                      engine, sample_materials):
+    api = monitored_api
+    tech = api.headers("technician")
+    rig_id = register(api, rig_daemon.host, rig_daemon.port)
+    mid = api.client.post("/api/v1/measurements", json={"material_id": material(api, sample_materials),
+                                                        "rig_id": rig_id}, headers=tech).json()["id"]
+    wait_for(api, mid, lambda m: m["progress"] >= 0.25)
+    rig_daemon.kill_daemon()
+    down = api.client.post(f"/api/v1/measurements/{mid}/pause", headers=tech)
+    assert down.status_code == 503 and down.json()["error"]["code"] == "rig_unreachable"
+    assert api.client.get(f"/api/v1/measurements/{mid}", headers=tech).json()["state"] == "capturing"
+
+    rig_daemon.restart_daemon()  # a new daemon: idle, the capture's journal on disk
+    interrupted = wait_for(api, mid, lambda m: m["state"] == "paused")
+    assert "restarted" in interrupted["error"] and 0 < interrupted["progress"] < 1
+    resumed = api.client.post(f"/api/v1/measurements/{mid}/resume", headers=tech)
+    assert resumed.status_code == 202 and resumed.json()["measurement"]["state"] == "capturing", resumed.text
+    final = wait_for(api, mid, lambda m: m["state"] == "processing" and m["jobs"])
+    manifest = final["manifest"]
+    assert manifest["steps_completed"] == manifest["steps_planned"] == 16  # every step once, none lost
+    assert sorted(s["index"] for s in manifest["steps"]) == list(range(16))
+    assert any(e["type"] == "resume" for e in manifest["events"])  # the daemon resumed from the journal
