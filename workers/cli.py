@@ -18,6 +18,8 @@ def _worker(args) -> int:
     from workers.config import worker_settings
     from workers.worker import supervise
 
+    if args.processes < 1:
+        raise WorkerCommandError(f"--processes must be at least 1, got {args.processes}")
     try:
         settings = get_settings()
     except SettingsError as error:
