@@ -31,10 +31,13 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the calibration
 
 
 def _utc(value: dt.datetime | None) -> dt.datetime | None:
-    """Query datetimes without an offset are taken as UTC."""
+    """Query datetimes without an offset are taken as UTC; 422 for one that is not a UTC time (year 0 or 10000)."""
     if value is None:
         return None
-    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+    try:
+        return (value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value).astimezone(dt.UTC)
+    except OverflowError:
+        raise ApiError(422, f"{value.isoformat()} is out of range in UTC", code="validation_error") from None
 
 
 @router.post("/rigs/{rig_id}/calibrations", status_code=201, summary="Upload a calibration as the next version",

@@ -83,6 +83,7 @@ def test_the_calibration_in_force_is_the_latest_valid_from_not_after_the_date(ap
     assert before.status_code == 404 and "no geometric calibration in force" in before.json()["error"]["message"]
     assert in_force(None, kind="radiometric").status_code == 404
     assert in_force(None, kind="thermal").status_code == 422
+    assert in_force("0001-01-01T00:00:00+01:00").status_code == 422  # before year 1 in UTC
 
     listed = api.client.get(f"/api/v1/rigs/{rig_id}/calibrations?kind=geometric", headers=api.headers("viewer"))
     assert [r["version"] for r in listed.json()] == [1, 2, 3]  # old versions are kept
