@@ -287,3 +287,44 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
 def measurement_jobs(session: Session, measurement_id: int) -> list[Job]:
     """Every job of a measurement, oldest first (the API's job list of a measurement)."""
     return list(session.scalars(select(Job).where(Job.measurement_id == measurement_id).order_by(Job.id)))
+
+
+# --------------------------------------------------------------------------- resuming a stalled pipeline
+HOOKS = {"pipeline.calibrate": after_calibrate, "pipeline.prepare": after_prepare, "pipeline.view": after_view,
+         "pipeline.bundle": after_bundle, "pipeline.fit": after_fit, "pipeline.difference": after_difference,
+         "pipeline.record": after_record}
+
+
+def resume_stalled(session: Session, *, quiet_s: float) -> list[int]:
+    """Measurements still ``processing`` with no job queued or running for ``quiet_s``: a worker
+    died between finishing a stage and submitting the next. Replaying the ``after`` hooks of the
+    ended jobs submits what is missing, or fails the measurement with its report (submits are
+    keyed by inputs, so nothing is doubled).
+    Returns the measurements resumed."""
+    import datetime as dt
+
+    from sqlalchemy import func
+
+    cutoff = utcnow() - dt.timedelta(seconds=quiet_s)
+    resumed = []
+    for measurement in session.scalars(select(Measurement).where(Measurement.state == "processing")):
+        active = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id,
+                                                               Job.state.in_(("queued", "running"))))
+        last = session.scalar(select(func.max(Job.finished_at)).where(Job.measurement_id == measurement.id))
+        if active or last is None or last > cutoff:
+            continue
+        before = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id))
+        for job in pipeline_jobs(session, measurement.id):
+            hook = HOOKS.get(job.kind)
+            if job.state in ("succeeded", "failed") and hook is not None:
+                hook(session, job)
+        after = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id))
+        session.refresh(measurement)
+        if after > before or measurement.state != "processing":
+            log.warning("measurement %s had stalled; resumed (%d new job(s))", measurement.id, after - before)
+            resumed.append(measurement.id)
+    return resumed
+
+
+def pipeline_jobs(session: Session, measurement_id: int) -> list[Job]:
+    return [j for j in measurement_jobs(session, measurement_id) if j.kind.startswith("pipeline.")]

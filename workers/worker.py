@@ -1,10 +1,12 @@
 """``paintlab worker``: a supervisor and N worker processes.
 
 The supervisor starts the processes (embedded: each claims queued rows from the ``jobs``
-table; RQ: each is an RQ worker on ``PAINTLAB_QUEUE_NAME``), restarts one that dies, and
-runs the reaper every heartbeat interval. SIGTERM or Ctrl-C stops it gracefully: an
-embedded process puts the job it is running back in the queue and exits; an RQ worker
-finishes its job (a warm shutdown). Whatever has not stopped after ``grace_s`` is
+table; RQ: each is an RQ worker on ``PAINTLAB_QUEUE_NAME``), restarts one that dies, runs
+the reaper every heartbeat interval (at most every second), and every stale interval
+resumes a pipeline whose worker died between two stages (:func:`workers.pipeline.resume_stalled`).
+
+SIGTERM or Ctrl-C stops it gracefully: an embedded process puts the job it is running back
+in the queue and exits; an RQ worker finishes its job (a warm shutdown). Whatever has not stopped after ``grace_s`` is
 killed, and its job is requeued by a reaper once it goes stale.
 """
 
@@ -85,6 +87,7 @@ def rq_process(burst: bool) -> None:
 
 def supervise(processes: int = 1, *, burst: bool = False, grace_s: float = 30.0) -> int:
     """Run ``processes`` workers until SIGTERM / Ctrl-C (or, with ``burst``, until there is no work)."""
+    from workers.pipeline import resume_stalled
     from workers.reaper import reap
     from workers.runtime import runtime
 
@@ -104,9 +107,14 @@ def supervise(processes: int = 1, *, burst: bool = False, grace_s: float = 30.0)
             child.start()
             children.append(child)
         sessions, _ = runtime()
+        last_sweep = time.monotonic()
         while not stop["requested"]:
             try:
                 reap(sessions)
+                if time.monotonic() - last_sweep > settings.job_stale_s:
+                    last_sweep = time.monotonic()
+                    with sessions() as session:
+                        resume_stalled(session, quiet_s=settings.job_stale_s)
                 if settings.backend == "rq":
                     from workers.rq_backend import resend_orphans
 
