@@ -18,7 +18,7 @@ import logging
 from pathlib import Path
 
 from pydantic import JsonValue
-from sqlalchemy import Select, func, select
+from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 
 from server import rig_client
@@ -84,9 +84,13 @@ def create_measurement(session: Session, *, data: MeasurementCreate, operator_id
     except rig_client.RigError as error:
         _end(session, measurement, state="failed", error=f"the rig did not start: {error.message}")
         raise
-    measurement.state = "capturing"
-    measurement.capture_path = str(reply.get("capture") or "") or None
+    # Conditional: the monitor may have applied the capture's first events (or its end) already.
+    session.execute(update(Measurement).where(Measurement.id == measurement.id, Measurement.state == "pending")
+                    .values(state="capturing"))
+    session.execute(update(Measurement).where(Measurement.id == measurement.id)
+                    .values(capture_path=str(reply.get("capture") or "") or None))
     session.commit()
+    session.refresh(measurement)
     return measurement
 
 
