@@ -19,9 +19,14 @@ def _no_nul(value: str) -> str:
 
 
 Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
-Text = Annotated[str, AfterValidator(_no_nul)]
-Tag = Annotated[str, BeforeValidator(lambda v: v.strip().lower() if isinstance(v, str) else v),
-                StringConstraints(min_length=1, max_length=64, pattern=r"^[a-z0-9][a-z0-9 ._:/+-]*$")]
+# The pattern says in the OpenAPI schema what the validator enforces (with its own, clearer message).
+Text = Annotated[str, AfterValidator(_no_nul), Field(json_schema_extra={"pattern": "^[^\\u0000]*$"})]
+# A tag is kept stripped and lower-case. The constraints come before the normalising validator (after it,
+# pydantic leaves the pattern out of the OpenAPI schema); they check the normalised value, and the
+# pattern, any case and spaced, describes what is accepted.
+Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
+                                       pattern=r"^\s*[A-Za-z0-9][A-Za-z0-9 ._:/+-]*\s*$"),
+                BeforeValidator(lambda v: v.strip().lower() if isinstance(v, str) else v)]
 
 
 def _finite(value: JsonValue, where: str = "") -> JsonValue:

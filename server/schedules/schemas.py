@@ -6,7 +6,7 @@ import datetime as dt
 from typing import Annotated, Any
 
 from packaging.version import InvalidVersion, Version
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, WithJsonSchema
 
 from server.materials.schemas import Tag, Text
 from server.models import Schedule, ScheduleRun
@@ -38,7 +38,13 @@ def _pep440(value: str) -> str:
     return value
 
 
-Cron = Annotated[str, StringConstraints(min_length=1, max_length=100), AfterValidator(_cron)]
+# The syntax, in the OpenAPI schema only: validation (croniter: syntax, ranges, that it ever fires) gives
+# messages that say what is wrong, where a pattern mismatch would not.
+_FIELD = r"(\*|\d{1,2}|[A-Za-z]{3})(-(\d{1,2}|[A-Za-z]{3}))?(/\d{1,2})?"
+_LIST = rf"{_FIELD}(,{_FIELD})*"
+CRON_PATTERN = rf"^\s*(@[A-Za-z]+|{_LIST}(\s+{_LIST}){{4}})\s*$"
+Cron = Annotated[str, StringConstraints(min_length=1, max_length=100), AfterValidator(_cron),
+                 WithJsonSchema({"type": "string", "minLength": 1, "maxLength": 100, "pattern": CRON_PATTERN})]
 Stage = Annotated[str, StringConstraints(min_length=1, max_length=32), AfterValidator(_stage)]
 PipelineVersion = Annotated[str, StringConstraints(min_length=1, max_length=64), AfterValidator(_pep440)]
 
