@@ -3,8 +3,9 @@ through real ``paintlab worker`` processes: calibration from the session's captu
 view and a reducer, fit, difference BTF, and the record (a FittedModel version, artifacts, the
 measurement completed). Then a view that fails, the measurement's report, and its retry alone.
 
-The end-to-end test runs on SQLite, the failing view on PostgreSQL (each backend once: the
-pipeline is slow, and the queue tests already cover both backends everywhere).
+The end-to-end test runs on SQLite with the embedded backend, the failing view on PostgreSQL
+with RQ on the real Redis (the production pair). Each runs once: the pipeline is slow, and
+the queue tests already cover every database with every backend.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def _sha(path: Path) -> str:
 
 def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_worker, session_dir, tmp_path):
     if _backend(env) != "sqlite":
-        pytest.skip("the end-to-end pipeline runs once, on SQLite (the failing-view test runs on PostgreSQL)")
+        pytest.skip("the end-to-end pipeline runs once, on SQLite, embedded (the failing-view test: PostgreSQL, RQ)")
     material_id, rig_id, measurement_id = _measurement(sessions, session_dir)
     with sessions() as session:
         first = pipeline.submit_measurement(session, measurement_id)
@@ -141,10 +142,12 @@ def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_
         assert session.get(Measurement, measurement_id).fitted_model_id == measurement.fitted_model_id
 
 
-def test_a_failing_view_fails_the_measurement_and_is_retried_alone(env, sessions, start_worker, session_dir,
+def test_a_failing_view_fails_the_measurement_and_is_retried_alone(rq_env, sessions, start_worker, session_dir,
                                                                     tmp_path):
+    env = rq_env
     if _backend(env) != "postgresql":
-        pytest.skip("the failing-view pipeline runs once, on PostgreSQL (the end-to-end test runs on SQLite)")
+        pytest.skip("the failing-view pipeline runs once, on PostgreSQL with RQ (the end-to-end test: SQLite, "
+                    "embedded)")
     material_id, rig_id, measurement_id = _measurement(sessions, session_dir)
     # The rig's calibration in force (made here with carpaint directly), so the keys of the jobs
     # to come are known in advance: outputs are addressed by inputs.
