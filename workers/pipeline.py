@@ -249,11 +249,17 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
     if existing is None:
         inputs = [{"role": "bundle", "sha256": payload["bundle_sha256"]}]
         inputs += [{"role": role, "sha256": sha} for role, sha in sorted(payload["calibration"].items())]
-        diagnostics = {"relative_rms": fit_job.result["residuals"], "lobes": fitted["lobe_count"],
+        residuals = fit_job.result["residuals"]
+        diagnostics = {"fit_error": fit_job.result.get("fit_error"), "residuals": residuals,
+                       "relative_rms": residuals.get("S_d"), "lobes": fitted["lobe_count"],
+                       "lobe_errors": fitted["lobe_errors"],
                        "colour_table": fitted["colour_table"]["kind"] if fitted.get("colour_table") else None,
                        "colour_errors": fitted["colour_errors"], "sample_counts": fitted["sample_counts"],
-                       "warnings": fitted["warnings"], "fit_status": fitted["status"]}
-        data = FittedModelCreate(parameters=fitted, diagnostics=diagnostics, pipeline_version=PIPELINE_VERSION,
+                       "warnings": fitted["warnings"], "fit_status": fitted["status"],
+                       "samples": _read_json(fit_job.result.get("samples_path")),
+                       "difference_btf": _difference_summary(session, job_id)}
+        data = FittedModelCreate(parameters=_finite(fitted), diagnostics=_finite(diagnostics),
+                                 pipeline_version=PIPELINE_VERSION,
                                  provenance={"inputs": inputs, "producer": f"paintlab pipeline {PIPELINE_VERSION}",
                                              "options": {"fit": payload.get("options", {}), "record_job": job_key,
                                                          "fit_sha256": payload["fit_sha256"],
@@ -282,6 +288,36 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
     session.commit()
     return {"fitted_model_id": model.id, "version": model.version, "artifacts": artifacts,
             "recorded_at": utcnow().isoformat(), "job_id": job_id}
+
+
+def _finite(value):
+    """``value`` with NaN and infinities as None (JSON columns on PostgreSQL refuse them)."""
+    import math
+
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _difference_summary(session: Session, record_job_id: int) -> dict | None:
+    record = session.get(Job, record_job_id)
+    difference = session.get(Job, record.parent_id) if record is not None and record.parent_id else None
+    if difference is None or difference.kind != "pipeline.difference" or not difference.result:
+        return None
+    return {k: difference.result.get(k) for k in ("difference_sha256", "images", "rms", "relative_rms")}
+
+
+def _read_json(path: str | None):
+    from pathlib import Path
+
+    try:
+        return json.loads(Path(path).read_text()) if path else None
+    except (OSError, ValueError):
+        return None
 
 
 def measurement_jobs(session: Session, measurement_id: int) -> list[Job]:

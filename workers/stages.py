@@ -232,10 +232,39 @@ def fit(context) -> dict:
         raise ValueError(f"the fit failed ({result.status}): {result.message}")
     result.save(out / "fit.json")
     stored = put_file(blobs, out / "fit.json")
+    (out / "samples.json").write_text(json.dumps(plot_samples(samples, result)))
     return {"fit_sha256": stored.sha256, "lobe_count": result.lobe_count, "residuals": result.residuals,
+            "fit_error": result.lobe_errors.get(result.lobe_count), "samples_path": str(out / "samples.json"),
             "colour_table": result.colour.kind, "colour_errors": result.colour_errors,
             "sample_counts": result.sample_counts, "warnings": list(result.warnings),
             "seconds": {"extract": t1 - t0, "fit": t2 - t1}}
+
+
+PLOT_SAMPLES = {"S_d": 400, "S_s": 200}  # samples kept for the dashboard's plots, per set
+
+
+def plot_samples(samples, result) -> dict:
+    """A subsample of S_d and S_s with the model's value at each: theta_h, theta_d, the measured
+    intensity and the model's (the dashboard plots samples against model along theta_h)."""
+    import numpy as np
+
+    from carpaint.frame import half_diff
+
+    rng = np.random.default_rng(0)
+    out = {"theta_h_rad": [], "theta_d_rad": [], "intensity": [], "model": [], "set": []}
+    for name, subset in (("S_d", samples.diffuse), ("S_s", samples.gloss)):
+        if subset.size == 0:
+            continue
+        pick = np.sort(rng.choice(subset.size, size=min(subset.size, PLOT_SAMPLES[name]), replace=False))
+        wi, wo = subset.wi[pick], subset.wo[pick]
+        theta_h, theta_d = half_diff(wi, wo)
+        model = result.f_hom(wi, wo).mean(axis=-1)
+        out["theta_h_rad"] += np.round(theta_h, 5).tolist()
+        out["theta_d_rad"] += np.round(theta_d, 5).tolist()
+        out["intensity"] += [float(f"{v:.5g}") for v in subset.intensity[pick]]
+        out["model"] += [float(f"{v:.5g}") for v in model]
+        out["set"] += [name] * len(pick)
+    return out
 
 
 @job_kind("pipeline.difference", timeout_s=1800, after=after_difference)

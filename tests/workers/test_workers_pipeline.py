@@ -102,6 +102,12 @@ def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_
         geometry = next(c for c in calibrations if c.kind == "geometric")
         assert inputs["geometry"] == geometry.sha256 and set(inputs) == {"bundle", "geometry", "response"}
         assert model.parameters["format"] == "paintlab-fit" and model.parameters["success"] is True
+        diagnostics = model.diagnostics
+        assert 0 < diagnostics["fit_error"] < 0.5 and diagnostics["lobes"] == model.parameters["lobe_count"]
+        plotted = diagnostics["samples"]
+        assert len(plotted["theta_h_rad"]) == len(plotted["model"]) == len(plotted["intensity"]) > 100
+        assert {"S_d", "S_s"} <= set(plotted["set"])
+        assert diagnostics["difference_btf"]["images"] > 0 and 0 < diagnostics["difference_btf"]["relative_rms"] < 1
         artifacts = {a.kind: a for a in session.scalars(select(Artifact).where(Artifact.material_id == material_id))}
         assert set(artifacts) == {"bundle", "fit-json", "other"}
         assert artifacts["bundle"].sha256 == inputs["bundle"]
