@@ -105,7 +105,7 @@ def _wait_healthy(url: str, process: subprocess.Popen) -> None:
     deadline = time.monotonic() + STARTUP_S
     while time.monotonic() < deadline:
         if process.poll() is not None:
-            out = process.stdout.read() if process.stdout else ""
+            out = process.stdout.read() if process.stdout and not process.stdout.closed else ""
             pytest.fail(f"paintlab serve exited with status {process.returncode}: {out[-2000:]}")
         try:
             with urllib.request.urlopen(f"{url}/api/v1/health", timeout=2) as response:
@@ -285,6 +285,11 @@ def start_demo(data_dir: Path, *, cameras: int = 40, workers: int = 2) -> Demo:
         if found:
             demo = Demo(f"http://127.0.0.1:{port}", found.group(2), process, data_dir, seen)
             demo.follow()
+            try:
+                _wait_healthy(demo.url, process)  # the login is printed just before the server starts
+            except BaseException:
+                demo.stop()
+                raise
             return demo
         if not line and process.poll() is not None:
             break
