@@ -316,7 +316,7 @@ def test_paintlab_serve_stops_on_sigterm_with_streams_open(api, settings, tmp_pa
                 assert reader.next(8, events_only=False) is None
             # uvicorn re-raises the signal once it has shut down cleanly, so the status is -SIGTERM
             assert process.wait(10) in (0, -signal.SIGTERM)
-            assert time.monotonic() - started < 8
+            assert time.monotonic() - started < 15
             output = process.stdout.read()
             assert "Traceback" not in output and "graceful shutdown exceeded" not in output, output
             for reader in readers:

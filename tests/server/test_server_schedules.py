@@ -421,3 +421,31 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
         states = [e.data["state"] for e in session.scalars(select(Event).where(Event.channel == "schedules")
                                                              .order_by(Event.id))]
     assert states == ["running", "running", "succeeded"] * 2  # started, jobs submitted, finished
+
+
+def test_the_scheduler_prunes_old_events(api, engine):
+    from server.events.bus import publish
+    from server.events.settings import EventSettings
+
+    with db.session_scope(engine) as session:
+        old, new = (publish(session, "jobs", "job", {"n": n}).id for n in range(2))
+    with engine.begin() as connection:
+        connection.execute(update(Event).where(Event.id == old).values(created_at=db.utcnow() - dt.timedelta(days=3)))
+    scheduler.serve(db.session_factory(engine), once=True, events=EventSettings(retention_days=2))
+    with db.session_scope(engine) as session:
+        assert list(session.scalars(select(Event.id).where(Event.channel == "jobs"))) == [new]
+
+
+def test_paintlab_scheduler_stops_on_sigterm(api, settings):
+    env = {**os.environ, "PAINTLAB_DATABASE_URL": settings.database_url, "PAINTLAB_DATA_DIR": str(settings.data_dir)}
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "scheduler", "--poll", "0.2"], cwd=REPO,
+                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert "paintlab scheduler: due schedules every 0.2 s" in process.stdout.readline()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(10) == 0
+        assert "Traceback" not in process.stdout.read()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
