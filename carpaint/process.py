@@ -27,6 +27,7 @@ per view.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from collections import defaultdict
@@ -41,7 +42,7 @@ from carpaint import hdr, rig_layout
 from carpaint.bundle import BundleWriter
 from carpaint.frame import pixel_centres_m
 from carpaint.geometric import CameraModel, DomeCalibration
-from carpaint.raw_capture import CaptureError, RawCapture
+from carpaint.raw_capture import MAX_DN, CaptureError, RawCapture
 
 log = logging.getLogger(__name__)
 
@@ -367,6 +368,31 @@ def _record_image(report: ProcessReport, wb, cam: str, lid: str, outcome) -> np.
     return brdf
 
 
+def camera_frame(capture: RawCapture, step, index: int) -> np.ndarray:
+    """Camera ``index``'s frame of a step, reading only its bytes: the stacked ``.npy`` is memory-mapped
+    and the frame checked against the camera's own ``pixel_sha256`` (the engine records one per frame).
+    Falls back to :meth:`RawCapture.frames` (the whole file, its checksum) without one."""
+    entry = step.frames[index]
+    expected = entry.get("pixel_sha256")
+    path = capture.root / step.file
+    if path.suffix != ".npy" or not expected:
+        return capture.frames(step)[index]
+    try:
+        stack = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise CaptureError(f"{path}: unreadable frames ({exc})") from None
+    if stack.dtype != np.uint16 or stack.ndim != 4 or stack.shape[0] != len(capture.cameras) or stack.shape[3] != 3:
+        raise CaptureError(f"{path}: expected uint16 (cameras, H, W, 3), got {stack.dtype} {stack.shape}")
+    frame = np.array(stack[index])
+    del stack
+    if hashlib.sha256(frame.tobytes()).hexdigest() != expected:
+        raise CaptureError(f"{path}: camera {entry['camera']}'s frame does not match its pixel_sha256 (the file "
+                           f"was damaged after it was written)")
+    if int(frame.max(initial=0)) > MAX_DN:
+        raise CaptureError(f"{path}: camera {entry['camera']}'s frame has values above {MAX_DN}")
+    return frame
+
+
 def process_view(capture: RawCapture, plan: ProcessPlan, geometry: DomeCalibration, responses: dict,
                  factors: dict, camera: str, out_dir: str | Path, *, progress: Progress | None = None) -> dict:
     """One camera's images under every light (the per-view job): each rectified BRDF is saved as
@@ -390,7 +416,7 @@ def process_view(capture: RawCapture, plan: ProcessPlan, geometry: DomeCalibrati
         loops = sorted(steps)
         t0 = time.perf_counter()
         try:
-            dn = [capture.frames(steps[k])[c] for k in loops]  # the step file holds every camera
+            dn = [camera_frame(capture, steps[k], c) for k in loops]
         except CaptureError as exc:
             raise ProcessError(f"{camera}/{lid}: {exc}") from None
         report.seconds["read"] += time.perf_counter() - t0
