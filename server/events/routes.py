@@ -88,7 +88,9 @@ def _replay_from(
 
 
 def _open_hub(request: Request) -> EventHub:
-    hub: EventHub = request.app.state.events
+    hub: EventHub | None = getattr(request.app.state, "events", None)
+    if hub is None:  # an app served without its lifespan (which starts the hub)
+        raise ApiError(503, "live events are not running on this server (its lifespan did not start)")
     if hub.closing:
         raise ApiError(503, "the server is shutting down; reconnect in a moment")
     return hub

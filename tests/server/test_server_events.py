@@ -395,3 +395,11 @@ def test_prune_deletes_old_events_but_keeps_the_newest(engine):
         assert prune_events(session, older_than=dt.timedelta(days=7)) == 0
         assert session.scalar(select(func.count(Event.id))) == 1
         assert publish(session, "jobs", "job", {}).id > ids[3]
+
+
+def test_without_the_lifespan_the_stream_is_a_clear_503(api, settings, engine):
+    from fastapi.testclient import TestClient
+
+    client = TestClient(create_app(settings, engine=engine))  # not entered: no lifespan, no hub
+    response = client.get(URL, params={"channels": "jobs"}, headers={"X-API-Key": api.keys["viewer"]})
+    assert response.status_code == 503 and "not running" in response.json()["error"]["message"]
