@@ -33,6 +33,10 @@ class JobTimeout(Exception):
     """The job ran past its ``timeout_s``."""
 
 
+class UnknownKind(Exception):
+    """No worker code for the job's kind (a job submitted by a newer version, or a typo in the table)."""
+
+
 class WorkerStopping(BaseException):
     """The worker was asked to stop (SIGTERM, Ctrl-C) while running a job: the job goes back to the queue."""
 
@@ -93,7 +97,10 @@ def run_job(sessions: sessionmaker[Session], job_id: int, *, worker: str, data_d
     heartbeat.start()
     state, result, error, trace = "failed", None, None, ""
     try:
-        kind = get_kind(job.kind)
+        try:
+            kind = get_kind(job.kind)
+        except KeyError as exc:
+            raise UnknownKind(str(exc.args[0])) from None
         with deadline(job.timeout_s) if enforce_timeout else _nothing():
             result = kind.run(context)
         state = "succeeded"
@@ -111,9 +118,8 @@ def run_job(sessions: sessionmaker[Session], job_id: int, *, worker: str, data_d
         error = str(exc)
     except timeout_errors:
         error = f"timed out after {job.timeout_s} s (the job's limit)"
-    except KeyError as exc:
-        error = str(exc.args[0]) if exc.args else "KeyError"
-        trace = traceback.format_exc()
+    except UnknownKind as exc:
+        error = str(exc)
     except Exception as exc:  # the job's own failure: recorded, never raised into the worker
         error = f"{type(exc).__name__}: {exc}"
         trace = traceback.format_exc()
@@ -142,7 +148,10 @@ def _finish(sessions, context: JobContext, *, state: str, result, error: str | N
         job = session.get(Job, context.job_id)
         job_event(session, job, message=error or state)
         session.commit()
-        kind = get_kind(job.kind)
+        try:
+            kind = get_kind(job.kind)
+        except KeyError:
+            return
         if kind.after is not None:
             try:
                 kind.after(session, job)

@@ -52,7 +52,10 @@ def reap(sessions: sessionmaker[Session], *, stale_s: float | None = None) -> li
 
                 enqueue(job)
             else:
-                after = get_kind(job.kind).after
-                if after is not None:
-                    after(session, job)
+                try:
+                    spec = get_kind(job.kind)
+                except KeyError:  # a kind this version does not know: nothing to chain
+                    continue
+                if spec.after is not None:
+                    spec.after(session, job)
     return acted

@@ -96,3 +96,17 @@ def test_embedded_workers_run_fail_and_time_out_jobs(sessions, start_worker):
         row = session.get(Job, bad.id)
         assert row.state == "failed" and row.attempts == 1 and "retried (was: RuntimeError" in row.log
         assert session.scalar(select(func.count(Job.id))) == 6
+
+
+def test_a_job_of_a_kind_no_worker_knows_fails_saying_so(sessions, start_worker):
+    from server.models import Job as JobRow
+
+    with sessions() as session:  # as a newer version of paintlab might leave it in the table
+        row = JobRow(key="f" * 64, kind="pipeline.future", state="queued", payload={}, log="")
+        session.add(row)
+        session.commit()
+    proc = start_worker(1, burst=True)
+    proc.communicate(timeout=60)
+    with sessions() as session:
+        job = session.get(Job, row.id)
+        assert job.state == "failed" and job.error.startswith("unknown job kind 'pipeline.future' (known: diag.fail")
