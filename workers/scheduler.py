@@ -10,11 +10,14 @@ whose inputs were fitted already is reported unchanged, with no new version.
 now" from the API) and runs them. Claims are conditional UPDATEs (a due schedule's
 ``next_run_at`` moves on only if it still has the value read; a queued run turns
 ``running`` only if it is still queued), so two schedulers never start the same run twice.
+A waiting run writes its progress every ``HEARTBEAT_S``; a run left ``running`` by a
+scheduler that died is failed by the next tick of any scheduler after ``STALE_RUN_S``.
 It also prunes old live events (``PAINTLAB_EVENTS_RETENTION_DAYS``).
 """
 
 from __future__ import annotations
 
+import copy
 import datetime as dt
 import logging
 import threading
@@ -40,6 +43,8 @@ FINAL_STATES = ("succeeded", "failed", "cancelled")
 DEFAULT_WAIT_S = 24 * 3600.0
 PRUNE_EVERY_S = 3600.0
 STALL_S = 30.0  # a chain whose jobs all ended this long ago without its final kind has stopped
+HEARTBEAT_S = 10.0  # a waiting run writes its progress (and proves it is alive) this often
+STALE_RUN_S = 600.0  # a running run silent this long lost its scheduler
 
 
 class SchedulerError(ValueError):
@@ -187,7 +192,8 @@ def _start_jobs(session: Session, run: ScheduleRun) -> list[dict[str, Any]]:
         else:
             entry["job_id"], entry["job_state"] = job.id, job.state
         entries.append(entry)
-    run.report = {"materials": entries, "summary": {"matched": len(entries)}}
+    run.report = {"materials": copy.deepcopy(entries), "summary": {"matched": len(entries)},
+                  "heartbeat_at": utcnow().isoformat()}
     _publish_run(session, run, matched=len(entries))
     session.commit()
     return entries
@@ -225,6 +231,7 @@ def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, 
     stage = get_stage(run.stage)
     deadline = time.monotonic() + wait_s
     pending = [e for e in entries if e["job_id"] is not None]
+    last_beat = time.monotonic()
     while pending:
         session.expire_all()
         now = utcnow()
@@ -234,7 +241,13 @@ def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, 
             entry["job_state"], entry["error"] = _chain_state(stage, jobs, now=now)
             if entry["job_state"] != "running":
                 pending.remove(entry)
-        session.rollback()  # end the read transaction: the workers' commits show on the next poll
+        if time.monotonic() - last_beat >= HEARTBEAT_S:  # progress for readers of the run, and a heartbeat
+            run.report = {"materials": copy.deepcopy(entries), "summary": {"matched": len(entries)},
+                          "heartbeat_at": now.isoformat()}
+            session.commit()
+            last_beat = time.monotonic()
+        else:
+            session.rollback()  # end the read transaction: the workers' commits show on the next poll
         if not pending or time.monotonic() > deadline or (stop is not None and stop.is_set()):
             return
         time.sleep(poll_s)
@@ -310,12 +323,32 @@ def claim_queued_runs(session: Session) -> list[int]:
     return claimed
 
 
+def recover_stale_runs(session: Session, *, now: dt.datetime, stale_s: float = STALE_RUN_S) -> list[int]:
+    """Fail the runs whose scheduler stopped (no heartbeat for ``stale_s``); their jobs go on on the workers."""
+    failed = []
+    for run in list(session.scalars(select(ScheduleRun).where(ScheduleRun.state == "running"))):
+        beat = (run.report or {}).get("heartbeat_at")
+        last = dt.datetime.fromisoformat(beat) if beat else run.started_at
+        if (now - last).total_seconds() <= stale_s:
+            continue
+        run.state, run.finished_at = "failed", now
+        run.report = {**(run.report or {}), "error": f"the scheduler running it stopped: no heartbeat since "
+                                                     f"{last.isoformat()}; its jobs go on on the workers"}
+        _publish_run(session, run, error=run.report["error"])
+        session.commit()
+        failed.append(run.id)
+    session.rollback()
+    return failed
+
+
 def tick(session_factory: sessionmaker[Session], *, now: dt.datetime | None = None,
          stop: threading.Event | None = None, wait_s: float = DEFAULT_WAIT_S) -> list[ScheduleRun]:
     """One pass of the scheduler: run what it claims (queued runs first, then due schedules)."""
     now = now or utcnow()
     runs = []
     with session_factory() as session:
+        for run_id in recover_stale_runs(session, now=now):
+            log.warning("schedule run %s had lost its scheduler: failed", run_id)
         queued = claim_queued_runs(session)
         due = [schedule_id for schedule_id, seen in due_schedules(session, now=now)
                if claim_schedule(session, schedule_id=schedule_id, seen_next_run_at=seen, now=now)]

@@ -449,3 +449,20 @@ def test_paintlab_scheduler_stops_on_sigterm(api, settings):
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+def test_a_run_whose_scheduler_died_is_failed_by_the_next_tick(api, engine):
+    now = db.utcnow()
+    with db.session_scope(engine) as session:
+        dead = ScheduleRun(stage="fit", filter={}, state="running", started_at=now - dt.timedelta(hours=1),
+                           report={"heartbeat_at": (now - dt.timedelta(minutes=20)).isoformat()})
+        alive = ScheduleRun(stage="fit", filter={}, state="running", started_at=now - dt.timedelta(hours=1),
+                            report={"heartbeat_at": (now - dt.timedelta(seconds=5)).isoformat()})
+        session.add_all([dead, alive])
+        session.flush()
+        dead_id, alive_id = dead.id, alive.id
+    assert scheduler.tick(db.session_factory(engine), now=now) == []
+    runs = {r["id"]: r for r in (api.client.get(f"/api/v1/schedule-runs/{i}", headers=api.as_admin()).json()
+                                 for i in (dead_id, alive_id))}
+    assert runs[dead_id]["state"] == "failed" and "scheduler running it stopped" in runs[dead_id]["error"]
+    assert runs[alive_id]["state"] == "running"
