@@ -61,6 +61,16 @@ def test_start_a_simulated_measurement_watch_it_complete_and_open_the_material(p
 
         page.wait_for_selector("#progress-grid td.done", timeout=120_000)  # progress arrives live
         assert page.inner_text("#measurement-live") == "following live"
+
+        page.click("#measurement-pause")  # takes effect at the next step boundary; the rig's event says so
+        page.wait_for_selector("#measurement-state.state-paused", timeout=60_000)
+        assert page.locator("#measurement-resume").count() == 1 and page.locator("#measurement-pause").count() == 0
+        steps = page.locator("#progress-grid td.done").count()
+        page.wait_for_timeout(2000)
+        assert page.locator("#progress-grid td.done").count() == steps  # paused: no step captured
+        page.click("#measurement-resume")
+        page.wait_for_selector("#measurement-state.state-capturing, #measurement-state.state-processing",
+                               timeout=60_000)
         page.wait_for_function("""() => {
             const s = document.querySelector('#measurement-state');
             return s && /state-(completed|failed|aborted)/.test(s.className);
