@@ -6,6 +6,7 @@ import datetime as dt
 from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Response
+from pydantic import StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
 from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, requires
@@ -26,6 +27,7 @@ router = APIRouter(prefix="/materials", tags=["materials"])
 READ = requires("materials:read")
 WRITE = requires("materials:write")
 AUTH = error_responses(401, 403)
+NO_NUL = r"^[^\u0000]*$"  # no NUL characters: PostgreSQL cannot compare text with them (SQLite could)
 
 
 def _utc(value: dt.datetime | None) -> dt.datetime | None:
@@ -45,10 +47,12 @@ def create_material(data: MaterialCreate, session: SessionDep, principal: Writer
 @router.get("", summary="List and search materials", responses=error_responses(401, 403, 422), **READ)
 def list_materials(
     session: SessionDep,
-    q: Annotated[str | None, Query(max_length=200, description="text in the name or the notes")] = None,
-    tag: Annotated[list[str], Query(max_length=20, description="has this tag (repeat for all of several)")] = [],  # noqa: B006
-    paint_code: Annotated[str | None, Query(max_length=64, description="paint code, exact, any case")] = None,
-    manufacturer: Annotated[str | None, Query(max_length=200)] = None,
+    q: Annotated[str | None, Query(max_length=200, pattern=NO_NUL, description="text in the name or the notes")] = None,
+    tag: Annotated[list[Annotated[str, StringConstraints(pattern=NO_NUL)]],
+                   Query(max_length=20, description="has this tag (repeat for all of several)")] = [],  # noqa: B006
+    paint_code: Annotated[str | None, Query(max_length=64, pattern=NO_NUL,
+                                            description="paint code, exact, any case")] = None,
+    manufacturer: Annotated[str | None, Query(max_length=200, pattern=NO_NUL)] = None,
     created_after: Annotated[dt.datetime | None, Query(description="created at or after (ISO 8601; UTC if no "
                                                                    "offset)")] = None,
     created_before: Annotated[dt.datetime | None, Query(description="created before")] = None,

@@ -62,7 +62,11 @@ def api_schema(settings, engine, api):
     return schema
 
 
-@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # the API suites cover PostgreSQL; this is fuzzing
+# SQLite by default (the API suites cover PostgreSQL); PAINTLAB_SCHEMATHESIS_BACKENDS=sqlite,postgresql for both.
+BACKENDS = os.environ.get("PAINTLAB_SCHEMATHESIS_BACKENDS", "sqlite").split(",")
+
+
+@pytest.mark.parametrize("backend", BACKENDS, indirect=True)
 @pytest.mark.parametrize(("method", "path"), _operations(), ids=lambda value: value)
 def test_operation_conforms_to_the_schema(api_schema, method, path):
     operation = api_schema[path][method]
@@ -76,3 +80,23 @@ def test_operation_conforms_to_the_schema(api_schema, method, path):
         case.call_and_validate(excluded_checks=excluded)
 
     check()
+
+
+# ------------------------------------------------------------------ what it found, kept fixed (both backends)
+
+
+@pytest.mark.parametrize("params", [{"q": "a\x00"}, {"tag": ["ok", "b\x00"]}, {"paint_code": "\x00"},
+                                    {"manufacturer": "x\x00y"}])
+def test_a_nul_in_a_material_search_is_a_422_naming_the_parameter(api, params):
+    response = api.client.get("/api/v1/materials", params=params, headers=api.headers("viewer"))
+    assert response.status_code == 422, response.text  # PostgreSQL cannot compare text with NUL in it
+    name = next(iter(params))
+    assert response.json()["error"]["details"][0]["field"].startswith(f"query.{name}")
+
+
+def test_the_schema_states_the_text_and_tag_rules(api):
+    schemas = api.client.get("/openapi.json").json()["components"]["schemas"]
+    material = schemas["MaterialCreate"]["properties"]
+    assert material["name"]["pattern"] == "^[^\\u0000]*$"  # NUL-free text, as the validator enforces
+    assert material["tags"]["items"]["pattern"].startswith("^\\s*[A-Za-z0-9]")  # the tag rule, any case
+    assert "pattern" in schemas["ScheduleCreate"]["properties"]["cron"]
