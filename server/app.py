@@ -24,6 +24,7 @@ from server.errors import install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
 from server.jobs.routes import router as jobs_router
+from server.limits import ConcurrencyLimit
 from server.login import router as login_router
 from server.materials.routes import router as materials_router
 from server.measurements.routes import router as measurements_router
@@ -79,6 +80,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.sessions = session_factory(engine)
     app.state.blobs = BlobStore(settings.blob_path)
     install_handlers(app)
+    app.add_middleware(ConcurrencyLimit, release_on_start=(f"{API_PREFIX}/events",))
 
     for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
                    calibrations_router, measurements_router, jobs_router, schedules_router):

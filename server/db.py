@@ -75,17 +75,27 @@ def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
     cursor.close()
 
 
+# Connections per process: more than the requests the app runs at once (server.limits), so
+# that a request waiting for a connection always gets one (see server/limits.py).
+POOL_SIZE = 20
+POOL_OVERFLOW = 10
+
+
 def make_engine(url: str, *, connect_timeout_s: float = 5.0) -> Engine:
     """An engine for ``url``. SQLite gets WAL and foreign keys on every connection; PostgreSQL a connect timeout."""
     parsed = make_url(url)
+    pool = {"pool_size": POOL_SIZE, "max_overflow": POOL_OVERFLOW}
     if parsed.get_backend_name() == "sqlite":
-        engine = create_engine(parsed, connect_args={"check_same_thread": False, "timeout": connect_timeout_s})
+        if parsed.database in (None, "", ":memory:"):
+            pool = {}  # one in-memory database per connection: SQLAlchemy's own pool choice
+        engine = create_engine(parsed, connect_args={"check_same_thread": False, "timeout": connect_timeout_s},
+                               **pool)
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
     if parsed.get_backend_name() == "postgresql" and parsed.drivername == "postgresql":
         parsed = parsed.set(drivername="postgresql+psycopg")  # the driver we ship
-    return create_engine(parsed, pool_pre_ping=True,
-                         connect_args={"connect_timeout": max(1, round(connect_timeout_s))})
+    return create_engine(parsed, pool_pre_ping=True, connect_args={"connect_timeout": max(1, round(connect_timeout_s))},
+                         **pool)
 
 
 def ensure_sqlite_dir(url: str) -> None:

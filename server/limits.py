@@ -1,0 +1,60 @@
+"""At most ``MAX_CONCURRENT_REQUESTS`` requests inside the app at once; the rest wait at the door.
+
+Why: the routes and their dependencies are sync functions that FastAPI runs on a pool of
+40 threads, and a request's database session holds a connection from one thread to the
+next (the dependency that opens it, the route, the dependency's exit). Under load, all 40
+threads can sit waiting for a connection while every connection belongs to a request that
+waits for a thread: a deadlock until the pool's 30 s timeout (seen at 200 requests/s by
+``bench/api.py``). With fewer requests inside than connections in the pool
+(:data:`server.db.POOL_SIZE`), every request that asks for a connection gets one.
+
+A Server-Sent Events stream gives its place back when its response starts: by then it
+has released its session, and it may stay open for hours.
+"""
+
+from __future__ import annotations
+
+import anyio
+
+from server.db import POOL_SIZE
+
+MAX_CONCURRENT_REQUESTS = POOL_SIZE - 4
+assert MAX_CONCURRENT_REQUESTS > 0
+
+
+class ConcurrencyLimit:
+    """Pure ASGI middleware (so that streaming responses pass through untouched)."""
+
+    def __init__(self, app, limit: int = MAX_CONCURRENT_REQUESTS, *, release_on_start: tuple[str, ...] = ()):
+        self.app = app
+        self.limit = limit
+        self.release_on_start = release_on_start
+        self._semaphore: anyio.Semaphore | None = None
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        if self._semaphore is None:  # created in the server's event loop
+            self._semaphore = anyio.Semaphore(self.limit)
+        semaphore = self._semaphore
+        await semaphore.acquire()
+        held = True
+
+        def release() -> None:
+            nonlocal held
+            if held:
+                held = False
+                semaphore.release()
+
+        streaming = scope["path"] in self.release_on_start
+
+        async def send_through(message) -> None:
+            if streaming and message["type"] == "http.response.start":
+                release()
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_through)
+        finally:
+            release()

@@ -1,0 +1,63 @@
+"""Many requests at once on a real uvicorn server: every one is answered, none waits for the pool's timeout.
+
+Without the concurrency limit (server/limits.py), 100 simultaneous requests put all 40 of
+FastAPI's threads to waiting for a database connection while every connection belongs to
+a request waiting for a thread; nothing moves until SQLAlchemy's 30 s pool timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import threading
+import time
+
+import httpx
+import pytest
+import uvicorn
+
+from server.app import create_app
+from server.db import POOL_OVERFLOW, POOL_SIZE
+from server.limits import MAX_CONCURRENT_REQUESTS
+
+
+@pytest.fixture
+def live_url(api, settings, engine):
+    app = create_app(settings, engine=engine)
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        assert time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.05)
+    yield f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(10)
+    sock.close()
+
+
+def test_the_limit_is_below_the_pool():
+    assert MAX_CONCURRENT_REQUESTS < POOL_SIZE + POOL_OVERFLOW
+
+
+def test_a_burst_of_requests_is_answered_without_waiting_for_the_pool(api, live_url, sample_materials, fit_body):
+    created = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=api.as_admin()).json()
+    api.client.post(f"/api/v1/materials/{created['id']}/models", json=fit_body(), headers=api.as_admin())
+    headers = api.headers("viewer")
+
+    async def burst() -> list[int]:
+        limits = httpx.Limits(max_connections=150, max_keepalive_connections=150)
+        async with httpx.AsyncClient(base_url=live_url, headers=headers, limits=limits, timeout=60) as client:
+            requests = [client.get(f"/api/v1/materials/{created['id']}") if n % 2 else
+                        client.get("/api/v1/materials", params={"q": "silver"}) for n in range(150)]
+            return [r.status_code for r in await asyncio.gather(*requests)]
+
+    start = time.monotonic()
+    statuses = asyncio.run(burst())
+    took = time.monotonic() - start
+    assert statuses == [200] * 150
+    assert took < 20, f"150 requests took {took:.1f} s: something waited for the pool's 30 s timeout"
