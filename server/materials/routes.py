@@ -44,7 +44,14 @@ def create_material(data: MaterialCreate, session: SessionDep, principal: Writer
     return MaterialPublic.from_row(material, None)
 
 
-@router.get("", summary="List and search materials", responses=error_responses(401, 403, 422), **READ)
+def _json(model: MaterialPage | MaterialDetail) -> Response:
+    """The hot read paths answer with the model serialised once: FastAPI would otherwise dump the
+    returned model and validate it again against the response model (a fitted model is ~20 kB)."""
+    return Response(model.model_dump_json(), media_type="application/json")
+
+
+@router.get("", summary="List and search materials", responses=error_responses(401, 403, 422),
+            response_model=MaterialPage, **READ)
 def list_materials(
     session: SessionDep,
     q: Annotated[str | None, Query(max_length=200, pattern=NO_NUL, description="text in the name or the notes")] = None,
@@ -58,24 +65,24 @@ def list_materials(
     created_before: Annotated[dt.datetime | None, Query(description="created before")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
-) -> MaterialPage:
+) -> Response:
     rows, total = service.search_materials(session, q=q, tags=tag, paint_code=paint_code, manufacturer=manufacturer,
                                            created_after=_utc(created_after), created_before=_utc(created_before),
                                            limit=limit, offset=offset)
-    return MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
-                        offset=offset)
+    return _json(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
+                              offset=offset))
 
 
 @router.get("/{material_id}", summary="A material with its latest fitted model and version history",
-            responses=error_responses(401, 403, 404), **READ)
-def get_material(material: MaterialDep, session: SessionDep) -> MaterialDetail:
+            responses=error_responses(401, 403, 404), response_model=MaterialDetail, **READ)
+def get_material(material: MaterialDep, session: SessionDep) -> Response:
     models = service.list_fitted_models(session, material_id=material.id)
     latest = models[-1] if models else None
     base = MaterialPublic.from_row(material, latest.version if latest else None)
-    return MaterialDetail(**base.model_dump(),
-                          latest_model=FittedModelPublic.from_row(latest) if latest else None,
-                          versions=[FittedModelSummary.from_row(m) for m in models],
-                          artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts])
+    return _json(MaterialDetail(**base.model_dump(),
+                                latest_model=FittedModelPublic.from_row(latest) if latest else None,
+                                versions=[FittedModelSummary.from_row(m) for m in models],
+                                artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts]))
 
 
 @router.get("/{material_id}/models", summary="Every fitted-model version of a material, oldest first",
