@@ -11,7 +11,7 @@ from browser_harness import CHROMIUM, CHROMIUM_ARGS, Fitted, Server, fitted, mis
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> Iterator[Server]:
-    running = start_server(tmp_path_factory.mktemp("paintlab-data"))
+    running = start_server(tmp_path_factory.mktemp("paintlab-data"), PAINTLAB_RIG_MONITOR="true")
     yield running
     stop_server(running)
 

@@ -8,6 +8,7 @@ server lacks must say so ("not available on this server") rather than break.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import pytest
 from browser_harness import PASSWORD, Server, failing_job, free_port
@@ -188,6 +189,46 @@ def test_rig_page_shows_an_unreachable_daemon(page, server: Server, keys):
     page.wait_for_url(f"{server.url}/rigs/{rig['id']}")
     page.wait_for_selector("#rig-status .state-unreachable")
     assert page.locator("#start-form").count() == 1  # a technician may start measurements
+
+
+def in_process_rig(tmp_path):
+    """tests/server/rig_processes.py's simulated dome and daemon in this process (its controller can be reached)."""
+    import importlib.util
+    import sys
+
+    path = Path(__file__).resolve().parents[1] / "server" / "rig_processes.py"
+    spec = importlib.util.spec_from_file_location("web_rig_processes", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look themselves up there
+    spec.loader.exec_module(module)
+    return module.InProcessRig(tmp_path, cameras=4, timing_scale=0.3)
+
+
+def test_an_interlock_suspends_the_measurement_on_the_page(page, server: Server, keys, tmp_path):
+    if not server.has_route("post", "/measurements"):
+        pytest.skip("this server has no measurements API yet (POST /api/v1/measurements)")
+    from rig_driver.registers import Interlock
+
+    rig_daemon = in_process_rig(tmp_path)
+    try:
+        status, rig = server.api("POST", "/rigs", {"name": "dome-door", "daemon_host": "127.0.0.1",
+                                                   "daemon_port": rig_daemon.port, "simulated": True})
+        assert status == 201, rig
+        sign_in_with_key(page, server, keys["technician"], f"/rigs/{rig['id']}")
+        page.wait_for_selector("#rig-status .state-idle")
+        page.fill("#start-material", "Door test panel")
+        page.click("#start-form button")
+        page.wait_for_url(re.compile(r"/measurements/\d+$"))
+        page.wait_for_selector("#progress-grid td.done", timeout=60_000)
+
+        rig_daemon.call(rig_daemon.controller.trip, Interlock.DOOR_OPEN)
+        page.wait_for_selector("#measurement-interlock .notice.error", timeout=30_000)
+        assert "Suspended: DOOR_OPEN" in page.inner_text("#measurement-interlock")
+        rig_daemon.call(rig_daemon.controller.clear, Interlock.DOOR_OPEN)
+        page.wait_for_function("!document.querySelector('#measurement-interlock .notice')", timeout=30_000)
+        assert page.inner_text("#measurement-state").startswith(("capturing", "processing", "failed"))
+    finally:
+        rig_daemon.stop()
 
 
 def test_jobs_page_shows_a_failure_its_log_and_retries_it(page, server: Server, keys):

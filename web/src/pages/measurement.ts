@@ -160,18 +160,21 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     }, 300);
   };
 
+  function showRig(d: Record<string, unknown>, what: string): void {
+    if (what === "state") {
+      interlock.replaceChildren(d.state === "suspended" ? notice("error", `Suspended: ${d.reason ?? "interlock"}`)
+        : "");
+    } else if (what === "connection") {
+      interlock.replaceChildren(d.state === "unreachable"
+        ? notice("error", `The rig daemon is unreachable: ${d.message ?? ""}`) : "");
+    }
+  }
+
   function onEvent(event: StreamEvent): void {
     const d = event.data;
     const what = String(d.event ?? event.type);
-    if (String(d.channel ?? "").startsWith("rig:")) {  // the rig's own channel: interlocks and connection only
-      if (what === "state") {
-        interlock.replaceChildren(d.state === "suspended" ? notice("error", `Suspended: ${d.reason ?? "interlock"}`)
-          : "");
-      } else if (what === "connection" && d.state === "unreachable") {
-        interlock.replaceChildren(notice("error", `The rig daemon is unreachable: ${d.message ?? ""}`));
-      }
-      return;
-    }
+    showRig(d, what);  // the rig's state: suspended by an interlock, or out of reach
+    if (String(d.channel ?? "").startsWith("rig:")) return;  // the rig's own channel: only that
     if (what === "progress") grid.step(d, false);
     if (what === "fault") {
       grid.step(d, true);
