@@ -31,6 +31,7 @@ from server.measurements.routes import router as measurements_router
 from server.rigs.routes import router as rigs_router
 from server.schedules.routes import router as schedules_router
 from server.settings import Settings, get_settings
+from server.variants.routes import router as variants_router
 from server.web import mount_dashboard
 
 API_PREFIX = "/api/v1"
@@ -83,7 +84,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.add_middleware(ConcurrencyLimit, release_on_start=(f"{API_PREFIX}/events",))
 
     for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
-                   calibrations_router, measurements_router, jobs_router, schedules_router):
+                   calibrations_router, measurements_router, jobs_router, schedules_router, variants_router):
         app.include_router(router, prefix=API_PREFIX)
     mount_dashboard(app)  # last: the API routes above are matched first
     return app

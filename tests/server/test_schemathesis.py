@@ -23,8 +23,10 @@ from server.settings import get_settings
 
 EXAMPLES = int(os.environ.get("PAINTLAB_SCHEMATHESIS_EXAMPLES", "12"))  # more for a deeper run by hand
 # Operations whose inputs are checked beyond what JSON Schema can say (a cron expression's ranges, and
-# that it ever fires): a schema-valid body may rightly get 422, so "valid data is accepted" does not apply.
-SEMANTIC_VALIDATION = {("POST", "/api/v1/schedules"), ("PATCH", "/api/v1/schedules/{schedule_id}")}
+# that it ever fires; a colour table's chi grid the size of its nodes): a schema-valid body may rightly get 422,
+# so "valid data is accepted" does not apply.
+SEMANTIC_VALIDATION = {("POST", "/api/v1/schedules"), ("PATCH", "/api/v1/schedules/{schedule_id}"),
+                       ("POST", "/api/v1/materials/{material_id}/variants")}
 NETWORK_OPERATIONS = {
     ("GET", "/api/v1/events"),
     ("POST", "/api/v1/measurements"),

@@ -1,0 +1,1 @@
+"""Variants of fitted models (edited colour tables, combinations): schemas, service functions, routes."""
