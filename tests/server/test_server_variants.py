@@ -236,3 +236,11 @@ def test_fuzzed_bodies_on_a_real_material_get_no_5xx_and_conforming_answers(api,
 
     check()
     assert 201 in statuses and 422 in statuses, statuses  # some bodies were stored, some refused
+
+
+def test_the_documented_example_body_is_accepted(api, fitted):
+    examples = api.client.get("/openapi.json").json()["components"]["schemas"]["VariantCreate"]["examples"]
+    response = post(api, fitted["silver"], examples[0])  # silver has the version 2 it names
+    assert response.status_code == 201, response.text
+    second = {k: v for k, v in examples[1].items() if k != "flakes_from"}  # its flakes' material is not here
+    assert post(api, fitted["silver"], second).status_code == 201
