@@ -4,7 +4,8 @@ What runs (each a real process, as in production, on loopback):
 
 - the simulated dome: ``paintlab rig sim`` (a Modbus TCP controller and virtual cameras
   that spool frames) and ``paintlab rig daemon`` driving it;
-- local workers: ``paintlab worker`` on the jobs table (no Redis);
+- local workers: ``paintlab worker`` on the jobs table (no Redis), and ``paintlab scheduler``
+  for scheduled reprocessing;
 - the server, in this process: the REST API, live events, the dashboard, and the rig
   monitor that follows the daemon and hands a finished capture to the pipeline.
 
@@ -262,14 +263,14 @@ def run_demo(options: DemoOptions, say=print) -> int:
     from server.serving import serve
     from server.settings import default_data_dir, get_settings
 
+    with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
+        raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")
     data = prepare_data_dir(options.data_dir or default_data_dir() / "demo")
     database_url = f"sqlite:///{data / 'paintlab.db'}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
     env.update(PAINTLAB_DATA_DIR=str(data), PAINTLAB_DATABASE_URL=database_url, PAINTLAB_ENVIRONMENT="development")
     settings = get_settings(environment="development", data_dir=data, database_url=database_url, host=options.host,
                             port=options.port, rig_monitor=True)
-    with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
-        raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")
     db.upgrade(database_url)
     engine = db.make_engine(database_url)
     password, key = create_demo_login(engine)
@@ -291,6 +292,7 @@ def run_demo(options: DemoOptions, say=print) -> int:
         wait_for_port("127.0.0.1", rig_port, timeout_s=60, process=daemon, name="the rig daemon",
                       log=logs / "rig-daemon.log")
         children.start("workers", ["worker", "--processes", str(options.workers)], env=env, log=logs / "workers.log")
+        children.start("scheduler", ["scheduler"], env=env, log=logs / "scheduler.log")
 
         app = create_app(settings, engine=engine)
         driver = Driver(options, data, key, rig_port, children, say)

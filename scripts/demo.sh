@@ -1,9 +1,8 @@
 #!/usr/bin/env bash
-# The main job until `paintlab demo` exists: render a virtual silver metallic paint as
-# the dome would measure it, fit the car-paint model to it and print the report.
+# The main job: set up, then `paintlab demo` - the whole lab on embedded defaults (server and
+# dashboard, local workers, the simulated dome) with one measurement end to end. Arguments go
+# to `paintlab demo` (--port, --data-dir, --cameras, --no-measurement); Ctrl-C stops it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-mkdir -p out
-.venv/bin/paintlab synth silver-metallic -o out/silver-metallic --cameras 60 --noise 0.02 --seed 1 --force
-.venv/bin/paintlab fit out/silver-metallic -o out/silver-metallic-fit.json
+exec .venv/bin/paintlab demo "$@"

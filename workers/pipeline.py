@@ -29,12 +29,22 @@ from workers import queue
 log = logging.getLogger("paintlab.workers")
 
 PIPELINE_VERSION = "1"  # bump when a stage's output for the same inputs changes
-DEFAULT_RESOLUTION = (64, 64)
+# Texels per side when the plan names none. Rectify no finer than the cameras resolve: at
+# the simulated dome's 160 x 120 frames a 64 x 64 grid put every highlight within a texel
+# or two of the invalid border, and extraction then found no usable gloss sample.
+DEFAULT_RESOLUTION = (32, 32)
 PROGRESS = {"pipeline.calibrate": 0.05, "pipeline.prepare": 0.15, "pipeline.view": 0.2, "pipeline.bundle": 0.7,
             "pipeline.fit": 0.75, "pipeline.difference": 0.9, "pipeline.record": 0.97}
 
 
 # --------------------------------------------------------------------------- entry points
+def _plan_resolution(plan: dict) -> tuple[int, int] | None:
+    value = plan.get("resolution")
+    if value is None:
+        return None
+    return (int(value), int(value)) if isinstance(value, int) else tuple(value)
+
+
 def submit_measurement(session: Session, measurement_id: int, *, resolution: tuple[int, int] | None = None,
                        fit_options: dict | None = None) -> Job:
     """Start processing a captured measurement; the measurement goes to ``processing``.
@@ -46,7 +56,7 @@ def submit_measurement(session: Session, measurement_id: int, *, resolution: tup
         raise queue.JobError(f"measurement {measurement_id} has no capture yet (state {measurement.state})")
     plan = measurement.plan or {}
     payload = {"measurement_id": measurement.id, "capture": measurement.capture_path, "rig_id": measurement.rig_id,
-               "resolution": list(resolution or plan.get("resolution") or DEFAULT_RESOLUTION),
+               "resolution": list(resolution or _plan_resolution(plan) or DEFAULT_RESOLUTION),
                "fit_options": fit_options if fit_options is not None else dict(plan.get("fit_options") or {}),
                "pipeline": PIPELINE_VERSION}
     existing = queue.find_job(session, "pipeline.calibrate", payload)

@@ -22,6 +22,10 @@ class Plan(BaseModel):
     name: PlanName = Field(default="measurement", description="the capture plan the rig daemon runs")
     lights: list[Annotated[int, Field(ge=0, le=9999)]] | None = Field(default=None, min_length=1, max_length=1000,
                                      description="light indices to measure (measurement plan only); default all")
+    resolution: int | None = Field(default=None, ge=8, le=2048,
+                                   description="rectified texels per side of the sample for processing; default "
+                                               "32 (suits the simulated dome's 160 x 120 frames; the paper's "
+                                               "dome: about 700)")
 
     @model_validator(mode="after")
     def _lights(self) -> Plan:

@@ -82,13 +82,8 @@ def test_start_a_simulated_measurement_watch_it_complete_and_open_the_material(p
             assert page.locator("#measurement-faults li").count() > 0
         jobs = page.locator("#measurement-job-table tbody tr")
         assert jobs.count() > 0
-        if not state.startswith("completed"):
-            # The processing failed: the page must say where and why, and list the failed job to retry.
-            assert state.startswith("failed - pipeline."), state
-            failed = [row for row in jobs.all_inner_texts() if "\tfailed\t" in row]
-            assert failed, jobs.all_inner_texts()
-            pytest.xfail(f"the dashboard showed it, but the pipeline failed the measurement (not a dashboard "
-                         f"fault): {state}")
+        assert state.startswith("completed"), f"the measurement did not complete: {state}; jobs: " \
+                                              f"{jobs.all_inner_texts()}"
         assert all("succeeded" in row for row in jobs.all_inner_texts())
 
         page.click("#measurement-material")
