@@ -3,6 +3,7 @@
     .venv/bin/python bench/api.py [--rates 50,100,200] [--seconds 20] [--sse 50] [--materials 300]
     .venv/bin/python bench/api.py --database-url postgresql+psycopg://postgres@127.0.0.1:5432/test
     .venv/bin/python bench/api.py --demo          # then also run `paintlab demo` once and time its stages
+    .venv/bin/python bench/api.py --demo-only     # only that
 
 1. A server (``paintlab serve`` in its own process, its own data directory) holding
    ``--materials`` materials, each with a fitted model of the size the pipeline writes
@@ -271,13 +272,17 @@ def bench_demo(args) -> dict:
         with session_scope(engine) as session:
             m = session.scalars(select(Measurement)).one()
             stages: dict[str, float] = {}
-            for job in session.scalars(select(Job)):
+            spans: dict[str, list] = {}
+            for job in session.scalars(select(Job).order_by(Job.id)):
                 if job.started_at and job.finished_at:
                     stages[job.kind] = stages.get(job.kind, 0.0) + (job.finished_at - job.started_at).total_seconds()
+                    first, last = spans.get(job.kind, (job.started_at, job.finished_at))
+                    spans[job.kind] = (min(first, job.started_at), max(last, job.finished_at))
+            wall = {kind: (last - first).total_seconds() for kind, (first, last) in spans.items()}
             result = {"state": m.state, "total_s": total_s, "calibration_s": calibrated_s,
                       "capture_s": (m.captured_at - m.started_at).total_seconds() if m.captured_at else None,
                       "processing_s": (m.finished_at - m.captured_at).total_seconds() if m.finished_at else None,
-                      "job_seconds_by_kind": stages}
+                      "job_seconds_by_kind": stages, "wall_seconds_by_kind": wall}
         engine.dispose()
     return result
 
@@ -291,24 +296,27 @@ def main() -> None:
     parser.add_argument("--materials", type=int, default=300)
     parser.add_argument("--database-url", help="a PostgreSQL URL (its public schema is dropped and recreated)")
     parser.add_argument("--demo", action="store_true", help="also time `paintlab demo` by stage")
+    parser.add_argument("--demo-only", action="store_true", help="only the demo (keeps the latency results on file)")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results")
     args = parser.parse_args()
-    results = {"latency": bench_latency(args)}
-    for run in results["latency"]["runs"]:
+    out = args.out / ("api.json" if not args.database_url else "api-postgresql.json")
+    results = json.loads(out.read_text()) if args.demo_only and out.exists() else {}
+    if not args.demo_only:
+        results["latency"] = bench_latency(args)
+    for run in results.get("latency", {}).get("runs", []):
         if run["sse_clients"] and run["rate_per_s"] == 200:
             verdict = "meets" if run["get"]["p95_ms"] < 200 and run["search"]["p95_ms"] < 200 else "misses"
             print(f"target (p95 < 200 ms at 200 requests/s with {run['sse_clients']} SSE clients): {verdict}")
-    if args.demo:
+    if args.demo or args.demo_only:
         results["demo"] = bench_demo(args)
         d = results["demo"]
         print(f"demo: {d['state']} in {d['total_s']:.0f} s: calibration {d['calibration_s'] or 0:.0f} s, capture "
               f"{d['capture_s'] or 0:.0f} s, processing {d['processing_s'] or 0:.0f} s")
-        for kind, seconds in sorted(d["job_seconds_by_kind"].items(), key=lambda kv: -kv[1]):
-            print(f"  {kind:24s} {seconds:7.1f} s (summed over its jobs)")
+        for kind, seconds in d["job_seconds_by_kind"].items():
+            print(f"  {kind:20s} {seconds:7.1f} s summed over its jobs, {d['wall_seconds_by_kind'][kind]:6.1f} s wall")
     args.out.mkdir(parents=True, exist_ok=True)
-    name = "api.json" if not args.database_url else "api-postgresql.json"
-    (args.out / name).write_text(json.dumps(results, indent=1) + "\n")
-    print(f"wrote {args.out / name}")
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":

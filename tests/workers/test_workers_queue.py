@@ -21,7 +21,7 @@ def test_same_inputs_give_the_same_row(sessions):
         assert first.key == queue.job_key("diag.sleep", {"seconds": 0.1, "tag": "a"})
         assert first.state == "queued" and first.timeout_s == 600 and first.max_attempts == 3
         assert session.scalar(select(func.count(Job.id))) == 2
-        events = session.scalars(select(Event).where(Event.channel == "jobs")).all()
+        events = session.scalars(select(Event).where(Event.channel == "jobs").order_by(Event.id)).all()
         assert [e.data["job_id"] for e in events] == [first.id, other.id]  # queued once each, not per submit
 
 
