@@ -229,7 +229,8 @@ class Driver(threading.Thread):
                 if api.get("/health").status_code == 200:
                     return
             time.sleep(0.2)
-        raise DemoError("the server did not answer /api/v1/health within 60 s")
+        if not self.stop.is_set():  # stopped before the server came up: nothing to say
+            raise DemoError("the server did not answer /api/v1/health within 60 s")
 
     def _follow(self, api, measurement_id: int, material_id: int, started: float) -> None:
         last = None
