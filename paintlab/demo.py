@@ -198,6 +198,8 @@ class Driver(threading.Thread):
         started = time.monotonic()
         with self._client() as api:
             self._wait_healthy(api)
+            if self.stop.is_set():
+                return
             rig = self._check(api.post("/rigs", json={
                 "name": "simulated dome", "daemon_host": "127.0.0.1", "daemon_port": self.rig_port,
                 "simulated": True, "notes": f"paintlab demo: {self.options.cameras} cameras at {self.options.frame}"}),
