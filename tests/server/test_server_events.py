@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import live_server as live_servers
 import pytest
-import uvicorn
 from sqlalchemy import func, select, update
 
 from server import auth, db
@@ -133,27 +133,17 @@ def live(api, settings, engine) -> Iterator[Live]:
     """The app under uvicorn on a thread, on a free port; quick polls and keep-alives."""
     app = create_app(settings, engine=engine)
     app.state.event_settings = EventSettings(poll_s=0.05, keepalive_s=0.4, gap_timeout_s=3)
-    sock = _free_socket()
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 10
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.02)
-    host, port = sock.getsockname()
-    state = Live(url=f"http://{host}:{port}", app=app, keys=api.keys, engine=engine)
+    live_server = live_servers.start(app)
+    state = Live(url=live_server.url, app=app, keys=api.keys, engine=engine)
     state.readers = []
     with httpx.Client(timeout=httpx.Timeout(10.0)) as client:
         state.client = client
         yield state
         app.state.events.shutdown_threadsafe()  # as a signal would: streams end, uvicorn can stop
-        server.should_exit = True
-        thread.join(10)
+        live_server.stop()
         for reader in state.readers:
             reader.close()
-    assert not thread.is_alive(), "uvicorn did not stop with streams open"
-    sock.close()
+    assert not live_server.thread.is_alive(), "uvicorn did not stop with streams open"
 
 
 def _wait(predicate, timeout_s: float = 5.0) -> None:

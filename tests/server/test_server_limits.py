@@ -8,13 +8,11 @@ a request waiting for a thread; nothing moves until SQLAlchemy's 30 s pool timeo
 from __future__ import annotations
 
 import asyncio
-import socket
-import threading
 import time
 
 import httpx
+import live_server as live_servers
 import pytest
-import uvicorn
 
 from server.app import create_app
 from server.db import POOL_OVERFLOW, POOL_SIZE
@@ -23,21 +21,9 @@ from server.limits import MAX_CONCURRENT_REQUESTS
 
 @pytest.fixture
 def live_url(api, settings, engine):
-    app = create_app(settings, engine=engine)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}"
-    server.should_exit = True
-    thread.join(10)
-    sock.close()
+    server = live_servers.start(create_app(settings, engine=engine))
+    yield server.url
+    server.stop()
 
 
 def test_the_limit_is_below_the_pool():
