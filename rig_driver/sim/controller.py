@@ -238,13 +238,14 @@ class SimulatedController:
             self.state = State.IDLE
             trip = self.faults.interlock_after_fires.pop(self.fires, None) if flash else None
             if trip:
-                self.trip(trip)
+                self.trip(trip, clear_after_s=self.faults.interlock_clear_after_s)
         except asyncio.CancelledError:
             self._disarm()
             raise
 
-    def trip(self, interlock: Interlock) -> None:
-        """An interlock opens: disarm and fault; clears after the plan's delay (if any)."""
+    def trip(self, interlock: Interlock, *, clear_after_s: float = 0.0) -> None:
+        """An interlock opens: disarm and fault. It stays open until :meth:`clear` (someone closes the
+        door), or clears by itself after ``clear_after_s`` when that is above 0 (the fault plan's trips)."""
         self.interlocks |= interlock
         self._disarm()
         self.led_board = False
@@ -254,9 +255,8 @@ class SimulatedController:
         self.fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
             interlock, Fault.NOT_CHARGED)
         log.warning("interlock %s tripped", interlock.name)
-        delay = self.faults.interlock_clear_after_s
-        if delay > 0:
-            asyncio.get_running_loop().call_later(delay, self.clear, interlock)
+        if clear_after_s > 0:
+            asyncio.get_running_loop().call_later(clear_after_s, self.clear, interlock)
 
     def clear(self, interlock: Interlock) -> None:
         self.interlocks &= ~interlock

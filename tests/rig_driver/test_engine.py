@@ -173,7 +173,6 @@ def test_refused_commands_name_the_cause(tmp_path):
             with pytest.raises(ControllerError, match="device failure"):
                 await dome.client.fire()  # not armed
             dome.controller.trip(Interlock.OVER_TEMPERATURE)
-            dome.controller.faults.interlock_clear_after_s = 0
             with pytest.raises(ControllerError, match="OVER_TEMPERATURE"):
                 await dome.client.arm(light=0, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
 

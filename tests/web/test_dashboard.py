@@ -204,11 +204,6 @@ def in_process_rig(tmp_path):
     return module.InProcessRig(tmp_path, cameras=4, timing_scale=0.3)
 
 
-@pytest.mark.xfail(reason="open bug: an interlock does not reliably reach the measurement page. A door opened "
-                          "mid-step leaves the engine 'running' with no 'suspended' event (rig daemon status shows no "
-                          "interlock), and one opened before the start shows no notice either; a door opened between "
-                          "steps works. Seen 2026-12-15 in CI; to be fixed in rig_driver/engine.py and the monitor.",
-                   strict=False)
 def test_an_interlock_suspends_the_measurement_on_the_page(page, server: Server, keys, tmp_path):
     if not server.has_route("post", "/measurements"):
         pytest.skip("this server has no measurements API yet (POST /api/v1/measurements)")
