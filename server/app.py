@@ -16,7 +16,7 @@ from sqlalchemy.exc import SQLAlchemyError
 
 from server import __version__, rig_monitor
 from server.artifacts.routes import router as artifacts_router
-from server.auth import SCOPES
+from server.auth import SCOPES, KeyCache
 from server.blobs import BlobStore
 from server.calibrations.routes import router as calibrations_router
 from server.db import check_schema, make_engine, session_factory
@@ -80,6 +80,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
     app.state.blobs = BlobStore(settings.blob_path)
+    app.state.key_cache = KeyCache(settings.auth_cache_s)
     install_handlers(app)
     app.add_middleware(ConcurrencyLimit, release_on_start=(f"{API_PREFIX}/events",))
 

@@ -16,6 +16,8 @@ import datetime as dt
 import hashlib
 import hmac
 import secrets
+import threading
+import time
 from dataclasses import dataclass
 
 from sqlalchemy import select
@@ -57,6 +59,7 @@ class Principal:
     role: str
     key_id: int | None
     scopes: frozenset[str]
+    expires_at: dt.datetime | None = None  # the key's expiry (None: it does not expire)
 
 
 def validate_role(role: str) -> str:
@@ -135,7 +138,50 @@ def authenticate_key(session: Session, key: str, *, now: dt.datetime | None = No
         return None
     scopes = frozenset(row.scopes) & ROLE_SCOPES.get(row.owner.role, frozenset())
     return Principal(user_id=row.owner.id, user_name=row.owner.name, role=row.owner.role, key_id=row.id,
-                     scopes=scopes)
+                     scopes=scopes, expires_at=row.expires_at)
+
+
+class KeyCache:
+    """The principals of API keys checked in the last ``ttl_s`` seconds, so that a script's
+    requests do not each read its key and owner from the database (two of the four queries of a
+    material GET). The price: a key revoked, or an owner demoted or disabled, in another process
+    (``paintlab apikey revoke``) keeps working here for up to ``ttl_s``. An entry never outlives its
+    key's expiry. Only valid keys are kept, under the SHA-256 of the whole key; ``ttl_s`` 0 turns
+    the cache off."""
+
+    def __init__(self, ttl_s: float, *, max_entries: int = 10_000, clock=time.monotonic):
+        self.ttl_s = ttl_s
+        self.max_entries = max_entries
+        self.clock = clock
+        self._entries: dict[str, tuple[float, Principal]] = {}
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _slot(key: str) -> str:
+        return hashlib.sha256(key.encode()).hexdigest()
+
+    def get(self, key: str) -> Principal | None:
+        if self.ttl_s <= 0:
+            return None
+        entry = self._entries.get(self._slot(key))
+        if entry is None or entry[0] <= self.clock():
+            return None
+        principal = entry[1]
+        if principal.expires_at is not None and principal.expires_at <= utcnow():
+            return None
+        return principal
+
+    def put(self, key: str, principal: Principal) -> None:
+        if self.ttl_s <= 0:
+            return
+        with self._lock:
+            if len(self._entries) >= self.max_entries:
+                self._entries.clear()  # many keys at once: start over rather than track ages
+            self._entries[self._slot(key)] = (self.clock() + self.ttl_s, principal)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
 
 
 def revoke_api_key(session: Session, *, prefix: str) -> ApiKey:

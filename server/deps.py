@@ -75,10 +75,14 @@ def authenticate(request: Request, session: SessionDep,
         return _from_cookie(request, session, cookie)
     if not key:
         raise ApiError(401, _UNAUTHENTICATED, headers={"WWW-Authenticate": "Bearer"})
-    principal = authenticate_key(session, key)
+    cache = request.app.state.key_cache
+    principal = cache.get(key)
     if principal is None:
-        raise ApiError(401, "the API key is not valid: unknown, revoked or expired", headers={"WWW-Authenticate":
-                                                                                              "Bearer"})
+        principal = authenticate_key(session, key)
+        if principal is None:
+            raise ApiError(401, "the API key is not valid: unknown, revoked or expired",
+                           headers={"WWW-Authenticate": "Bearer"})
+        cache.put(key, principal)
     return principal
 
 
@@ -93,7 +97,7 @@ class RequireScope:
             raise ValueError(f"unknown scope {scope!r}; valid scopes: {', '.join(SCOPES)}")
         self.scope = scope
 
-    def __call__(self, principal: CurrentPrincipal) -> Principal:
+    async def __call__(self, principal: CurrentPrincipal) -> Principal:  # no I/O: on the event loop, no thread
         if self.scope not in principal.scopes:
             have = ", ".join(sorted(principal.scopes)) or "none"
             raise ApiError(403, f"this route needs the scope {self.scope!r}; the key of {principal.user_name!r} "

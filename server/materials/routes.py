@@ -15,7 +15,6 @@ from server.materials import service
 from server.materials.schemas import (
     FittedModelCreate,
     FittedModelPublic,
-    FittedModelSummary,
     MaterialCreate,
     MaterialDetail,
     MaterialPage,
@@ -76,12 +75,13 @@ def list_materials(
 @router.get("/{material_id}", summary="A material with its latest fitted model and version history",
             responses=error_responses(401, 403, 404), response_model=MaterialDetail, **READ)
 def get_material(material: MaterialDep, session: SessionDep) -> Response:
-    models = service.list_fitted_models(session, material_id=material.id)
-    latest = models[-1] if models else None
+    versions = service.version_summaries(session, material_id=material.id)
+    latest = (service.get_fitted_model(session, material_id=material.id, version=versions[-1].version)
+              if versions else None)
     base = MaterialPublic.from_row(material, latest.version if latest else None)
     return _json(MaterialDetail(**base.model_dump(),
                                 latest_model=FittedModelPublic.from_row(latest) if latest else None,
-                                versions=[FittedModelSummary.from_row(m) for m in models],
+                                versions=versions,
                                 artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts]))
 
 

@@ -149,12 +149,6 @@ class FittedModelSummary(BaseModel):
     inputs_sha256: Sha256
     created_at: dt.datetime
 
-    @classmethod
-    def from_row(cls, row: FittedModel) -> FittedModelSummary:
-        return cls(version=row.version, pipeline_version=row.pipeline_version,
-                   parameters_sha256=row.parameters_sha256, inputs_sha256=row.inputs_sha256,
-                   created_at=row.created_at)
-
 
 class MaterialDetail(MaterialPublic):
     latest_model: FittedModelPublic | None = Field(description="the newest fitted model, in full")

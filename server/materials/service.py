@@ -8,11 +8,11 @@ import json
 from collections.abc import Sequence
 
 from sqlalchemy import Select, exists, func, or_, select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.db import NoFreeVersion, insert_next_version
 from server.errors import ApiError
-from server.materials.schemas import FittedModelCreate, MaterialCreate
+from server.materials.schemas import FittedModelCreate, FittedModelSummary, MaterialCreate
 from server.models import Artifact, FittedModel, Material, MaterialTag
 
 
@@ -85,6 +85,18 @@ def list_fitted_models(session: Session, *, material_id: int) -> list[FittedMode
                                 .order_by(FittedModel.version)))
 
 
+def version_summaries(session: Session, *, material_id: int) -> list[FittedModelSummary]:
+    """Every version of a material's fitted model, oldest first, without their parameters (the
+    material page lists versions on every read; the parameters are ~20 kB each)."""
+    columns = (FittedModel.version, FittedModel.pipeline_version, FittedModel.parameters_sha256,
+               FittedModel.inputs_sha256, FittedModel.created_at)
+    rows = session.execute(select(*columns).where(FittedModel.material_id == material_id)
+                           .order_by(FittedModel.version))
+    return [FittedModelSummary(version=r.version, pipeline_version=r.pipeline_version,
+                               parameters_sha256=r.parameters_sha256, inputs_sha256=r.inputs_sha256,
+                               created_at=r.created_at) for r in rows]
+
+
 def get_fitted_model(session: Session, *, material_id: int, version: int) -> FittedModel:
     row = session.scalar(select(FittedModel).where(FittedModel.material_id == material_id,
                                                    FittedModel.version == version))
@@ -114,18 +126,13 @@ def add_fitted_model(session: Session, *, material: Material, data: FittedModelC
     parameters_sha256 = canonical_sha256(data.parameters)
     inputs_sha256 = canonical_sha256(sorted([ref.role, ref.sha256] for ref in data.provenance.inputs))
     material_id = material.id
-    for _attempt in range(5):  # two writers racing for the same next version: the loser takes the one after
-        version = (latest_version(session, material_id=material_id) or 0) + 1
-        row = FittedModel(material_id=material_id, version=version, parameters=data.parameters,
-                          diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
-                          provenance=provenance, parameters_sha256=parameters_sha256, inputs_sha256=inputs_sha256,
-                          created_by=created_by)
-        session.add(row)
-        try:
-            session.commit()
-        except IntegrityError:
-            session.rollback()
-            continue
-        return row
-    raise ApiError(409, f"could not allocate the next version of material {material_id}: too many concurrent "
-                        f"writers; try again")
+    try:
+        return insert_next_version(
+            session, lambda: latest_version(session, material_id=material_id),
+            lambda version: FittedModel(material_id=material_id, version=version, parameters=data.parameters,
+                                        diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
+                                        provenance=provenance, parameters_sha256=parameters_sha256,
+                                        inputs_sha256=inputs_sha256, created_by=created_by))
+    except NoFreeVersion:
+        raise ApiError(409, f"could not allocate the next version of material {material_id}: too many concurrent "
+                            f"writers; try again") from None

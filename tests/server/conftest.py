@@ -101,8 +101,10 @@ def _empty_tables(engine: Engine) -> None:
 
 @pytest.fixture
 def settings(migrated_url, tmp_path) -> Settings:
+    # auth_cache_s=0: a key revoked or a user demoted in a test counts from the next request
+    # (test_server_auth.py tests the cache itself).
     return get_settings(environment="test", data_dir=tmp_path, database_url=migrated_url,
-                        blob_dir=tmp_path / "blobs")
+                        blob_dir=tmp_path / "blobs", auth_cache_s=0)
 
 
 @pytest.fixture
