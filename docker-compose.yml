@@ -66,6 +66,7 @@ services:
     environment:
       <<: *paintlab-env
       PAINTLAB_RIG_MONITOR: "1"
+      PAINTLAB_PROCESSES: "${PAINTLAB_PROCESSES:-2}"
     ports:
       - "${PAINTLAB_PORT:-8000}:8000"
     healthcheck:

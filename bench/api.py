@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/api.py [--rates 50,100,200] [--seconds 20] [--sse 50] [--materials 300]
     .venv/bin/python bench/api.py --database-url postgresql+psycopg://postgres@127.0.0.1:5432/test
+    .venv/bin/python bench/api.py --configs 1:0,2:5  # server set-ups: processes:key-cache-seconds
     .venv/bin/python bench/api.py --demo          # then also run `paintlab demo` once and time its stages
     .venv/bin/python bench/api.py --demo-only     # only that
 
@@ -14,7 +15,10 @@
    event stream, then with ``--sse`` clients connected to ``/api/v1/events`` while events
    are published at 5 per second (a running measurement: a rig step a second and two
    workers reporting progress twice a second each), so the streams carry traffic. Target (issue 5): p95
-   under 200 ms with the 50 streams.
+   under 200 ms with the 50 streams. Each of ``--configs`` (server processes, API-key cache
+   seconds) is measured in turn on the same data; the first, one process reading every
+   request's key from the database (the server before the cache), is the baseline the others'
+   p95 is divided into. The load generator and its 50 streams share the machine's cores.
 2. ``--demo``: ``paintlab demo`` on a free port and a fresh data directory, until its
    measurement is complete; the time of each stage from the measurement's and the jobs'
    timestamps (calibration, capture, each pipeline stage).
@@ -30,7 +34,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,14 +43,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from paintlab.net import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 EVENT_RATE = 5.0  # events per second while the SSE clients are connected
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def paintlab(*args: str, env: dict, **kwargs) -> subprocess.CompletedProcess:
@@ -71,9 +70,9 @@ def fitted_model_body() -> dict:
     return {"parameters": document, "diagnostics": {"residuals": document["residuals"]}, "pipeline_version": "bench"}
 
 
-def start_server(env: dict, port: int, log: Path) -> subprocess.Popen:
-    process = subprocess.Popen([sys.executable, "-m", "paintlab", "serve", "--port", str(port)], env=env,
-                               stdout=open(log, "w"), stderr=subprocess.STDOUT)  # noqa: SIM115
+def start_server(env: dict, port: int, log: Path, *, processes: int = 1) -> subprocess.Popen:
+    process = subprocess.Popen([sys.executable, "-m", "paintlab", "serve", "--port", str(port), "--processes",
+                                str(processes)], env=env, stdout=open(log, "a"), stderr=subprocess.STDOUT)  # noqa: SIM115
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
@@ -83,6 +82,15 @@ def start_server(env: dict, port: int, log: Path) -> subprocess.Popen:
             time.sleep(0.2)
     process.kill()
     raise SystemExit(f"the server did not start; see {log}")
+
+
+def stop_server(server: subprocess.Popen, log: Path) -> None:
+    server.send_signal(signal.SIGINT)
+    try:
+        server.wait(40)
+    except subprocess.TimeoutExpired:
+        server.kill()
+        print("the server did not stop within 40 s of Ctrl-C; its log:\n" + log.read_text())
 
 
 async def sse_client(base: str, key: str, stop: asyncio.Event, counts: list[int]) -> None:
@@ -211,8 +219,9 @@ def bench_latency(args) -> dict:
         created = paintlab("apikey", "create", "--name", "bench", "--role", "admin", env=env)
         key = created.stdout.strip().splitlines()[-1]
         port = free_port()
-        server = start_server(env, port, data / "server.log")
         base = f"http://127.0.0.1:{port}"
+        log = data / "server.log"
+        server = start_server(env, port, log)
         try:
             body = fitted_model_body()
             ids = []
@@ -222,24 +231,26 @@ def bench_latency(args) -> dict:
                                                             "tags": ["bench", f"group-{n % 10}"]}).json()
                     api.post(f"/api/v1/materials/{m['id']}/models", json=body).raise_for_status()
                     ids.append(m["id"])
-            runs = []
-            for rate in args.rates:
-                args.rate = rate
-                for sse in (0, args.sse):
-                    run = asyncio.run(run_load(base, key, database_url, args, sse=sse, material_ids=ids))
-                    run["rate_per_s"] = rate
-                    runs.append(run)
-                    print(f"{rate:5.0f} requests/s, {sse:2d} SSE clients ({run['sse_events_received']} events "
-                          f"received): GET p50 {run['get']['p50_ms']:.1f} p95 {run['get']['p95_ms']:.1f} ms; "
-                          f"search p50 {run['search']['p50_ms']:.1f} p95 {run['search']['p95_ms']:.1f} ms; "
-                          f"{run['errors']} errors", flush=True)
         finally:
-            server.send_signal(signal.SIGINT)
+            stop_server(server, log)
+        runs = []
+        for config in args.configs:  # the baseline first: one process, every request reads its key
+            server = start_server({**env, "PAINTLAB_AUTH_CACHE_S": str(config["auth_cache_s"])}, port, log,
+                                  processes=config["processes"])
             try:
-                server.wait(30)
-            except subprocess.TimeoutExpired:
-                server.kill()
-                print("the server did not stop within 30 s of Ctrl-C; its log:\n" + (data / "server.log").read_text())
+                for rate in args.rates:
+                    args.rate = rate
+                    for sse in (0, args.sse):
+                        run = asyncio.run(run_load(base, key, database_url, args, sse=sse, material_ids=ids))
+                        run.update(rate_per_s=rate, **config)
+                        runs.append(run)
+                        print(f"{config['processes']} process(es), key cache {config['auth_cache_s']:g} s: "
+                              f"{rate:5.0f} requests/s, {sse:2d} SSE clients ({run['sse_events_received']} events "
+                              f"received): GET p50 {run['get']['p50_ms']:.1f} p95 {run['get']['p95_ms']:.1f} ms; "
+                              f"search p50 {run['search']['p50_ms']:.1f} p95 {run['search']['p95_ms']:.1f} ms; "
+                              f"{run['errors']} errors", flush=True)
+            finally:
+                stop_server(server, log)
     return {"database": "postgresql" if args.database_url else "sqlite", "seconds": args.seconds,
             "materials": args.materials, "runs": runs}
 
@@ -287,12 +298,38 @@ def bench_demo(args) -> dict:
     return result
 
 
+def parse_configs(text: str) -> list[dict]:
+    configs = []
+    for item in text.split(","):
+        processes, _, cache = item.partition(":")
+        configs.append({"processes": int(processes), "auth_cache_s": float(cache or 5)})
+    return configs
+
+
+def ratios(runs: list[dict]) -> None:
+    """Each set-up's p95 against the baseline's (the first set-up), point by point."""
+    def setup(run: dict) -> tuple:
+        return run.get("processes", 1), run.get("auth_cache_s", 0.0)
+
+    baseline = {(r["rate_per_s"], r["sse_clients"]): r for r in runs if setup(r) == setup(runs[0])}
+    for run in runs:
+        base = baseline.get((run["rate_per_s"], run["sse_clients"]))
+        if base is None or base is run:
+            continue
+        print(f"{run['processes']} process(es), key cache {run['auth_cache_s']:g} s, {run['rate_per_s']:.0f}/s, "
+              f"{run['sse_clients']} SSE: GET p95 {base['get']['p95_ms'] / run['get']['p95_ms']:.1f}x, search p95 "
+              f"{base['search']['p95_ms'] / run['search']['p95_ms']:.1f}x lower than the baseline")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rates", type=lambda t: [float(r) for r in t.split(",")], default=[50.0, 100.0, 200.0],
                         help="offered loads to run, requests per second (default 50,100,200)")
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--sse", type=int, default=50)
+    parser.add_argument("--configs", type=parse_configs, default=parse_configs("1:0,1:5,2:5"),
+                        help="server set-ups, processes:key-cache-seconds, comma-separated; the first is the "
+                             "baseline (default 1:0,1:5,2:5)")
     parser.add_argument("--materials", type=int, default=300)
     parser.add_argument("--database-url", help="a PostgreSQL URL (its public schema is dropped and recreated)")
     parser.add_argument("--demo", action="store_true", help="also time `paintlab demo` by stage")
@@ -303,10 +340,13 @@ def main() -> None:
     results = json.loads(out.read_text()) if args.demo_only and out.exists() else {}
     if not args.demo_only:
         results["latency"] = bench_latency(args)
-    for run in results.get("latency", {}).get("runs", []):
+    runs = results.get("latency", {}).get("runs", [])
+    ratios(runs)
+    for run in runs:
         if run["sse_clients"] and run["rate_per_s"] == 200:
             verdict = "meets" if run["get"]["p95_ms"] < 200 and run["search"]["p95_ms"] < 200 else "misses"
-            print(f"target (p95 < 200 ms at 200 requests/s with {run['sse_clients']} SSE clients): {verdict}")
+            print(f"target (p95 < 200 ms at 200 requests/s with {run['sse_clients']} SSE clients), "
+                  f"{run.get('processes', 1)} process(es), key cache {run.get('auth_cache_s', 0):g} s: {verdict}")
     if args.demo or args.demo_only:
         results["demo"] = bench_demo(args)
         d = results["demo"]

@@ -40,15 +40,28 @@ def _engine_checked(settings):
 
 def _serve(args) -> int:
     from server.app import create_app
-    from server.serving import serve
+    from server.serving import ServerProcessFailed, serve, serve_processes
 
-    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port), ("processes", args.processes))
+                 if v is not None}
     settings = _settings(**overrides)
     engine = _engine_checked(settings)
+    banner = (f"paintlab serving http://{settings.host}:{settings.port}/ (API under /api/v1, docs at /docs; "
+              f"{settings.processes} process{'es' if settings.processes > 1 else ''}; Ctrl-C stops)")
+    log_level = "info" if args.verbose else "warning"
+    if settings.processes > 1:
+        engine.dispose()  # each process opens its own
+        try:
+            serve_processes(settings, processes=settings.processes, log_level=log_level,
+                            on_ready=lambda: print(banner, flush=True))
+        except OSError as error:
+            raise ServerCommandError(f"cannot listen on {settings.host}:{settings.port}: {error.strerror}") from None
+        except ServerProcessFailed as error:
+            raise ServerCommandError(str(error)) from None
+        return 0
     app = create_app(settings, engine=engine)
-    print(f"paintlab serving http://{settings.host}:{settings.port}/ (API under /api/v1, docs at /docs; "
-          f"Ctrl-C stops)", flush=True)
-    serve(app, host=settings.host, port=settings.port, log_level="info" if args.verbose else "warning")
+    print(banner, flush=True)
+    serve(app, host=settings.host, port=settings.port, log_level=log_level)
     return 0
 
 
@@ -199,6 +212,8 @@ def add_commands(sub) -> None:
     p = sub.add_parser("serve", help="run the REST API server (settings from PAINTLAB_* environment variables)")
     p.add_argument("--host", help="address to listen on (default PAINTLAB_HOST or 127.0.0.1)")
     p.add_argument("--port", type=int, help="port (default PAINTLAB_PORT or 8000)")
+    p.add_argument("--processes", type=int, help="server processes sharing the port (default PAINTLAB_PROCESSES "
+                                                 "or 1; about one per core)")
     p.set_defaults(run=_serve)
 
     db = sub.add_parser("db", help="the server's database schema").add_subparsers(dest="db_command",

@@ -1,6 +1,7 @@
 """The rig monitor: one connection to each rig daemon, its events into the database.
 
-An asyncio task of the server (started in the app's lifespan when ``PAINTLAB_RIG_MONITOR=1``).
+An asyncio task of the server (started in the app's lifespan when ``PAINTLAB_RIG_MONITOR=1``);
+one per deployment: the process holding :class:`MonitorLock` watches, the others stand by.
 Every few seconds it reads the rig list and keeps one watcher per rig (and per daemon
 address: changing a rig's address restarts its watcher). A watcher connects, applies
 each event the daemon sends (:func:`server.measurements.service.apply_rig_event`: event
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import logging
 from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
@@ -32,6 +34,7 @@ from server.rig_client import MAX_LINE_BYTES, decode, encode
 
 if TYPE_CHECKING:
     from fastapi import FastAPI
+    from sqlalchemy.engine import Engine
 
 log = logging.getLogger("paintlab.server.rig_monitor")
 
@@ -40,12 +43,79 @@ class DaemonSilent(Exception):
     """The daemon closed the connection or sent nothing in time."""
 
 
+MONITOR_LOCK_ID = 0x7061696E  # "pain": the PostgreSQL advisory lock of the deployment's one rig monitor
+
+
+class MonitorLock:
+    """At most one rig monitor per deployment, however many server processes enable it: on
+    PostgreSQL a session advisory lock held on a connection of its own, on SQLite an exclusive
+    ``flock`` of a file beside the database. Both are released by the operating system or the
+    database when the holder dies, so another process takes over at its next try. Blocking calls:
+    run them in a thread."""
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self._connection = None
+        self._file = None
+
+    @property
+    def held(self) -> bool:
+        return self._connection is not None or self._file is not None
+
+    def try_acquire(self) -> bool:
+        """True while this process holds the lock (checking that a held lock is still good)."""
+        if self.engine.dialect.name == "postgresql":
+            if self._connection is not None:
+                try:
+                    self._connection.exec_driver_sql("SELECT 1")
+                    return True
+                except SQLAlchemyError:  # the connection, and with it the lock, is gone
+                    self.release()
+            connection = self.engine.connect()
+            try:
+                got = connection.exec_driver_sql(f"SELECT pg_try_advisory_lock({MONITOR_LOCK_ID})").scalar()
+                connection.commit()
+            except SQLAlchemyError:
+                connection.close()
+                raise
+            if got:
+                self._connection = connection
+                return True
+            connection.close()
+            return False
+        if self._file is not None:
+            return True
+        database = self.engine.url.database
+        if not database or database == ":memory:":
+            return True  # a private in-memory database: nobody else can watch its rigs
+        handle = open(f"{database}.rig-monitor.lock", "a")  # noqa: SIM115 - held while the lock is
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            return False
+        self._file = handle
+        return True
+
+    def release(self) -> None:
+        if self._connection is not None:
+            with contextlib.suppress(SQLAlchemyError):
+                self._connection.invalidate()  # closed, not pooled: the session ends and with it the lock
+                self._connection.close()
+            self._connection = None
+        if self._file is not None:
+            self._file.close()  # closing the descriptor releases the flock
+            self._file = None
+
+
 class RigMonitor:
     """Watches every rig daemon; :meth:`start` in a running event loop, :meth:`stop` to end."""
 
-    def __init__(self, sessions: sessionmaker[Session], *, timeout_s: float = 3.0, heartbeat_s: float = 2.0,
-                 refresh_s: float = 5.0, min_backoff_s: float = 0.5, max_backoff_s: float = 10.0):
+    def __init__(self, sessions: sessionmaker[Session], *, lock: MonitorLock | None = None, timeout_s: float = 3.0,
+                 heartbeat_s: float = 2.0, refresh_s: float = 5.0, min_backoff_s: float = 0.5,
+                 max_backoff_s: float = 10.0):
         self.sessions = sessions
+        self.lock = lock
         self.timeout_s = timeout_s
         self.heartbeat_s = heartbeat_s
         self.refresh_s = refresh_s
@@ -66,6 +136,24 @@ class RigMonitor:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
         self._watchers.clear()
+        if self.lock is not None:
+            await asyncio.to_thread(self.lock.release)
+
+    async def _holds_lock(self) -> bool:
+        """Whether this monitor is the deployment's one (always, without a lock); logs changes."""
+        if self.lock is None:
+            return True
+        was = self.lock.held
+        try:
+            holds = await asyncio.to_thread(self.lock.try_acquire)
+        except SQLAlchemyError as error:
+            log.warning("rig monitor cannot take its lock: %s", error)
+            holds = False
+        if holds and not was:
+            log.info("rig monitor: this process watches the rigs")
+        elif was and not holds:
+            log.warning("rig monitor: lost its lock; another process watches the rigs")
+        return holds
 
     # ---------------------------------------------------------------- the rig list
 
@@ -75,6 +163,12 @@ class RigMonitor:
 
     async def _run(self) -> None:
         while True:
+            if not await self._holds_lock():  # another process is the monitor: stand by, try again later
+                for _, task in self._watchers.values():
+                    task.cancel()
+                self._watchers.clear()
+                await asyncio.sleep(self.refresh_s)
+                continue
             try:
                 rigs = await asyncio.to_thread(self._rigs)
             except SQLAlchemyError as error:
@@ -169,7 +263,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings = app.state.settings
     monitor = None
     if settings.rig_monitor:
-        monitor = RigMonitor(app.state.sessions, timeout_s=settings.rig_timeout_s,
+        monitor = RigMonitor(app.state.sessions, lock=MonitorLock(app.state.engine),
+                             timeout_s=settings.rig_timeout_s,
                              heartbeat_s=max(0.2, min(2.0, settings.rig_timeout_s / 2)),
                              refresh_s=max(0.2, min(5.0, settings.rig_timeout_s)))
         monitor.start()

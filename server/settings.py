@@ -44,11 +44,15 @@ class Settings(BaseSettings):
     secret_key: SecretStr = Field(default=SecretStr(""), description="signs browser sessions; required in production")
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
+    processes: int = Field(default=1, ge=1, le=64, description="server processes sharing the port (`paintlab "
+                           "serve`); about one per core")
     max_upload_bytes: int = Field(default=64 * 2**30, gt=0, description="largest artifact upload accepted")
     db_connect_timeout_s: float = Field(default=5.0, gt=0)
     check_schema: bool = Field(default=True, description="refuse to start on a schema behind the migrations")
     rig_monitor: bool = Field(default=False, description="watch every rig daemon: events, measurement state")
     rig_timeout_s: float = Field(default=3.0, gt=0, description="how long a rig daemon has to answer a command")
+    auth_cache_s: float = Field(default=5.0, ge=0, le=300, description="how long a checked API key is trusted "
+                                "without reading it again (a revocation elsewhere takes up to this long; 0: off)")
 
     @field_validator("database_url")
     @classmethod

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from paintlab.cli import main
+from paintlab.net import free_port
 from server import db
 
 REPO = Path(__file__).resolve().parents[2]
@@ -52,16 +52,10 @@ def test_apikey_errors_are_one_line(env, capsys):
     assert "no API key with prefix" in capsys.readouterr().err
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_serve_starts_answers_and_stops_on_ctrl_c(tmp_path):
     url = f"sqlite:///{tmp_path / 'paintlab.db'}"
     db.upgrade(url)
-    port = _free_port()
+    port = free_port()
     environment = {**os.environ, "PAINTLAB_DATABASE_URL": url, "PAINTLAB_DATA_DIR": str(tmp_path)}
     process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve", "--port", str(port)], cwd=REPO,
                                env=environment, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -84,3 +78,109 @@ def test_serve_starts_answers_and_stops_on_ctrl_c(tmp_path):
         if process.poll() is None:
             process.kill()
             process.wait()
+
+
+def _children(pid: int) -> set[int]:
+    """The server processes started by ``pid`` (not multiprocessing's resource tracker)."""
+    found = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            try:
+                if b"spawn_main" in Path(f"/proc/{child}/cmdline").read_bytes():
+                    found.add(int(child))
+            except FileNotFoundError:
+                pass
+    return found
+
+
+def _flock_holders(path: Path) -> set[int]:
+    """The processes holding a flock on ``path``, from /proc/locks."""
+    st = path.stat()
+    holders = set()
+    for line in Path("/proc/locks").read_text().splitlines():
+        fields = line.split()
+        if fields[1] == "FLOCK":
+            major, minor, inode = fields[5].split(":")
+            if int(inode) == st.st_ino and int(minor, 16) == os.minor(st.st_dev) and \
+                    int(major, 16) == os.major(st.st_dev):
+                holders.add(int(fields[4]))
+    return holders
+
+
+def _until(condition, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while not (value := condition()):
+        assert time.monotonic() < deadline, what
+        time.sleep(0.1)
+    return value
+
+
+def test_serve_with_several_processes_shares_port_and_sessions_and_runs_one_rig_monitor(tmp_path):
+    url = f"sqlite:///{tmp_path / 'paintlab.db'}"
+    db.upgrade(url)
+    environment = {**os.environ, "PAINTLAB_DATABASE_URL": url, "PAINTLAB_DATA_DIR": str(tmp_path),
+                   "PAINTLAB_RIG_MONITOR": "1", "PAINTLAB_RIG_TIMEOUT_S": "0.5"}
+    environment.pop("PAINTLAB_SECRET_KEY", None)  # development: the parent's random secret is handed down
+    subprocess.run([sys.executable, "-m", "paintlab.cli", "user", "create", "erin", "--role", "viewer",
+                    "--password-stdin"], input="correct horse\n", env=environment, check=True, cwd=REPO,
+                   capture_output=True, text=True)
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve", "--port", str(port), "--processes",
+                                "2"], cwd=REPO, env=environment, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    try:
+        assert "2 processes" in process.stdout.readline()
+        children = _until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
+
+        def health() -> bool:
+            try:
+                with urllib.request.urlopen(f"{base}/api/v1/health", timeout=2) as response:
+                    return response.status == 200
+            except OSError:
+                return False
+
+        _until(health, 30, "the server did not answer")
+        login = urllib.request.Request(f"{base}/api/v1/login", data=json.dumps(
+            {"name": "erin", "password": "correct horse"}).encode(), headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(login, timeout=10) as response:
+            cookie = response.headers["Set-Cookie"].split(";")[0]
+        for _ in range(20):  # each on a new connection, spread over both processes by the kernel
+            with urllib.request.urlopen(urllib.request.Request(f"{base}/api/v1/me", headers={"Cookie": cookie}),
+                                        timeout=10) as response:
+                assert json.load(response)["user"] == "erin"
+
+        lock = tmp_path / "paintlab.db.rig-monitor.lock"
+        monitor = _until(lambda: lock.exists() and _flock_holders(lock), 20, "no rig monitor took the lock")
+        assert len(monitor) == 1 and monitor <= children  # one of the two, not both
+        os.kill(monitor.pop(), signal.SIGKILL)  # it dies: the other process takes over; a new one is started
+        _until(lambda: _flock_holders(lock) and _flock_holders(lock) <= _children(process.pid), 20,
+               "no other process took over the rig monitor")
+        _until(lambda: len(_children(process.pid)) == 2, 20, "the killed process was not replaced")
+        assert len(_flock_holders(lock)) == 1
+        assert health()
+
+        children = _children(process.pid)
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=40) == 0
+        output = process.stdout.read()
+        assert "Traceback" not in output, output
+        assert not [pid for pid in children if Path(f"/proc/{pid}").exists()
+                    and "zombie" not in Path(f"/proc/{pid}/status").read_text()]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+
+
+def test_server_processes_stop_when_their_parent_is_killed(tmp_path):
+    url = f"sqlite:///{tmp_path / 'paintlab.db'}"
+    db.upgrade(url)
+    environment = {**os.environ, "PAINTLAB_DATABASE_URL": url, "PAINTLAB_DATA_DIR": str(tmp_path)}
+    process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve", "--port", str(free_port()),
+                                "--processes", "2"], cwd=REPO, env=environment, stdout=subprocess.DEVNULL)
+    children = _until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
+    process.kill()
+    process.wait()
+    _until(lambda: not [pid for pid in children if Path(f"/proc/{pid}").exists()], 20,
+           "server processes outlived their killed parent")

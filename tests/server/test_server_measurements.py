@@ -9,9 +9,10 @@ from collections.abc import Callable, Iterator
 import pytest
 from conftest import Api, make_keys
 from fastapi.testclient import TestClient
-from rig_processes import RigProcesses, free_tcp_port, start_rig
+from rig_processes import RigProcesses, start_rig
 from sqlalchemy import select
 
+from paintlab.net import free_port
 from server import db
 from server.app import create_app
 from server.models import Event, Measurement
@@ -166,7 +167,7 @@ def test_a_daemon_that_stops_answering_gives_a_clear_error_and_loses_nothing(mon
 
 
 def test_a_daemon_that_is_down_fails_the_start_clearly_and_keeps_the_record(api, engine, sample_materials):
-    port = free_tcp_port()  # nothing listens there
+    port = free_port()  # nothing listens there
     rig_id = register(api, "127.0.0.1", port)
     response = api.client.post("/api/v1/measurements", json={"material_id": material(api, sample_materials),
                                                               "rig_id": rig_id}, headers=api.headers("technician"))
@@ -183,7 +184,7 @@ def test_a_daemon_that_is_down_fails_the_start_clearly_and_keeps_the_record(api,
 
 def test_start_validates_its_body(api, sample_materials):
     tech = api.headers("technician")
-    rig_id = register(api, "127.0.0.1", free_tcp_port())
+    rig_id = register(api, "127.0.0.1", free_port())
     material_id = material(api, sample_materials)
     cases = [({"material_id": 999999, "rig_id": rig_id}, 422, "no material"),
              ({"material_id": material_id, "rig_id": 999999}, 422, "no rig"),
@@ -202,7 +203,7 @@ def test_start_validates_its_body(api, sample_materials):
 def test_list_filters_and_paginates(api, engine, sample_materials):
     first = material(api, sample_materials)
     second = api.client.post("/api/v1/materials", json=sample_materials["red"], headers=api.as_admin()).json()["id"]
-    rig_id = register(api, "127.0.0.1", free_tcp_port())
+    rig_id = register(api, "127.0.0.1", free_port())
     with db.session_scope(engine) as session:
         for index in range(5):
             session.add(Measurement(material_id=first if index < 3 else second, rig_id=rig_id,
@@ -243,3 +244,19 @@ def test_a_daemon_killed_mid_capture_leaves_the_measurement_resumable_from_its_j
     assert manifest["steps_completed"] == manifest["steps_planned"] == 16  # every step once, none lost
     assert sorted(s["index"] for s in manifest["steps"]) == list(range(16))
     assert any(e["type"] == "resume" for e in manifest["events"])  # the daemon resumed from the journal
+
+
+def test_one_rig_monitor_per_deployment(engine):
+    """However many server processes enable the monitor, one holds the lock; another takes it when it is freed."""
+    from server.rig_monitor import MonitorLock
+
+    first, second = MonitorLock(engine), MonitorLock(engine)
+    try:
+        assert first.try_acquire() and first.try_acquire()  # taken, and still good when checked again
+        assert not second.try_acquire() and not second.held
+        first.release()
+        assert second.try_acquire()
+        assert not first.try_acquire()
+    finally:
+        first.release()
+        second.release()
