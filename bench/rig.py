@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from paintlab.net import free_port
 from rig_driver import plan as plans
 from rig_driver.cameras import SpoolCameraArray
 from rig_driver.capture import CaptureStore
@@ -45,14 +46,6 @@ from rig_driver.sim.server import rtu_server, tcp_server
 
 CAMERAS = 151
 OPTIONS = EngineOptions(frame_timeout_s=30, command_timeout_s=30)
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pty_pair():

@@ -33,6 +33,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from paintlab.net import free_port
+
 DEMO_MARKER = ".paintlab-demo"  # only a directory holding this is ever emptied
 DEMO_USER = "demo"
 SEED = 7
@@ -69,26 +71,21 @@ class Children:
         return process
 
     def dead(self) -> list[str]:
-        return [name for name, p in self.processes.items() if p.poll() is not None]
+        return [name for name, p in list(self.processes.items()) if p.poll() is not None]
 
     def stop(self, grace_s: float = 15.0) -> None:
-        for process in self.processes.values():
+        processes = list(self.processes.values())  # the driver thread may add or drop one meanwhile
+        for process in processes:
             if process.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
-        for process in self.processes.values():
+        for process in processes:
             try:
                 process.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 def wait_for_port(host: str, port: int, *, timeout_s: float, process: subprocess.Popen, name: str, log: Path):
@@ -116,28 +113,43 @@ def prepare_data_dir(path: Path) -> Path:
     return path
 
 
-def calibrate_simulated_dome(options: DemoOptions, root: Path, say) -> tuple[Path, Path]:
-    """What a technician does before measuring: the board in eight poses and an exposure
-    series on the same (simulated) dome, calibrated into geometry.json and response.json."""
+def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Children, say,
+                             stop: threading.Event) -> tuple[Path, Path]:
+    """What a technician does before measuring, with the lab's own commands, each a process of
+    its own (a minute of CPU, away from the server's event loop): the LED board in eight poses
+    and an exposure series on the same (simulated) dome (``paintlab rig simulate-session
+    --calibration-only``), calibrated into geometry.json (``paintlab calibrate-geometry``) and
+    response.json (``paintlab calibrate-response``)."""
     from carpaint import geometric, radiometric
-    from carpaint.raw_capture import RawCapture
-    from rig_driver.cli import _frame_size
-    from rig_driver.sim.session import simulate_session
 
     session = root / "calibration-session"
+    log = root / "logs" / "calibration.log"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
+    geometry_path, response_path = session / "geometry.json", session / "response.json"
     say(f"calibration: rendering the LED board in 8 poses and an exposure series ({options.cameras} cameras)")
-    simulate_session(session, cameras=options.cameras, frame_size=_frame_size(options.frame), seed=SEED,
-                     skip=lambda step: step.kind not in ("led-board", "exposure-series"))
-    shutil.rmtree(session / "measurement", ignore_errors=True)  # the real measurement goes through the rig
-    boards = [RawCapture(session / f"led-board-{pose}") for pose in range(8)]
-    geometry = geometric.calibrate_from_captures(boards)
+    steps = [
+        ("rendering the calibration captures", ["rig", "simulate-session", str(session), "--cameras",
+                                                str(options.cameras), "--frame", options.frame, "--seed", str(SEED),
+                                                "--calibration-only"]),
+        ("the geometric calibration", ["calibrate-geometry", "-o", str(geometry_path),
+                                       *(str(session / f"led-board-{pose}") for pose in range(8))]),
+        ("the radiometric calibration", ["calibrate-response", "-o", str(response_path),
+                                         str(session / "exposure-series")]),
+    ]
+    for what, args in steps:
+        if stop.is_set():
+            break
+        process = children.start("calibration", args, env=env, log=log)
+        while process.poll() is None:
+            if stop.wait(0.2):
+                return geometry_path, response_path  # the demo is stopping: children.stop() ends it
+        children.processes.pop("calibration", None)  # done: not one of the demo's services that must live
+        if process.returncode != 0:
+            raise DemoError(f"{what} failed (exit {process.returncode}); see {log}")
+    geometry = geometric.DomeCalibration.load(geometry_path)
     if geometry.failed:
-        raise DemoError(f"geometric calibration failed for cameras {', '.join(sorted(geometry.failed))}")
-    geometry_path = session / "geometry.json"
-    geometry.save(geometry_path)
-    curves = radiometric.calibrate_responses(RawCapture(session / "exposure-series").require("exposure-series"))
-    response_path = session / "response.json"
-    radiometric.save_responses(response_path, curves)
+        raise DemoError(f"geometric calibration failed for cameras {', '.join(sorted(geometry.failed))}; see {log}")
+    curves = radiometric.load_responses(response_path)
     say(f"calibration: {len(geometry.cameras)} cameras placed, response curves for {len(curves)} cameras")
     return geometry_path, response_path
 
@@ -204,7 +216,10 @@ class Driver(threading.Thread):
                 "name": "simulated dome", "daemon_host": "127.0.0.1", "daemon_port": self.rig_port,
                 "simulated": True, "notes": f"paintlab demo: {self.options.cameras} cameras at {self.options.frame}"}),
                 "registering the rig")
-            geometry, response = calibrate_simulated_dome(self.options, self.data, self.say)
+            geometry, response = calibrate_simulated_dome(self.options, self.data, self.children, self.say,
+                                                          self.stop)
+            if self.stop.is_set():
+                return
             for kind, path in (("geometric", geometry), ("radiometric", response)):
                 self._check(api.post(f"/rigs/{rig['id']}/calibrations", params={"kind": kind},
                                      content=path.read_bytes(), headers={"Content-Type": "application/json"}),

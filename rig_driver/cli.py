@@ -123,10 +123,11 @@ def _simulate_session(args) -> int:
 
     bars: dict[str, Progress] = {}
     simulate_session(args.session, cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
-                     poses=args.poses, seed=args.seed,
+                     poses=args.poses, seed=args.seed, measurement=not args.calibration_only,
                      progress=lambda plan, done, total: bars.setdefault(plan, Progress(plan))(done, total))
-    print(f"session {args.session}: {args.poses} board poses, exposure series, measurement of {args.cameras} "
-          f"lights; truth in {args.session}/simulator-truth.json")
+    measured = "" if args.calibration_only else f", measurement of {args.cameras} lights"
+    print(f"session {args.session}: {args.poses} board poses, exposure series{measured}; truth in "
+          f"{args.session}/simulator-truth.json")
     return 0
 
 
@@ -162,6 +163,8 @@ def add_commands(sub) -> None:
     p.add_argument("--paint", default="silver-metallic")
     p.add_argument("--poses", type=int, default=8, help="LED board poses (1 to 8)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--calibration-only", action="store_true",
+                   help="only the board poses and the exposure series (the measurement then goes through the rig)")
     p.set_defaults(run=_simulate_session)
 
     p = rig.add_parser("run", help="run one capture plan (resumes a capture that has a journal)")

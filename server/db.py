@@ -8,10 +8,11 @@ them and :func:`check_schema` refuses a database whose revision is not the lates
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
+from typing import TypeVar
 
 from alembic import command
 from alembic.config import Config
@@ -19,6 +20,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import DateTime, Engine, MetaData, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
@@ -64,6 +66,32 @@ class UTCDateTime(TypeDecorator[dt.datetime]):
 
 def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
+
+
+RowT = TypeVar("RowT")
+
+
+class NoFreeVersion(Exception):
+    """Every try at the next version number lost a race with another writer."""
+
+
+def insert_next_version(session: Session, latest: Callable[[], int | None], make_row: Callable[[int], RowT], *,
+                        tries: int = 5) -> RowT:
+    """Insert and commit ``make_row(version)`` as the version after ``latest()`` (1 for the first).
+
+    The version is the column of a unique constraint: two writers racing for the same number
+    both insert, one commit fails, and the loser takes the number after. Raises
+    :class:`NoFreeVersion` after ``tries`` lost races."""
+    for _attempt in range(tries):
+        row = make_row((latest() or 0) + 1)
+        session.add(row)
+        try:
+            session.commit()
+        except IntegrityError:
+            session.rollback()
+            continue
+        return row
+    raise NoFreeVersion(f"no free version after {tries} tries")
 
 
 def _sqlite_pragmas(dbapi_connection, connection_record) -> None:

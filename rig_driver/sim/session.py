@@ -63,11 +63,12 @@ def simulate_session(root: str | Path, *, cameras: int = 40, frame_size: tuple[i
                      texture_resolution: int = 128, seed: int = 0, noise: bool = True,
                      skip: Callable[[Step], bool] = lambda step: False,
                      array: VirtualCameraArray | None = None,
-                     progress: Callable[[str, int, int], None] | None = None) -> dict:
+                     progress: Callable[[str, int, int], None] | None = None, measurement: bool = True) -> dict:
     """Render and write every capture of a session; returns the simulator's truth.
 
     ``skip`` drops steps from the captures (a missing loop, say); ``array`` reuses a
-    camera array (to capture several paints with one dome)."""
+    camera array (to capture several paints with one dome); ``measurement=False`` writes
+    the calibration captures only (the board poses and the exposure series)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     if array is None:
@@ -81,9 +82,10 @@ def simulate_session(root: str | Path, *, cameras: int = 40, frame_size: tuple[i
     array.board_pose = 0
     _capture(array, root / "exposure-series", plans.exposure_series(), sequence=sequence, skip=skip,
              progress=progress)
-    lights = list(range(len(array.cameras))) if lights is None else list(lights)
-    _capture(array, root / "measurement", plans.measurement(lights), sequence=sequence, skip=skip,
-             progress=progress)
+    if measurement:
+        lights = list(range(len(array.cameras))) if lights is None else list(lights)
+        _capture(array, root / "measurement", plans.measurement(lights), sequence=sequence, skip=skip,
+                 progress=progress)
     truth = array.truth()
     truth["texture_resolution"] = array.texture_resolution
     truth["seed"] = seed

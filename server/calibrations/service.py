@@ -7,11 +7,11 @@ import json
 import math
 
 from sqlalchemy import func, select
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.blobs import BlobStore
 from server.calibrations.schemas import CalibrationFileError, CalibrationKind, summarise
+from server.db import NoFreeVersion, insert_next_version
 from server.errors import ApiError
 from server.models import Calibration, Rig
 
@@ -45,19 +45,15 @@ def add_calibration(session: Session, *, blobs: BlobStore, rig: Rig, kind: Calib
     summary = parse_file(kind=kind, content=content)
     blob = blobs.put(content)
     rig_id = rig.id
-    for _attempt in range(5):  # two uploads racing for the same next version: the loser takes the one after
-        version = (session.scalar(select(func.max(Calibration.version))
-                                  .where(Calibration.rig_id == rig_id, Calibration.kind == kind.value)) or 0) + 1
-        row = Calibration(rig_id=rig_id, kind=kind.value, version=version, valid_from=valid_from, sha256=blob.sha256,
-                          summary=summary, job_id=job_id)
-        session.add(row)
-        try:
-            session.commit()
-        except IntegrityError:
-            session.rollback()
-            continue
-        return row
-    raise ApiError(409, f"could not allocate the next {kind.value} calibration version of rig {rig_id}; try again")
+    try:
+        return insert_next_version(
+            session, lambda: session.scalar(select(func.max(Calibration.version))
+                                            .where(Calibration.rig_id == rig_id, Calibration.kind == kind.value)),
+            lambda version: Calibration(rig_id=rig_id, kind=kind.value, version=version, valid_from=valid_from,
+                                        sha256=blob.sha256, summary=summary, job_id=job_id))
+    except NoFreeVersion:
+        raise ApiError(409, f"could not allocate the next {kind.value} calibration version of rig {rig_id}: too "
+                            f"many concurrent uploads; try again") from None
 
 
 def list_calibrations(session: Session, *, rig_id: int, kind: CalibrationKind | None) -> list[Calibration]:

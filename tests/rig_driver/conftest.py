@@ -4,21 +4,20 @@ from __future__ import annotations
 
 import re
 import shutil
-import socket
 import subprocess
 import time
 
 import pytest
 
+from paintlab import net
+
 PTY_LINE = re.compile(r"PTY is (/dev/pts/\d+)")
 
 
-@pytest.fixture
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (bound to port 0, then released)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+@pytest.fixture(name="free_port")
+def free_port_fixture() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    return net.free_port()
 
 
 @pytest.fixture

@@ -4,22 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 from dataclasses import dataclass
 from pathlib import Path
 
+from paintlab.net import free_port
 from rig_driver.cameras import SpoolCameraArray
 from rig_driver.controller import ControllerClient
 from rig_driver.modbus import ModbusLink
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import FaultPlan, SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @dataclass
@@ -42,7 +36,7 @@ async def running_dome(tmp: Path, *, cameras: int = 6, frame=(24, 18), timing_sc
     controller = SimulatedController(light_count=cameras, timing=TimingModel(scale=timing_scale), faults=faults,
                                      on_trigger=virtual.on_trigger)
     if rtu is None:
-        port = free_tcp_port()
+        port = free_port()
         server = tcp_server(controller, "127.0.0.1", port)
         url = f"tcp://127.0.0.1:{port}"
     else:

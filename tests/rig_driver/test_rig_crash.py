@@ -11,8 +11,8 @@ import sys
 import time
 
 import pytest
-from simdome import free_tcp_port
 
+from paintlab.net import free_port
 from rig_driver.capture import CaptureStore
 from rig_driver.plan import measurement
 
@@ -29,7 +29,7 @@ def step_records(capture):
 
 @pytest.mark.timeout(120)
 def test_kill_9_mid_run_then_resume(tmp_path):
-    port = free_tcp_port()
+    port = free_port()
     spool, capture = tmp_path / "spool", tmp_path / "capture"
     sim = subprocess.Popen(paintlab("rig", "sim", "--tcp", f"127.0.0.1:{port}", "--spool", str(spool), "--cameras",
                                     str(CAMERAS), "--frame", "24x18", "--timing-scale", "0.2"),

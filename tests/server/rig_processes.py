@@ -11,18 +11,13 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from paintlab.net import free_port
 
 
 def paintlab(*args: str) -> list[str]:
@@ -85,7 +80,7 @@ class RigProcesses:
 
 def start_rig(tmp: Path, *, cameras: int = 4, timing_scale: float = 0.05) -> RigProcesses:
     """A simulated dome and its daemon; ``stop()`` them when done."""
-    modbus_port, daemon_port = free_tcp_port(), free_tcp_port()
+    modbus_port, daemon_port = free_port(), free_port()
     spool, captures = tmp / "spool", tmp / "captures"
     sim = subprocess.Popen(paintlab("rig", "sim", "--tcp", f"127.0.0.1:{modbus_port}", "--spool", str(spool),
                                     "--cameras", str(cameras), "--frame", "24x18", "--timing-scale", str(timing_scale)),
@@ -133,7 +128,7 @@ class InProcessRig:
         from rig_driver.daemon import RigDaemon
 
         self.loop = asyncio.new_event_loop()
-        self.host, self.port = "127.0.0.1", free_tcp_port()
+        self.host, self.port = "127.0.0.1", free_port()
         self.controller = None
         ready, self._stop = threading.Event(), None
 

@@ -7,8 +7,9 @@ import threading
 import time
 
 import pytest
-from rig_processes import InProcessRig, free_tcp_port
+from rig_processes import InProcessRig
 
+from paintlab.net import free_port
 from rig_driver.registers import Interlock
 
 DOME = {"name": "dome-1", "daemon_host": "127.0.0.1", "daemon_port": 7020, "simulated": True, "notes": "demo"}
@@ -48,7 +49,7 @@ def test_bad_rig_bodies_are_refused(api, body, field):
 
 
 def test_a_rig_with_history_cannot_be_deleted(api, sample_materials):
-    rig = api.client.post("/api/v1/rigs", json={**DOME, "daemon_port": free_tcp_port()}, headers=api.as_admin()).json()
+    rig = api.client.post("/api/v1/rigs", json={**DOME, "daemon_port": free_port()}, headers=api.as_admin()).json()
     material = api.client.post("/api/v1/materials", json=sample_materials["red"], headers=api.as_admin()).json()
     api.client.post("/api/v1/measurements", json={"material_id": material["id"], "rig_id": rig["id"]},
                     headers=api.headers("technician"))  # fails (nothing listens) but is kept
@@ -87,7 +88,7 @@ def test_status_reports_the_daemon_state_and_its_interlocks(api, tmp_path, sampl
 
 
 def test_status_of_a_daemon_that_is_down_is_a_clear_503(api):
-    port = free_tcp_port()
+    port = free_port()
     rig = api.client.post("/api/v1/rigs", json={**DOME, "daemon_port": port}, headers=api.as_admin()).json()
     response = api.client.get(f"/api/v1/rigs/{rig['id']}/status", headers=api.headers("viewer"))
     assert response.status_code == 503 and response.headers["Retry-After"] == "5"

@@ -389,7 +389,7 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
     run = scheduler.run_schedule(sessions, {"pipeline_version_below": PIPELINE_VERSION}, stage="fit", wait_s=300,
                                  poll_s=0.2)
     public = api.client.get(f"/api/v1/schedule-runs/{run.id}", headers=api.headers("technician")).json()
-    assert public["state"] == "succeeded", public
+    assert public["state"] == "succeeded", json.dumps(public["materials"])  # a string: shown whole
     assert public["summary"] == {"matched": 2, "refitted": 1, "unchanged": 0, "failed": 0, "skipped": 1}
     by_id = {m["material_id"]: m for m in public["materials"]}
     assert set(by_id) == {silver, red}

@@ -14,15 +14,10 @@ import time
 
 import pytest
 
+from paintlab.net import free_port
 from server.models import Job
 from workers import queue
 from workers.config import worker_settings
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class PrivateRedis:
@@ -53,7 +48,7 @@ def private_redis(env, tmp_path, monkeypatch):
         if os.environ.get("CI"):
             pytest.fail("redis-server is required under CI")
         pytest.skip("redis-server is not installed")
-    redis = PrivateRedis(_free_port(), tmp_path)
+    redis = PrivateRedis(free_port(), tmp_path)
     redis.start()
     url = f"redis://127.0.0.1:{redis.port}/0"
     monkeypatch.setenv("PAINTLAB_REDIS_URL", url)
