@@ -29,11 +29,33 @@ log = logging.getLogger("paintlab.server")
 
 
 class Server(uvicorn.Server):
+    """uvicorn's server, quiet about the signal that stopped it. A second Ctrl-C still forces the
+    exit (open connections are not waited for); the lifespan task it cancels is then expected,
+    and its CancelledError traceback, which uvicorn logs as an error, is left out."""
+
     @contextlib.contextmanager
     def capture_signals(self) -> Iterator[None]:
         with super().capture_signals():
             yield
             self._captured_signals.clear()  # handled: shut down and return; do not raise it again
+
+    def run(self, sockets: list[socket.socket] | None = None) -> None:
+        quiet = _QuietForcedExit(self)
+        logger = logging.getLogger("uvicorn.error")
+        logger.addFilter(quiet)  # for the whole run: the lifespan task is cancelled as the loop closes
+        try:
+            super().run(sockets=sockets)
+        finally:
+            logger.removeFilter(quiet)
+
+
+class _QuietForcedExit(logging.Filter):
+    def __init__(self, server: uvicorn.Server):
+        super().__init__()
+        self.server = server
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (self.server.force_exit and "CancelledError" in record.getMessage())
 
 
 def serve(app: FastAPI, *, host: str, port: int, log_level: str = "warning") -> None:

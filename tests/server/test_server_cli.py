@@ -52,7 +52,8 @@ def test_apikey_errors_are_one_line(env, capsys):
     assert "no API key with prefix" in capsys.readouterr().err
 
 
-def test_serve_starts_answers_and_stops_on_ctrl_c(tmp_path):
+@pytest.mark.parametrize("twice", [False, True], ids=["ctrl-c", "ctrl-c-twice"])
+def test_serve_starts_answers_and_stops_on_ctrl_c(tmp_path, twice):
     url = f"sqlite:///{tmp_path / 'paintlab.db'}"
     db.upgrade(url)
     port = free_port()
@@ -72,6 +73,9 @@ def test_serve_starts_answers_and_stops_on_ctrl_c(tmp_path):
                 time.sleep(0.2)
         assert health["status"] == "ok"
         process.send_signal(signal.SIGINT)
+        if twice:  # the impatient user: the second forces the exit, still without a traceback
+            time.sleep(0.05)
+            process.send_signal(signal.SIGINT)
         assert process.wait(timeout=15) == 0
         assert "Traceback" not in process.stdout.read()
     finally:
