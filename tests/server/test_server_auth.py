@@ -153,38 +153,30 @@ def test_revoked_expired_and_disabled_keys_are_refused(api, engine):
     assert api.client.get("/api/v1/materials", headers=api.headers("technician")).status_code == 401
 
 
-def test_checked_keys_are_trusted_for_the_cache_time_then_read_again(settings, engine):
+def test_checked_keys_are_trusted_for_the_cache_time_then_read_again(api, engine):
     """With the cache on (the served default), a revocation done elsewhere takes effect within
     ``auth_cache_s``; an entry never outlives its key's expiry; a bad key is never cached."""
-    from conftest import make_keys
-    from fastapi.testclient import TestClient
-
-    from server.app import create_app
-
     now = [1000.0]
-    app = create_app(settings, engine=engine)
-    app.state.key_cache = auth.KeyCache(5.0, clock=lambda: now[0])
-    keys = make_keys(engine)
+    cache = api.client.app.state.key_cache = auth.KeyCache(5.0, clock=lambda: now[0])
     with db.session_scope(engine) as session:
         user = session.scalar(select(User).where(User.name == "designer-user"))
         _, short = auth.create_api_key(session, owner=user, name="short",
                                        expires_at=db.utcnow() + dt.timedelta(seconds=0.5))
-    with TestClient(app) as client:
-        viewer = {"X-API-Key": keys["viewer"]}
-        assert client.get("/api/v1/materials", headers=viewer).status_code == 200
-        assert client.get("/api/v1/materials", headers={"X-API-Key": short}).status_code == 200
-        with db.session_scope(engine) as session:
-            auth.revoke_api_key(session, prefix=keys["viewer"].split("_")[1])
-        now[0] += 4.0
-        assert client.get("/api/v1/materials", headers=viewer).status_code == 200  # trusted from the cache
-        time.sleep(0.6)  # past the short key's expiry, well within the cache time
-        assert client.get("/api/v1/materials", headers={"X-API-Key": short}).status_code == 401
-        now[0] += 1.5
-        assert client.get("/api/v1/materials", headers=viewer).status_code == 401  # read again: revoked
-        wrong = {"X-API-Key": keys["admin"][:-4] + "xxxx"}
-        assert client.get("/api/v1/materials", headers=wrong).status_code == 401
-        assert client.get("/api/v1/materials", headers=wrong).status_code == 401
-        assert len(app.state.key_cache._entries) == 2  # the admin key was never valid here: not kept
+    client, viewer = api.client, api.headers("viewer")
+    assert client.get("/api/v1/materials", headers=viewer).status_code == 200
+    assert client.get("/api/v1/materials", headers={"X-API-Key": short}).status_code == 200
+    with db.session_scope(engine) as session:
+        auth.revoke_api_key(session, prefix=api.keys["viewer"].split("_")[1])
+    now[0] += 4.0
+    assert client.get("/api/v1/materials", headers=viewer).status_code == 200  # trusted from the cache
+    time.sleep(0.6)  # past the short key's expiry, well within the cache time
+    assert client.get("/api/v1/materials", headers={"X-API-Key": short}).status_code == 401
+    now[0] += 1.5
+    assert client.get("/api/v1/materials", headers=viewer).status_code == 401  # read again: revoked
+    wrong = {"X-API-Key": api.keys["admin"][:-4] + "xxxx"}
+    assert client.get("/api/v1/materials", headers=wrong).status_code == 401
+    assert client.get("/api/v1/materials", headers=wrong).status_code == 401
+    assert len(cache._entries) == 2  # the viewer's and the short key: a wrong secret is never kept
 
 
 def test_demoting_a_user_narrows_their_existing_keys(api, engine, sample_materials):
