@@ -317,8 +317,8 @@ def ratios(runs: list[dict]) -> None:
         if base is None or base is run:
             continue
         print(f"{run['processes']} process(es), key cache {run['auth_cache_s']:g} s, {run['rate_per_s']:.0f}/s, "
-              f"{run['sse_clients']} SSE: GET p95 {base['get']['p95_ms'] / run['get']['p95_ms']:.1f}x, search p95 "
-              f"{base['search']['p95_ms'] / run['search']['p95_ms']:.1f}x lower than the baseline")
+              f"{run['sse_clients']} SSE: baseline p95 / this p95 = {base['get']['p95_ms'] / run['get']['p95_ms']:.1f} "
+              f"(GET), {base['search']['p95_ms'] / run['search']['p95_ms']:.1f} (search)")
 
 
 def main() -> None:

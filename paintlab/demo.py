@@ -137,12 +137,12 @@ def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Childre
                                          str(session / "exposure-series")]),
     ]
     for what, args in steps:
-        if stop.is_set():
-            break
+        if stop.is_set():  # the demo is stopping (the caller checks): no further step
+            return geometry_path, response_path
         process = children.start("calibration", args, env=env, log=log)
         while process.poll() is None:
             if stop.wait(0.2):
-                return geometry_path, response_path  # the demo is stopping: children.stop() ends it
+                return geometry_path, response_path  # children.stop() ends this one
         children.processes.pop("calibration", None)  # done: not one of the demo's services that must live
         if process.returncode != 0:
             raise DemoError(f"{what} failed (exit {process.returncode}); see {log}")

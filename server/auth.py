@@ -143,8 +143,8 @@ def authenticate_key(session: Session, key: str, *, now: dt.datetime | None = No
 
 class KeyCache:
     """The principals of API keys checked in the last ``ttl_s`` seconds, so that a script's
-    requests do not each read its key and owner from the database (two of the four queries of a
-    material GET). The price: a key revoked, or an owner demoted or disabled, in another process
+    requests do not each read its key and owner from the database (two queries of every
+    request). The price: a key revoked, or an owner demoted or disabled, in another process
     (``paintlab apikey revoke``) keeps working here for up to ``ttl_s``. An entry never outlives its
     key's expiry. Only valid keys are kept, under the SHA-256 of the whole key; ``ttl_s`` 0 turns
     the cache off."""
@@ -178,10 +178,6 @@ class KeyCache:
             if len(self._entries) >= self.max_entries:
                 self._entries.clear()  # many keys at once: start over rather than track ages
             self._entries[self._slot(key)] = (self.clock() + self.ttl_s, principal)
-
-    def clear(self) -> None:
-        with self._lock:
-            self._entries.clear()
 
 
 def revoke_api_key(session: Session, *, prefix: str) -> ApiKey:

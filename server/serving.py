@@ -95,7 +95,8 @@ def serve_processes(settings: Settings, *, processes: int, log_level: str = "war
     The parent binds the socket, starts the processes (the app built in each from the same
     ``PAINTLAB_*`` settings; a development secret is handed down, so a browser session made by
     one process is good in all), restarts one that dies, and on Ctrl-C or SIGTERM stops them all
-    gracefully. The rig monitor runs in one of them (it takes :class:`server.rig_monitor` 's lock).
+    gracefully. The rig monitor runs in one of them (the one holding
+    :class:`server.rig_monitor.MonitorLock`).
     """
     os.environ["PAINTLAB_SECRET_KEY"] = settings.secret_key.get_secret_value()
     # IPPROTO_TCP named: asyncio sets TCP_NODELAY only on sockets whose proto says TCP, and without it
