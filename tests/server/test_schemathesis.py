@@ -14,8 +14,8 @@ import os
 import tempfile
 
 import pytest
-import schemathesis
 from hypothesis import HealthCheck, given, settings
+from schema_fuzzing import app_schema
 from schemathesis.checks import positive_data_acceptance
 
 from server.app import create_app
@@ -50,18 +50,7 @@ def _operations() -> list[tuple[str, str]]:
 @pytest.fixture
 def api_schema(settings, engine, api):
     """The app's schema, served by a new app on the test database, with the admin key as its credential."""
-    schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(settings, engine=engine))
-    key = api.keys["admin"]
-
-    @schema.auth.auth(refresh_interval=None)
-    class AdminKey:
-        def get(self, case, context):
-            return key
-
-        def set(self, case, data, context):
-            case.headers = {**(case.headers or {}), "Authorization": f"Bearer {data}"}
-
-    return schema
+    return app_schema(settings, engine, api.keys["admin"])
 
 
 # SQLite by default (the API suites cover PostgreSQL); PAINTLAB_SCHEMATHESIS_BACKENDS=sqlite,postgresql for both.

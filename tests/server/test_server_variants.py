@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import schemathesis
 from hypothesis import HealthCheck, given
 from hypothesis import settings as hypothesis_settings
+from schema_fuzzing import app_schema
 from schemathesis.checks import positive_data_acceptance
 
 from carpaint import colour_table
 from server import auth, db
-from server.app import create_app
 
 MATERIALS = "/api/v1/materials"
 ADJUST = {"hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 0.9}
@@ -209,17 +208,8 @@ def test_fuzzed_bodies_on_a_real_material_get_no_5xx_and_conforming_answers(api,
     validation and the store (test_schemathesis.py's fuzzed ids mostly find no material). A schema-valid
     colour table may rightly be a 422 (a chi grid of another size than its nodes), so only "valid data is
     accepted" is left out."""
-    schema = schemathesis.openapi.from_asgi("/openapi.json", create_app(settings, engine=engine))
+    schema = app_schema(settings, engine, api.keys["designer"])
     operation = schema["/api/v1/materials/{material_id}/variants"]["POST"]
-    key = api.keys["designer"]
-
-    @schema.auth.auth(refresh_interval=None)
-    class DesignerKey:
-        def get(self, case, context):
-            return key
-
-        def set(self, case, data, context):
-            case.headers = {**(case.headers or {}), "Authorization": f"Bearer {data}"}
 
     def on_silver(case):
         case.path_parameters = {"material_id": fitted["silver"]}
