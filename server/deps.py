@@ -7,11 +7,13 @@ whether an id exists) and is listed in the OpenAPI operation as ``x-required-sco
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Path, Request, Security
+from fastapi import Depends, Path, Request, Response, Security
 from fastapi.security import APIKeyCookie, APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from server import sessions
@@ -136,3 +138,20 @@ def get_material(session: SessionDep,
 
 
 MaterialDep = Annotated[Material, Depends(get_material)]
+
+
+def utc_query(value: dt.datetime | None) -> dt.datetime | None:
+    """Query datetimes without an offset are taken as UTC; 422 for one that is not a UTC time (year 0 or 10000)."""
+    if value is None:
+        return None
+    try:
+        return (value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value).astimezone(dt.UTC)
+    except OverflowError:
+        raise ApiError(422, f"{value.isoformat()} is out of range in UTC", code="validation_error") from None
+
+
+def json_response(model: BaseModel, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
+    """``model`` serialised once: for large answers (a fitted model, a colour table), which FastAPI would
+    otherwise dump and then validate again against the response model."""
+    return Response(model.model_dump_json(), status_code=status_code, media_type="application/json",
+                    headers=headers)

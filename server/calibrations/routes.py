@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from server.calibrations import service
 from server.calibrations.schemas import CalibrationKind, CalibrationPublic
 from server.db import utcnow
-from server.deps import MAX_ID, BlobsDep, SessionDep, requires
+from server.deps import MAX_ID, BlobsDep, SessionDep, requires, utc_query
 from server.errors import ApiError, error_responses
 from server.rigs.routes import RigDep
 
@@ -28,16 +28,6 @@ UPLOAD_BODY = {"requestBody": {"required": True, "description": "the calibration
                                    "cameras": {"c000": {"camera": "c000", "method": "debevec",
                                                         "saturation_dn": 4095, "noise_dn": 2.1,
                                                         "inverse": [[0.0, 0.0, 0.0]]}}}}}}}
-
-
-def _utc(value: dt.datetime | None) -> dt.datetime | None:
-    """Query datetimes without an offset are taken as UTC; 422 for one that is not a UTC time (year 0 or 10000)."""
-    if value is None:
-        return None
-    try:
-        return (value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value).astimezone(dt.UTC)
-    except OverflowError:
-        raise ApiError(422, f"{value.isoformat()} is out of range in UTC", code="validation_error") from None
 
 
 @router.post("/rigs/{rig_id}/calibrations", status_code=201, summary="Upload a calibration as the next version",
@@ -65,7 +55,7 @@ async def upload_calibration(
         if len(content) > MAX_CALIBRATION_BYTES:
             raise ApiError(413, f"a calibration file is at most {MAX_CALIBRATION_BYTES} bytes")
     row = await run_in_threadpool(service.add_calibration, session, blobs=blobs, rig=rig, kind=kind,
-                                  content=bytes(content), valid_from=_utc(valid_from) or utcnow())
+                                  content=bytes(content), valid_from=utc_query(valid_from) or utcnow())
     response.headers["Location"] = f"/api/v1/calibrations/{row.id}"
     return CalibrationPublic.from_row(row)
 
@@ -86,7 +76,7 @@ def calibration_in_force(rig: RigDep, session: SessionDep,
                          at: Annotated[dt.datetime | None, Query(description="ISO 8601; UTC if no offset; "
                                                                              "default now")] = None,
                          ) -> CalibrationPublic:
-    when = _utc(at) or utcnow()
+    when = utc_query(at) or utcnow()
     row = service.in_force(session, rig_id=rig.id, kind=kind, at=when)
     if row is None:
         raise ApiError(404, f"rig {rig.id} has no {kind.value} calibration in force at {when.isoformat()}")

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Path, Query, Response
 from pydantic import StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
-from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, requires
+from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, json_response, requires, utc_query
 from server.errors import error_responses
 from server.materials import service
 from server.materials.schemas import (
@@ -29,24 +29,11 @@ AUTH = error_responses(401, 403)
 NO_NUL = r"^[^\u0000]*$"  # no NUL characters: PostgreSQL cannot compare text with them (SQLite could)
 
 
-def _utc(value: dt.datetime | None) -> dt.datetime | None:
-    """Query datetimes without an offset are taken as UTC."""
-    if value is None:
-        return None
-    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
-
-
 @router.post("", status_code=201, summary="Create a material", responses=error_responses(401, 403, 422), **WRITE)
 def create_material(data: MaterialCreate, session: SessionDep, principal: Writer, response: Response) -> MaterialPublic:
     material = service.create_material(session, data=data, created_by=principal.user_id)
     response.headers["Location"] = f"/api/v1/materials/{material.id}"
     return MaterialPublic.from_row(material, None)
-
-
-def _json(model: MaterialPage | MaterialDetail) -> Response:
-    """The hot read paths answer with the model serialised once: FastAPI would otherwise dump the
-    returned model and validate it again against the response model (a fitted model is ~20 kB)."""
-    return Response(model.model_dump_json(), media_type="application/json")
 
 
 @router.get("", summary="List and search materials", responses=error_responses(401, 403, 422),
@@ -66,9 +53,9 @@ def list_materials(
     offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
 ) -> Response:
     rows, total = service.search_materials(session, q=q, tags=tag, paint_code=paint_code, manufacturer=manufacturer,
-                                           created_after=_utc(created_after), created_before=_utc(created_before),
-                                           limit=limit, offset=offset)
-    return _json(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
+                                           created_after=utc_query(created_after),
+                                           created_before=utc_query(created_before), limit=limit, offset=offset)
+    return json_response(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
                               offset=offset))
 
 
@@ -79,7 +66,7 @@ def get_material(material: MaterialDep, session: SessionDep) -> Response:
     latest = (service.get_fitted_model(session, material_id=material.id, version=versions[-1].version)
               if versions else None)
     base = MaterialPublic.from_row(material, latest.version if latest else None)
-    return _json(MaterialDetail(**base.model_dump(),
+    return json_response(MaterialDetail(**base.model_dump(),
                                 latest_model=FittedModelPublic.from_row(latest) if latest else None,
                                 versions=versions,
                                 artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts]))

@@ -5,10 +5,9 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Query, Response
-from pydantic import BaseModel
 
 from server.auth import Principal
-from server.deps import MAX_ID, MaterialDep, SessionDep, guard, requires
+from server.deps import MAX_ID, MaterialDep, SessionDep, guard, json_response, requires
 from server.errors import error_responses
 from server.variants import service
 from server.variants.schemas import VariantCreate, VariantPage, VariantPublic, VariantSummary
@@ -21,12 +20,6 @@ VariantWriter = Annotated[Principal, Depends(guard("variants:write"))]
 VariantId = Annotated[int, Path(ge=1, le=MAX_ID, description="variant id")]
 
 
-def _json(model: BaseModel, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:
-    """The model serialised once (a variant's colour table can be large; FastAPI would validate it again)."""
-    return Response(model.model_dump_json(), status_code=status_code, media_type="application/json",
-                    headers=headers)
-
-
 @router.post("/materials/{material_id}/variants", status_code=201, summary="Save an edit as a new variant",
              description="The edit applies to the material's fitted-model version `fitted_model_version` "
                          "(default the latest); `flakes_from` names another fitted model whose flakes it takes. "
@@ -37,7 +30,7 @@ def create_variant(material: MaterialDep, data: VariantCreate, session: SessionD
     variant_id = service.create_variant(session, material=material, data=data, created_by=principal.user_id)
     variant, version, flakes, user = service.get_variant(session, variant_id=variant_id)
     body = VariantPublic.from_row(variant, version=version, flakes_from=flakes, created_by=user)
-    return _json(body, 201, {"Location": f"/api/v1/variants/{variant_id}"})
+    return json_response(body, 201, {"Location": f"/api/v1/variants/{variant_id}"})
 
 
 @router.get("/materials/{material_id}/variants", summary="A material's variants, newest first",
@@ -48,14 +41,14 @@ def list_variants(material: MaterialDep, session: SessionDep,
     rows, total = service.list_variants(session, material_id=material.id, limit=limit, offset=offset)
     items = [VariantSummary.from_row(v, version=version, flakes_from=flakes, created_by=user)
              for v, version, flakes, user in rows]
-    return _json(VariantPage(items=items, total=total, limit=limit, offset=offset))
+    return json_response(VariantPage(items=items, total=total, limit=limit, offset=offset))
 
 
 @router.get("/variants/{variant_id}", summary="One variant, with its edit in full",
             responses=error_responses(401, 403, 404), response_model=VariantPublic, **READ)
 def get_variant(variant_id: VariantId, session: SessionDep) -> Response:
     variant, version, flakes, user = service.get_variant(session, variant_id=variant_id)
-    return _json(VariantPublic.from_row(variant, version=version, flakes_from=flakes, created_by=user))
+    return json_response(VariantPublic.from_row(variant, version=version, flakes_from=flakes, created_by=user))
 
 
 @router.delete("/variants/{variant_id}", status_code=204, summary="Delete a variant (its creator or an admin)",

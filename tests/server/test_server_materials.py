@@ -182,3 +182,10 @@ def test_a_lost_race_for_the_next_version_takes_the_one_after(api, three, fit_bo
     assert response.status_code == 201 and response.json()["version"] == 2 and len(calls) == 2
     versions = api.client.get(f"{material}/models", headers=headers).json()
     assert [(v["version"], v["parameters"]["kd"][0]) for v in versions] == [(1, 0.05), (2, 0.09)]
+
+
+@pytest.mark.parametrize("when", ["0001-01-01T00:00:00+01:00", "9999-12-31T23:00:00-02:00"])
+def test_a_date_filter_outside_utc_is_a_422_not_a_500(api, when):
+    response = api.client.get("/api/v1/materials", params={"created_after": when}, headers=api.headers("viewer"))
+    assert response.status_code == 422, response.text
+    assert "out of range in UTC" in response.json()["error"]["message"]
