@@ -12,7 +12,6 @@ import re
 import shlex
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -83,8 +82,13 @@ def _paintlab_commands(compose) -> dict[str, list[str]]:
 def test_every_service_command_is_one_paintlab_accepts(compose):
     commands = _paintlab_commands(compose)
     assert set(commands) == {"migrate", "api", "worker", "scheduler", "rig", "dome-sim"}
+    from carpaint.cli import build_parser
+    from paintlab.cli import COMMANDS
+
+    parser = build_parser(tuple(m.add_commands for m in COMMANDS))
     for name, args in commands.items():
-        # --help after the arguments: argparse checks the subcommand path, then prints help and exits 0.
-        result = subprocess.run([sys.executable, "-m", "paintlab", *args, "--help"], capture_output=True, text=True,
-                                cwd=ROOT)
-        assert result.returncode == 0, f"{name}: paintlab {' '.join(args)}: {result.stderr.strip()}"
+        try:  # parsed as `paintlab` parses them: an unknown command, option or value exits 2
+            parsed = parser.parse_args(args)
+        except SystemExit as error:
+            pytest.fail(f"{name}: paintlab {' '.join(args)} is refused (exit {error.code})")
+        assert callable(getattr(parsed, "run", None)), f"{name}: paintlab {' '.join(args)} names no command"
