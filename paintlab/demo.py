@@ -113,7 +113,7 @@ def prepare_data_dir(path: Path) -> Path:
     return path
 
 
-def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Children, say,
+def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Children, env: dict, say,
                              stop: threading.Event) -> tuple[Path, Path]:
     """What a technician does before measuring, with the lab's own commands, each a process of
     its own (a minute of CPU, away from the server's event loop): the LED board in eight poses
@@ -124,7 +124,6 @@ def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Childre
 
     session = root / "calibration-session"
     log = root / "logs" / "calibration.log"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
     geometry_path, response_path = session / "geometry.json", session / "response.json"
     say(f"calibration: rendering the LED board in 8 poses and an exposure series ({options.cameras} cameras)")
     steps = [
@@ -171,10 +170,12 @@ class Driver(threading.Thread):
     """Does through the API what a technician does on the dashboard: registers the dome,
     uploads its calibration, starts a measurement, and follows it to the material."""
 
-    def __init__(self, options: DemoOptions, data: Path, key: str, rig_port: int, children: Children, say):
+    def __init__(self, options: DemoOptions, data: Path, key: str, rig_port: int, children: Children, env: dict,
+                 say):
         super().__init__(name="demo-driver", daemon=True)
         self.options, self.data, self.key, self.rig_port, self.children, self.say = (options, data, key, rig_port,
                                                                                      children, say)
+        self.env = env  # the children's environment
         self.base = f"http://{options.host}:{options.port}"
         self.failed: str | None = None
         self.finished = threading.Event()
@@ -216,8 +217,8 @@ class Driver(threading.Thread):
                 "name": "simulated dome", "daemon_host": "127.0.0.1", "daemon_port": self.rig_port,
                 "simulated": True, "notes": f"paintlab demo: {self.options.cameras} cameras at {self.options.frame}"}),
                 "registering the rig")
-            geometry, response = calibrate_simulated_dome(self.options, self.data, self.children, self.say,
-                                                          self.stop)
+            geometry, response = calibrate_simulated_dome(self.options, self.data, self.children, self.env,
+                                                          self.say, self.stop)
             if self.stop.is_set():
                 return
             for kind, path in (("geometric", geometry), ("radiometric", response)):
@@ -313,7 +314,7 @@ def run_demo(options: DemoOptions, say=print) -> int:
         children.start("scheduler", ["scheduler"], env=env, log=logs / "scheduler.log")
 
         app = create_app(settings, engine=engine)
-        driver = Driver(options, data, key, rig_port, children, say)
+        driver = Driver(options, data, key, rig_port, children, env, say)
         say(f"paintlab demo: http://{options.host}:{options.port}/  log in as {DEMO_USER!r} with password "
             f"{password!r}")
         say(f"  data and logs in {data}; API under /api/v1, docs at /docs; Ctrl-C stops")

@@ -60,7 +60,8 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
             reply = client.post("/api/v1/login", json={"name": user, "password": password})
             assert reply.status_code == 200, reply.text
             rigs = client.get("/api/v1/rigs").json()
-            rig = rigs["items"][0] if isinstance(rigs, dict) else rigs[0]
+            assert len(rigs) == 1
+            rig = rigs[0]
             assert rig["simulated"]
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline:  # the upload follows the "placed" line

@@ -12,6 +12,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from polling import wait_until
 
 from paintlab.cli import main
 from paintlab.net import free_port
@@ -111,14 +112,6 @@ def _flock_holders(path: Path) -> set[int]:
     return holders
 
 
-def _until(condition, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while not (value := condition()):
-        assert time.monotonic() < deadline, what
-        time.sleep(0.1)
-    return value
-
-
 def test_serve_with_several_processes_shares_port_and_sessions_and_runs_one_rig_monitor(tmp_path):
     url = f"sqlite:///{tmp_path / 'paintlab.db'}"
     db.upgrade(url)
@@ -135,7 +128,7 @@ def test_serve_with_several_processes_shares_port_and_sessions_and_runs_one_rig_
                                text=True)
     try:
         assert "2 processes" in process.stdout.readline()
-        children = _until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
+        children = wait_until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
 
         def health() -> bool:
             try:
@@ -144,7 +137,7 @@ def test_serve_with_several_processes_shares_port_and_sessions_and_runs_one_rig_
             except OSError:
                 return False
 
-        _until(health, 30, "the server did not answer")
+        wait_until(health, 30, "the server did not answer")
         login = urllib.request.Request(f"{base}/api/v1/login", data=json.dumps(
             {"name": "erin", "password": "correct horse"}).encode(), headers={"Content-Type": "application/json"})
         with urllib.request.urlopen(login, timeout=10) as response:
@@ -155,12 +148,12 @@ def test_serve_with_several_processes_shares_port_and_sessions_and_runs_one_rig_
                 assert json.load(response)["user"] == "erin"
 
         lock = tmp_path / "paintlab.db.rig-monitor.lock"
-        monitor = _until(lambda: lock.exists() and _flock_holders(lock), 20, "no rig monitor took the lock")
+        monitor = wait_until(lambda: lock.exists() and _flock_holders(lock), 20, "no rig monitor took the lock")
         assert len(monitor) == 1 and monitor <= children  # one of the two, not both
         os.kill(monitor.pop(), signal.SIGKILL)  # it dies: the other process takes over; a new one is started
-        _until(lambda: _flock_holders(lock) and _flock_holders(lock) <= _children(process.pid), 20,
+        wait_until(lambda: _flock_holders(lock) and _flock_holders(lock) <= _children(process.pid), 20,
                "no other process took over the rig monitor")
-        _until(lambda: len(_children(process.pid)) == 2, 20, "the killed process was not replaced")
+        wait_until(lambda: len(_children(process.pid)) == 2, 20, "the killed process was not replaced")
         assert len(_flock_holders(lock)) == 1
         assert health()
 
@@ -183,8 +176,8 @@ def test_server_processes_stop_when_their_parent_is_killed(tmp_path):
     environment = {**os.environ, "PAINTLAB_DATABASE_URL": url, "PAINTLAB_DATA_DIR": str(tmp_path)}
     process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve", "--port", str(free_port()),
                                 "--processes", "2"], cwd=REPO, env=environment, stdout=subprocess.DEVNULL)
-    children = _until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
+    children = wait_until(lambda: len(_children(process.pid)) == 2 and _children(process.pid), 20, "no 2 children")
     process.kill()
     process.wait()
-    _until(lambda: not [pid for pid in children if Path(f"/proc/{pid}").exists()], 20,
+    wait_until(lambda: not [pid for pid in children if Path(f"/proc/{pid}").exists()], 20,
            "server processes outlived their killed parent")

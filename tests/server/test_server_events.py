@@ -8,7 +8,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,6 +21,7 @@ import live_server as live_servers
 import pytest
 from sqlalchemy import func, select, update
 
+from paintlab.net import free_port
 from server import auth, db
 from server.app import create_app
 from server.events.bus import EventError, parse_channels, prune_events, publish
@@ -118,14 +118,6 @@ class Live:
     @property
     def hub(self):
         return self.app.state.events
-
-
-def _free_socket() -> socket.socket:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind(("127.0.0.1", 0))
-    sock.listen(128)
-    return sock
 
 
 @pytest.fixture
@@ -276,9 +268,7 @@ def test_streams_end_when_the_server_shuts_down(live):
 
 
 def test_paintlab_serve_stops_on_sigterm_with_streams_open(api, settings, tmp_path):
-    sock = _free_socket()
-    port = sock.getsockname()[1]
-    sock.close()
+    port = free_port()
     env = {**os.environ, "PAINTLAB_DATABASE_URL": settings.database_url, "PAINTLAB_DATA_DIR": str(tmp_path),
            "PAINTLAB_PORT": str(port), "PAINTLAB_ENVIRONMENT": "test"}
     process = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "serve"], cwd=REPO, env=env,

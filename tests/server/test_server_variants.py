@@ -225,7 +225,7 @@ def test_fuzzed_bodies_on_a_real_material_get_no_5xx_and_conforming_answers(api,
         statuses.append(case.call_and_validate(excluded_checks=[positive_data_acceptance]).status_code)
 
     check()
-    assert 201 in statuses and 422 in statuses, statuses  # some bodies were stored, some refused
+    assert 201 in statuses and 422 in statuses, str(statuses)  # some bodies were stored, some refused
 
 
 def test_the_documented_example_body_is_accepted(api, fitted):

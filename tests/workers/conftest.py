@@ -14,11 +14,11 @@ import secrets
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from polling import wait_until
 from sqlalchemy import create_engine, text
 from sqlalchemy.exc import OperationalError
 
@@ -151,17 +151,7 @@ def start_worker(env) -> Iterator[Callable[..., subprocess.Popen]]:
                 proc.wait()
 
 
-def _wait_for(condition: Callable[[], object], timeout_s: float, what: str, interval_s: float = 0.1):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        value = condition()
-        if value:
-            return value
-        time.sleep(interval_s)
-    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-
-
 @pytest.fixture
 def wait_for() -> Callable[..., object]:
     """wait_for(condition, timeout_s, what): poll until ``condition()`` is true; fail naming ``what``."""
-    return _wait_for
+    return wait_until
