@@ -16,8 +16,10 @@ reducer and get one job.
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
+import math
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -268,7 +270,7 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
                        "warnings": fitted["warnings"], "fit_status": fitted["status"],
                        "samples": _read_json(fit_job.result.get("samples_path")),
                        "difference_btf": _difference_summary(session, job_id)}
-        data = FittedModelCreate(parameters=_finite(fitted), diagnostics=_finite(diagnostics),
+        data = FittedModelCreate(parameters=finite_json(fitted), diagnostics=finite_json(diagnostics),
                                  pipeline_version=PIPELINE_VERSION,
                                  provenance={"inputs": inputs, "producer": f"paintlab pipeline {PIPELINE_VERSION}",
                                              "options": {"fit": payload.get("options", {}), "record_job": job_key,
@@ -300,16 +302,14 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
             "recorded_at": utcnow().isoformat(), "job_id": job_id}
 
 
-def _finite(value):
+def finite_json(value):
     """``value`` with NaN and infinities as None (JSON columns on PostgreSQL refuse them)."""
-    import math
-
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: finite_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [finite_json(v) for v in value]
     return value
 
 
@@ -336,41 +336,29 @@ def measurement_jobs(session: Session, measurement_id: int) -> list[Job]:
 
 
 # --------------------------------------------------------------------------- resuming a stalled pipeline
-HOOKS = {"pipeline.calibrate": after_calibrate, "pipeline.prepare": after_prepare, "pipeline.view": after_view,
-         "pipeline.bundle": after_bundle, "pipeline.fit": after_fit, "pipeline.difference": after_difference,
-         "pipeline.record": after_record}
-
-
 def resume_stalled(session: Session, *, quiet_s: float) -> list[int]:
     """Measurements still ``processing`` with no job queued or running for ``quiet_s``: a worker
     died between finishing a stage and submitting the next. Replaying the ``after`` hooks of the
-    ended jobs submits what is missing, or fails the measurement with its report (submits are
-    keyed by inputs, so nothing is doubled).
+    ended jobs (each kind's, from the registry) submits what is missing, or fails the measurement
+    with its report (submits are keyed by inputs, so nothing is doubled).
     Returns the measurements resumed."""
-    import datetime as dt
-
-    from sqlalchemy import func
+    from workers.registry import get_kind
 
     cutoff = utcnow() - dt.timedelta(seconds=quiet_s)
     resumed = []
-    for measurement in session.scalars(select(Measurement).where(Measurement.state == "processing")):
-        active = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id,
-                                                               Job.state.in_(("queued", "running"))))
-        last = session.scalar(select(func.max(Job.finished_at)).where(Job.measurement_id == measurement.id))
-        if active or last is None or last > cutoff:
+    for measurement in list(session.scalars(select(Measurement).where(Measurement.state == "processing"))):
+        jobs = measurement_jobs(session, measurement.id)
+        finished = [job.finished_at for job in jobs if job.finished_at is not None]
+        if any(job.state in ("queued", "running") for job in jobs) or not finished or max(finished) > cutoff:
             continue
-        before = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id))
-        for job in pipeline_jobs(session, measurement.id):
-            hook = HOOKS.get(job.kind)
-            if job.state in ("succeeded", "failed") and hook is not None:
-                hook(session, job)
-        after = session.scalar(select(func.count(Job.id)).where(Job.measurement_id == measurement.id))
+        for job in jobs:
+            if job.kind.startswith("pipeline.") and job.state in ("succeeded", "failed"):
+                hook = get_kind(job.kind).after
+                if hook is not None:
+                    hook(session, job)
+        new = len(measurement_jobs(session, measurement.id)) - len(jobs)
         session.refresh(measurement)
-        if after > before or measurement.state != "processing":
-            log.warning("measurement %s had stalled; resumed (%d new job(s))", measurement.id, after - before)
+        if new or measurement.state != "processing":
+            log.warning("measurement %s had stalled; resumed (%d new job(s))", measurement.id, new)
             resumed.append(measurement.id)
     return resumed
-
-
-def pipeline_jobs(session: Session, measurement_id: int) -> list[Job]:
-    return [j for j in measurement_jobs(session, measurement_id) if j.kind.startswith("pipeline.")]

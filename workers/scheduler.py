@@ -192,8 +192,7 @@ def _start_jobs(session: Session, run: ScheduleRun) -> list[dict[str, Any]]:
         else:
             entry["job_id"], entry["job_state"] = job.id, job.state
         entries.append(entry)
-    run.report = {"materials": copy.deepcopy(entries), "summary": {"matched": len(entries)},
-                  "heartbeat_at": utcnow().isoformat()}
+    run.report = _progress_report(entries, utcnow())
     _publish_run(session, run, matched=len(entries))
     session.commit()
     return entries
@@ -242,8 +241,7 @@ def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, 
             if entry["job_state"] != "running":
                 pending.remove(entry)
         if time.monotonic() - last_beat >= HEARTBEAT_S:  # progress for readers of the run, and a heartbeat
-            run.report = {"materials": copy.deepcopy(entries), "summary": {"matched": len(entries)},
-                          "heartbeat_at": now.isoformat()}
+            run.report = _progress_report(entries, now)
             session.commit()
             last_beat = time.monotonic()
         else:
@@ -251,6 +249,13 @@ def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, 
         if not pending or time.monotonic() > deadline or (stop is not None and stop.is_set()):
             return
         time.sleep(poll_s)
+
+
+def _progress_report(entries: list[dict[str, Any]], now: dt.datetime) -> dict[str, Any]:
+    """A running run's report: its materials so far and the time, its heartbeat. A copy of the
+    entries, so that the JSON column sees a new value when they change in place."""
+    return {"materials": copy.deepcopy(entries), "summary": {"matched": len(entries)},
+            "heartbeat_at": now.isoformat()}
 
 
 def _finish(session: Session, run: ScheduleRun, entries: list[dict[str, Any]]) -> None:
