@@ -7,7 +7,7 @@
     .venv/bin/python bench/api.py --demo-only     # only that
 
 1. A server (``paintlab serve`` in its own process, its own data directory) holding
-   ``--materials`` materials, each with a fitted model of the size the pipeline writes
+   ``--materials`` materials, each with a fitted model as the pipeline writes its parameters
    (a real fit of the virtual silver paint). An open-loop load issues requests on a fixed
    schedule at each of ``--rates`` per second, alternating a material GET and a search; each
    latency is measured from the request's scheduled time, so a server that falls behind
@@ -55,10 +55,13 @@ def paintlab(*args: str, env: dict, **kwargs) -> subprocess.CompletedProcess:
 
 
 def fitted_model_body() -> dict:
-    """A real fitted model: the virtual silver paint, synthesised and fitted as the pipeline does."""
+    """A real fitted model: the virtual silver paint, synthesised and fitted as the pipeline does. Its
+    diagnostics hold the residuals only; the pipeline's also hold the plot samples, so a real
+    material GET carries more bytes than the bench's (printed, and kept as ``material_get_bytes``)."""
     from carpaint import extract, synth
     from carpaint.fit import FitOptions, fit_samples
     from carpaint.virtual_paint import preset
+    from workers.pipeline import finite_json
 
     with tempfile.TemporaryDirectory() as tmp:
         from carpaint import bundle
@@ -66,7 +69,7 @@ def fitted_model_body() -> dict:
         b = bundle.open_bundle(synth.synthesize(preset("silver-metallic"), Path(tmp) / "b", geometry=synth.dome(40),
                                                 resolution=(16, 16), seed=1))
         result = fit_samples(extract.extract(b), FitOptions())
-    document = json.loads(json.dumps(result.to_json(), allow_nan=True).replace("NaN", "null"))
+    document = finite_json(result.to_json())
     return {"parameters": document, "diagnostics": {"residuals": document["residuals"]}, "pipeline_version": "bench"}
 
 
@@ -182,14 +185,15 @@ async def load(port: int, key: str, *, rate: float, seconds: float, material_ids
     return out
 
 
-async def run_load(base: str, key: str, database_url: str, args, *, sse: int, material_ids: list[int]) -> dict:
+async def run_load(port: int, key: str, database_url: str, *, rate: float, seconds: float, sse: int,
+                   material_ids: list[int]) -> dict:
+    base = f"http://127.0.0.1:{port}"
     stop = asyncio.Event()
     counts = [0]
     clients = [asyncio.create_task(sse_client(base, key, stop, counts)) for _ in range(sse)]
     pub = asyncio.create_task(publisher(database_url, stop, EVENT_RATE)) if sse else None
     await asyncio.sleep(2.0 if sse else 0.0)  # let the streams connect
-    result = await load(int(base.rsplit(':', 1)[1]), key, rate=args.rate, seconds=args.seconds,
-                          material_ids=material_ids)
+    result = await load(port, key, rate=rate, seconds=seconds, material_ids=material_ids)
     stop.set()
     for task in clients:
         task.cancel()
@@ -231,6 +235,8 @@ def bench_latency(args) -> dict:
                                                             "tags": ["bench", f"group-{n % 10}"]}).json()
                     api.post(f"/api/v1/materials/{m['id']}/models", json=body).raise_for_status()
                     ids.append(m["id"])
+                get_bytes = len(api.get(f"/api/v1/materials/{ids[0]}").content)
+                print(f"{len(ids)} materials; a material GET answers {get_bytes} bytes", flush=True)
         finally:
             stop_server(server, log)
         runs = []
@@ -239,9 +245,9 @@ def bench_latency(args) -> dict:
                                   processes=config["processes"])
             try:
                 for rate in args.rates:
-                    args.rate = rate
                     for sse in (0, args.sse):
-                        run = asyncio.run(run_load(base, key, database_url, args, sse=sse, material_ids=ids))
+                        run = asyncio.run(run_load(port, key, database_url, rate=rate, seconds=args.seconds, sse=sse,
+                                                  material_ids=ids))
                         run.update(rate_per_s=rate, **config)
                         runs.append(run)
                         print(f"{config['processes']} process(es), key cache {config['auth_cache_s']:g} s: "
@@ -252,7 +258,7 @@ def bench_latency(args) -> dict:
             finally:
                 stop_server(server, log)
     return {"database": "postgresql" if args.database_url else "sqlite", "seconds": args.seconds,
-            "materials": args.materials, "runs": runs}
+            "materials": args.materials, "material_get_bytes": get_bytes, "cpu_count": os.cpu_count(), "runs": runs}
 
 
 def bench_demo(args) -> dict:
@@ -337,7 +343,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results")
     args = parser.parse_args()
     out = args.out / ("api.json" if not args.database_url else "api-postgresql.json")
-    results = json.loads(out.read_text()) if args.demo_only and out.exists() else {}
+    results = json.loads(out.read_text()) if out.exists() else {}  # each run replaces only its own part
     if not args.demo_only:
         results["latency"] = bench_latency(args)
     runs = results.get("latency", {}).get("runs", [])

@@ -4,8 +4,9 @@ Why: the routes and their dependencies are sync functions that FastAPI runs on a
 40 threads, and a request's database session holds a connection from one thread to the
 next (the dependency that opens it, the route, the dependency's exit). Under load, all 40
 threads can sit waiting for a connection while every connection belongs to a request that
-waits for a thread: a deadlock until the pool's 30 s timeout (seen at 200 requests/s by
-``bench/api.py``). With fewer requests inside than connections in the pool
+waits for a thread: a deadlock until the pool's 30 s timeout (``bench/api.py`` ran into it at
+200 requests/s; ``tests/server/test_server_limits.py`` reproduces it with a burst of 150
+requests). With fewer requests inside than connections in the pool
 (:data:`server.db.POOL_SIZE`), every request that asks for a connection gets one.
 
 A Server-Sent Events stream gives its place back when its response starts: by then it
@@ -18,7 +19,10 @@ import anyio
 
 from server.db import POOL_SIZE
 
-MAX_CONCURRENT_REQUESTS = POOL_SIZE - 4
+# Connections kept out of the requests' reach, for the rest of the process: the event hub's poller and
+# the rig monitor (its lock holds one for good, on PostgreSQL), with room to spare.
+RESERVED_CONNECTIONS = 4
+MAX_CONCURRENT_REQUESTS = POOL_SIZE - RESERVED_CONNECTIONS
 assert MAX_CONCURRENT_REQUESTS > 0
 
 

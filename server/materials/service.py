@@ -87,7 +87,8 @@ def list_fitted_models(session: Session, *, material_id: int) -> list[FittedMode
 
 def version_summaries(session: Session, *, material_id: int) -> list[FittedModelSummary]:
     """Every version of a material's fitted model, oldest first, without their parameters (the
-    material page lists versions on every read; the parameters are ~20 kB each)."""
+    material page lists versions on every read; a version's parameters are most of the ~19 kB that
+    bench/api.py's material GET answers)."""
     columns = (FittedModel.version, FittedModel.pipeline_version, FittedModel.parameters_sha256,
                FittedModel.inputs_sha256, FittedModel.created_at)
     rows = session.execute(select(*columns).where(FittedModel.material_id == material_id)
