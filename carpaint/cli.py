@@ -110,6 +110,9 @@ def report(result: FitResult, seconds: dict[str, float]) -> list[str]:
             name = " (gloss)" if n == result.lobe_count else ""
             lines.append(f"  lobe {n}{name}: ks = {ks:.4g}, m = {m:.4f}, F0 = {f0:.4f}")
         lines.append("training error: " + ", ".join(f"{k} {v:.2%}" for k, v in result.residuals.items()))
+        counts = ", ".join(f"{k} {v}" for k, v in result.gloss_samples.items() if v)
+        lines.append(f"gloss: from {result.gloss_source} ({counts}), confidence {result.confidence}; held-out "
+                     f"error {result.quality['held_out']:.2%} against the data's floor {result.quality['floor']:.2%}")
         colour = ", ".join(f"{k} {v:.4f}" for k, v in result.colour_errors.items())
         lines.append(f"colour table: {result.colour.kind} (held-out colour error {colour})")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in seconds.items()))

@@ -122,6 +122,12 @@ class HighlightRule:
     max_offset_px: float = 3.0
     max_offset_radius_fraction: float = 0.5
     margin_fraction: float = 0.1  # the predicted point must lie this far inside (of the side)
+    # Edge highlights: a predicted point inside the margin or at most ``edge_reach_fraction``
+    # of the side outside the image gives the patches within ``edge_window_fraction`` of
+    # the side from it, cut to the part inside the sample (no search, no calibration check:
+    # the peak may be cut off). The fit uses them only where interior highlights are few.
+    edge_reach_fraction: float = 0.25
+    edge_window_fraction: float = 0.35
 
 
 @dataclass(frozen=True)
@@ -140,13 +146,14 @@ class HighlightCheck:
 @dataclass(frozen=True)
 class Samples:
     diffuse: SampleSet  # S_d
-    gloss: SampleSet  # S_s
+    gloss: SampleSet  # S_s: patches of interior highlights, found and checked
     highlights: tuple[HighlightCheck, ...] = ()
     warnings: tuple[str, ...] = ()
     excluded_cameras: tuple[str, ...] = field(default=())
     details: dict = field(default_factory=dict)
     camera_ids: tuple[str, ...] = ()  # the bundle's cameras: SampleSet.camera indexes these
     cameras_m: np.ndarray | None = None  # their positions (C, 3)
+    edge_gloss: SampleSet = field(default_factory=lambda: SampleSet.empty())  # patches near edge highlights
 
 
 CLIP_MIN_FRACTION = 0.003
@@ -346,6 +353,45 @@ def gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.nda
     mx, my = rule.margin_fraction * width, rule.margin_fraction * height
     if not (mx - 0.5 <= predicted[0] <= width - 0.5 - mx and my - 0.5 <= predicted[1] <= height - 0.5 - my):
         return SampleSet.empty(), None
+    return _highlight_samples(bundle, ref, image_index, image, rule, predicted, light_m, camera_m)
+
+
+def edge_gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray,
+                       rule: HighlightRule) -> SampleSet:
+    """Patches near a mirror point at (or just beyond) the sample's edge, cut to the part inside.
+
+    Empty unless the predicted point lies within the margin of the edge or at most
+    ``edge_reach_fraction`` of the side outside it. Nothing is searched or checked: a
+    highlight cut by the edge has no reliable peak.
+    """
+    width, height = bundle.resolution
+    light_m, camera_m = bundle.image_positions(ref)
+    col, row = _plane_to_pixel(mirror_point(light_m, camera_m), bundle.size_m, bundle.resolution)
+    mx, my = rule.margin_fraction * width, rule.margin_fraction * height
+    if mx - 0.5 <= col <= width - 0.5 - mx and my - 0.5 <= row <= height - 0.5 - my:
+        return SampleSet.empty()  # an interior highlight: gloss_samples' business
+    rx, ry = rule.edge_reach_fraction * width, rule.edge_reach_fraction * height
+    if not (-rx <= col <= width - 1 + rx and -ry <= row <= height - 1 + ry):
+        return SampleSet.empty()
+    p = rule.patch_px
+    means, ok = _patch_means(image, p)
+    centre_col = np.arange(means.shape[1]) * p + (p - 1) / 2
+    centre_row = np.arange(means.shape[0]) * p + (p - 1) / 2
+    near = (np.hypot((centre_col[None, :] - col) / width, (centre_row[:, None] - row) / height)
+            <= rule.edge_window_fraction)
+    rows, cols = np.nonzero(ok & near)
+    if rows.size == 0:
+        return SampleSet.empty()
+    points = _pixel_to_plane(centre_col[cols], centre_row[rows], bundle.size_m, bundle.resolution)
+    wi, wo = directions_from_points(light_m, camera_m, points)
+    n = rows.size
+    return SampleSet(wi, wo, means[rows, cols], np.full(n, ref.camera_index), np.full(n, image_index),
+                     np.full(n, float(p * p)))
+
+
+def _highlight_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray, rule: HighlightRule,
+                       predicted: tuple[float, float], light_m: np.ndarray, camera_m: np.ndarray):
+    width, height = bundle.resolution
     intensity = image.mean(axis=-1)
     region, reason = find_highlight(intensity, rule)
 
@@ -387,7 +433,7 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
             highlight_rule: HighlightRule = HighlightRule(),
             progress: Callable[[int, int], None] | None = None) -> Samples:
     """Extract S_d and S_s from every image of ``bundle``, streaming."""
-    diffuse, gloss, checks, clipped = [], [], [], []
+    diffuse, gloss, edge, checks, clipped = [], [], [], [], []
     levels: Counter[float] = Counter()
     brightest = 0.0
     total = len(bundle.images)
@@ -414,6 +460,8 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
         if check is not None:
             checks.append(check)
             gloss.append(samples)
+        else:
+            edge.append(edge_gloss_samples(bundle, ref, n, image, highlight_rule))
         if progress is not None:
             progress(n + 1, total)
     flush()
@@ -435,10 +483,12 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
             warnings.append(f"image {c.camera}/{c.light} dropped from S_s: {c.reason}")
     s_d = SampleSet.concatenate(diffuse)
     s_s = SampleSet.concatenate(gloss)
+    s_e = SampleSet.concatenate(edge)
     if excluded:
         bad = np.array([bundle.camera_ids.index(c) for c in excluded])
         s_d = s_d.subset(~np.isin(s_d.camera, bad))
         s_s = s_s.subset(~np.isin(s_s.camera, bad))
+        s_e = s_e.subset(~np.isin(s_e.camera, bad))
     # A saturation level is a ceiling: many images top out at exactly that value and no
     # pixel anywhere exceeds it. (Flat, noise-free images can share a top value too, but
     # brighter images then lie above it.)
@@ -457,4 +507,4 @@ def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
                    excluded_cameras=tuple(excluded),
                    details={"images": total, "clipped_images": len(clipped), "saturated_images": saturated,
                             "saturation_level": level},
-                   camera_ids=bundle.camera_ids, cameras_m=bundle.cameras_m)
+                   camera_ids=bundle.camera_ids, cameras_m=bundle.cameras_m, edge_gloss=s_e)

@@ -2,9 +2,11 @@
 
 The default geometry mirrors the lab's dome: 151 camera positions spread evenly
 (Fibonacci) over a hemisphere of radius 0.64 m up to 75 degrees from the zenith, around
-a 10 x 10 cm sample, each with its flash a few centimetres beside the lens. Every
-camera sees every flash, so a bundle holds cameras x lights images. Every pixel has
-its own wi and wo (near-field geometry), as in the bundle contract.
+a 10 x 10 cm sample, each with its flash a few centimetres beside the lens. Other
+makers' domes place their cameras on rings of equal elevation (``layout="rings"``);
+``DOME_LAYOUTS`` lists the layouts. Every camera sees every flash, so a bundle holds
+cameras x lights images. Every pixel has its own wi and wo (near-field geometry), as in
+the bundle contract.
 """
 
 from __future__ import annotations
@@ -38,14 +40,49 @@ class DomeGeometry:
     lights_m: np.ndarray  # (L, 3)
 
 
-def dome(count: int = 151, *, radius_m: float = DOME_RADIUS_M,
+def ring_hemisphere(count: int, *, max_theta_rad: float) -> np.ndarray:
+    """``count`` unit vectors on rings of equal elevation over the cap theta <= max_theta.
+
+    One position at the zenith and rings at equal steps of theta up to ``max_theta``
+    (the lowest ring at the cap's edge), as many rings as keep the spacing along a ring
+    near the spacing between rings; each ring holds positions in proportion to its
+    circumference (largest remainder, at least one), every other ring turned by half a
+    step. Returns (count, 3), ordered from the zenith outwards.
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    if count == 1:
+        return np.array([[0.0, 0.0, 1.0]])
+    solid_angle = 2 * np.pi * (1 - np.cos(max_theta_rad))
+    rings = max(1, int(round(max_theta_rad / np.sqrt(solid_angle / count))))
+    theta = max_theta_rad * np.arange(1, rings + 1) / rings
+    share = (count - 1) * np.sin(theta) / np.sin(theta).sum()
+    per_ring = np.maximum(np.floor(share).astype(int), 1)
+    while per_ring.sum() > count - 1:  # the minimum of one per ring overshot: take from the largest
+        per_ring[np.argmax(per_ring)] -= 1
+    order = np.argsort(-(share - np.floor(share)))
+    per_ring[order[: count - 1 - per_ring.sum()]] += 1
+    out = [np.array([0.0, 0.0, 1.0])]
+    for k, (t, n) in enumerate(zip(theta, per_ring, strict=True)):
+        phi = 2 * np.pi * (np.arange(n) + 0.5 * (k % 2)) / max(n, 1)
+        out.extend(np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.full(n, np.cos(t))], -1))
+    return np.array(out)
+
+
+DOME_LAYOUTS = {"fibonacci": fibonacci_hemisphere, "rings": ring_hemisphere}
+
+
+def dome(count: int = 151, *, layout: str = "fibonacci", radius_m: float = DOME_RADIUS_M,
          max_theta_deg: float = DOME_MAX_THETA_DEG, flash_offset_m: float = FLASH_OFFSET_M) -> DomeGeometry:
     """``count`` cameras on a hemispherical dome, each with a flash beside its lens.
 
+    ``layout`` is one of ``DOME_LAYOUTS``: "fibonacci" (a spiral, the default) or "rings".
     The flash is offset along the local azimuthal direction (along +y for the zenith
     camera) and pulled back onto the sphere.
     """
-    directions = fibonacci_hemisphere(count, max_theta_rad=np.deg2rad(max_theta_deg))
+    if layout not in DOME_LAYOUTS:
+        raise ValueError(f"unknown dome layout {layout!r}; valid layouts: {', '.join(DOME_LAYOUTS)}")
+    directions = DOME_LAYOUTS[layout](count, max_theta_rad=np.deg2rad(max_theta_deg))
     cameras_m = radius_m * directions
     phi = np.arctan2(directions[:, 1], directions[:, 0])
     tangent = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], axis=-1)

@@ -3,7 +3,8 @@
 Every accuracy test of paintlab is measured against this module. A paint has
 
 * a homogeneous part ``chi_true(theta_h, theta_d) * f_CT_true(wi, wo)``: K Cook-Torrance
-  lobes (eq. 1) times a smooth angular colour shift;
+  lobes (eq. 1), optionally plus lobes outside the model family (GGX, :class:`GGXLobe`),
+  times a smooth angular colour shift;
 * optionally a flake layer under a clear coat of index ``coat_ior``: every texel holds a
   random population of mirror-like flakes (a Poisson number per texel, random area,
   brightness and tint, normals spread around +z), each with a narrow reflection lobe.
@@ -29,6 +30,8 @@ References
 [Weidlich2007] A. Weidlich, A. Wilkie, "Arbitrarily Layered Micro-Facet Surfaces", 2007.
 [Rump2008] M. Rump et al., "Photo-realistic Rendering of Metallic Car Paint from
     Image-Based Measurements", CGF 27(2), 2008.
+[Walter2007] B. Walter et al., "Microfacet Models for Refraction through Rough Surfaces",
+    EGSR 2007 (the GGX distribution).
 """
 
 from __future__ import annotations
@@ -151,6 +154,30 @@ class FlakeLayer:
         return FlakeTexture(layer=self, slopes=slopes, weight_rgb=weight)
 
 
+@dataclass(frozen=True)
+class GGXLobe:
+    """A specular lobe outside the model family: GGX (Trowbridge-Reitz) [Walter2007].
+
+    In the AxF convention of eq. 1 with D replaced:
+    ``ks D(theta_h; alpha) F(wo.h; F0) G / (pi (n.wi)(n.wo))``,
+    ``D = alpha^2 / (cos^4 theta_h (alpha^2 + tan^2 theta_h)^2)``, normalised as the family's
+    Beckmann (without 1/pi: the integral of D cos(theta_h) over the hemisphere is pi). Its
+    tails are polynomial where Beckmann's are Gaussian, so no Beckmann lobe matches it.
+    Range: 1/sr, 0 below the horizon.
+    """
+
+    ks: float
+    alpha: float
+    f0: float
+
+    def __call__(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+        geo = brdf.Geometry.of(wi, wo)
+        a2 = self.alpha**2
+        d = a2 / (geo.cos_h**4 * (a2 + geo.tan2_h) ** 2)
+        f = self.f0 + (1.0 - self.f0) * geo.schlick
+        return np.where(geo.valid, self.ks * d * f * geo.shadowing_over_pi_cos, 0.0)
+
+
 def _beckmann_normalised(h: np.ndarray, m: float) -> np.ndarray:
     """Beckmann normal distribution with the 1/pi: integrates to 1 against cos(theta_h)."""
     cos_h = np.clip(h[..., 2], 1e-9, 1.0)
@@ -192,19 +219,28 @@ class FlakeTexture:
 class VirtualPaint:
     """A synthetic car paint with known truth.
 
-    ``base`` is the homogeneous Cook-Torrance part, ``colour`` its angular colour and
-    ``flakes`` the optional flake layer.
+    ``base`` is the homogeneous Cook-Torrance part, ``extra_lobes`` lobes outside the
+    model family added to it (GGX), ``colour`` the angular colour and ``flakes`` the
+    optional flake layer.
     """
 
     name: str
     base: brdf.CookTorrance
     colour: ColourShift = field(default_factory=ColourShift)
     flakes: FlakeLayer | None = None
+    extra_lobes: tuple[GGXLobe, ...] = ()
+
+    def intensity_brdf(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
+        """The homogeneous part's intensity: f_CT_true plus the extra lobes, (...) in 1/sr."""
+        value = self.base(wi, wo)
+        for lobe in self.extra_lobes:
+            value = value + lobe(wi, wo)
+        return value
 
     def homogeneous(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
-        """chi_true * f_CT_true, (..., 3) in 1/sr."""
+        """chi_true * (f_CT_true + extra lobes), (..., 3) in 1/sr."""
         theta_h, theta_d = half_diff(wi, wo)
-        return self.colour(theta_h, theta_d) * self.base(wi, wo)[..., None]
+        return self.colour(theta_h, theta_d) * self.intensity_brdf(wi, wo)[..., None]
 
     def mean_brdf(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
         """The truth: the spatially averaged BTF at (wi, wo), (..., 3) in 1/sr."""

@@ -39,9 +39,15 @@ def dense_truth_samples(paint: VirtualPaint, *, pairs: int = 20000, gloss_pairs:
     return Samples(diffuse=sample_set(wi, wo), gloss=sample_set(wi_s, wo_s))
 
 
-def model_floor(paint: VirtualPaint, *, starts: int = 12, seed: int = 0, method: str = "trf") -> FitResult:
-    """The best fit of the model family to ``paint``'s exact truth (many starts, no noise)."""
+def model_floor(paint: VirtualPaint, *, starts: int = 12, seed: int = 0, method: str = "trf",
+                error: str = "gamma") -> FitResult:
+    """The best fit of the model family to ``paint``'s exact truth (many starts, no noise).
+
+    ``error`` is the fit error (``carpaint.fit.objective.ERRORS``); on exact data every
+    unbiased form has the same target, but where the family cannot match the truth each
+    settles on a different compromise.
+    """
     samples = dense_truth_samples(paint, seed=seed)
     options = FitOptions(starts_diffuse=starts, starts_gloss=starts, max_samples=samples.diffuse.size,
-                         method=method, seed=seed)
+                         method=method, seed=seed, error=error)
     return fit_samples(samples, options)

@@ -1,14 +1,35 @@
-"""The fit error (DESIGN.md eq. 5, the seed paper's eq. 7) and plausibility penalty (eq. 8).
+"""The fit error (DESIGN.md eq. 5, after the seed paper's eq. 7) and plausibility penalty (eq. 8).
 
-For a sample set S with intensities s_i and a model M(X) (f_CT, eq. 1):
+For a sample set S with intensities s_i, weights w_i and a model M(X) (f_CT, eq. 1):
 
-    r_i(X) = (M_i(X) - s_i) / (M_i(X) + epsilon)
-    E(X)   = (1 / sum_i w_i) sum_i w_i r_i(X)^2  +  P(X)
-    P(X)   = 0 if X is plausible (kd, ks >= 0, m >= M_MIN, 0 <= F0 <= 1), else PENALTY
+    E(X) = (1 / sum_i w_i) sum_i w_i r_i(X)^2  +  P(X)
+    P(X) = 0 if X is plausible (kd, ks >= 0, m >= M_MIN, 0 <= F0 <= 1), else PENALTY
+
+and the residual r_i is one of the errors in ``ERRORS`` (``FitOptions.error``):
+
+* ``gamma`` (the default): the deviance residual of a relative (variance ~ mean^2)
+  error, r = sign(M - s) sqrt(2 (t/u - 1 - log(t/u))) with u = M + eps, t = s + eps.
+  Its minimiser over a set of samples that share one model value is their **mean**,
+  whatever their distribution: the homogeneous BRDF is the spatial mean of the BTF,
+  also where a few flake glints dominate a patch. For t near u it is the relative
+  error (M - s) / M; it grows only linearly in s / M for a glint far above the model
+  and logarithmically for a dark sample far below it, so neither dominates.
+* ``paper``: r = (M - s) / (M + eps), the seed paper's form (after Günther). Its
+  minimiser is E[s^2] / E[s] = mean (1 + CV^2): about 2x too bright where glints
+  dominate (CV near 1). Kept as an option and compared in ``bench/zoo.py``.
+* ``sample-floor``: r = (M - s) / (max(s, floor) + eps), the sample in the denominator
+  with a floor of ``SAMPLE_FLOOR_RELATIVE`` x the median; biased low for heavy tails.
+* ``log``: r = log(M + eps) - log(s + eps); minimised by the geometric mean (low).
+* ``log-mean``: samples are pooled by direction cell (:mod:`carpaint.fit.cells`) and
+  the log error is taken between the cell means of model and data: the mean before
+  the log.
+* ``cell-variance``: r = (M - s) / sigma_i with sigma_i from the spatial statistics of
+  the sample's direction cell, sigma_i = (mean_c + eps) sqrt(1 + var_c / CELL_VARIANCE_FLOOR),
+  a per-sample variance that the data themselves give (sparkly cells weigh less).
 
 ``epsilon`` is relative to the data: ``EPSILON_RELATIVE`` times the median sample
 intensity; w_i is the number of pixels sample i averages (see ``SampleSet.weight``).
-``docs/fitting.md`` explains why this form was chosen.
+``docs/fitting.md`` explains the choice and ``docs/stability.md`` the comparison.
 
 The objective works on a *scaled* problem: intensities are divided by the median of S
 so that kd and ks are O(1) whatever the paint's brightness; :func:`unscale` undoes it.
@@ -19,21 +40,98 @@ References
 ----------
 [Guenther2005] J. Günther et al., VMV 2005 (relative error with epsilon).
 [Rump2008] M. Rump et al., CGF 27(2), 2008.
+[McCullaghNelder1989] P. McCullagh, J. Nelder, "Generalized Linear Models", 2nd ed.,
+    Chapman & Hall 1989 (quasi-likelihood, the gamma deviance).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
+from scipy import optimize, sparse
 
 from carpaint import brdf
+from carpaint.fit.cells import cell_statistics, direction_cells, pooling_matrix
 
 EPSILON_RELATIVE = 1e-2
+SAMPLE_FLOOR_RELATIVE = 0.05
+CELL_VARIANCE_FLOOR = 0.05**2
 PENALTY = 1e6
 M_MIN = 1e-3
 M_MAX = 2.0
+DEFAULT_ERROR = "gamma"
+
+
+def _deviance_ratio(y: np.ndarray) -> np.ndarray:
+    """q(y) = 2 (y - log(1 + y)) / y^2 for y > -1, with q(0) = 1 (series near 0)."""
+    small = np.abs(y) < 1e-3
+    ys = np.where(small, 1.0, y)
+    exact = 2.0 * (ys - np.log1p(ys)) / ys**2
+    return np.where(small, 1.0 - 2.0 * y / 3.0 + y**2 / 2.0, exact)
+
+
+def gamma_residual(model: np.ndarray, target: np.ndarray, epsilon: float, reference=None):
+    """Deviance residual of the relative (gamma) error and its derivative by the model.
+
+    With u = M + eps, t = max(s, 0) + eps and y = t / u - 1: r = -y sqrt(q(y)), so that
+    r^2 = 2 (t/u - 1 - log(t/u)) (the gamma deviance) and dr/dM = 1 / (u sqrt(q(y))).
+    """
+    u = np.maximum(model, 0.0) + epsilon
+    t = np.maximum(target, 0.0) + epsilon
+    y = t / u - 1.0
+    root = np.sqrt(_deviance_ratio(y))
+    return -y * root, 1.0 / (u * root)
+
+
+def paper_residual(model, target, epsilon, reference=None):
+    """(M - s) / (M + eps) and its derivative (s + eps) / (M + eps)^2."""
+    denominator = model + epsilon
+    return (model - target) / denominator, (target + epsilon) / denominator**2
+
+
+def sample_floor_residual(model, target, epsilon, reference=None):
+    """(M - s) / (max(s, floor) + eps), the floor SAMPLE_FLOOR_RELATIVE x the median."""
+    denominator = np.maximum(target, SAMPLE_FLOOR_RELATIVE * epsilon / EPSILON_RELATIVE) + epsilon
+    return (model - target) / denominator, 1.0 / denominator
+
+
+def log_residual(model, target, epsilon, reference=None):
+    """log(M + eps) - log(s + eps) and its derivative 1 / (M + eps)."""
+    u = np.maximum(model, 0.0) + epsilon
+    return np.log(u) - np.log(np.maximum(target, 0.0) + epsilon), 1.0 / u
+
+
+def reference_residual(model, target, epsilon, reference):
+    """(M - s) / reference: a fixed, data-given scale per sample."""
+    return (model - target) / reference, 1.0 / reference
+
+
+@dataclass(frozen=True)
+class ErrorForm:
+    """One residual form: ``residual(model, target, eps, reference) -> (r, dr/dM)``; ``pooled``: by cell first."""
+
+    residual: Callable
+    pooled: bool = False
+    cell_reference: bool = False
+
+
+ERRORS: dict[str, ErrorForm] = {
+    "gamma": ErrorForm(gamma_residual),
+    "paper": ErrorForm(paper_residual),
+    "sample-floor": ErrorForm(sample_floor_residual),
+    "log": ErrorForm(log_residual),
+    "log-mean": ErrorForm(log_residual, pooled=True),
+    "cell-variance": ErrorForm(reference_residual, cell_reference=True),
+}
+
+
+def error_form(name: str) -> ErrorForm:
+    try:
+        return ERRORS[name]
+    except KeyError:
+        raise ValueError(f"unknown fit error {name!r}; valid errors: {', '.join(ERRORS)}") from None
 
 
 def lower_bounds(n: int) -> np.ndarray:
@@ -73,26 +171,44 @@ def unscale(x: np.ndarray, intensity_scale: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class RelativeError:
-    """Eq. 5 on one sample set, over the free entries of a full parameter vector."""
+    """Eq. 5 on one sample set, over the free entries of a full parameter vector.
+
+    ``error`` names the residual form (``ERRORS``). For a pooled form ``pool`` averages
+    the model over each direction cell and ``target`` holds the cells' means; for
+    ``cell-variance`` ``reference`` holds each sample's scale.
+    """
 
     geometry: brdf.Geometry
-    target: np.ndarray  # scaled intensities (N,)
+    target: np.ndarray  # scaled intensities (N,), or cell means (cells,) when pooled
     epsilon: float
     template: np.ndarray  # full scaled parameter vector; entries not in ``free`` are fixed
     free: np.ndarray  # indices into the full vector
-    sqrt_weight: np.ndarray  # sqrt(w_i), w normalised to mean 1
+    sqrt_weight: np.ndarray  # sqrt(w_i), w normalised to mean 1 (per cell when pooled)
+    error: str = DEFAULT_ERROR
+    pool: sparse.csr_matrix | None = None
+    reference: np.ndarray | None = None
 
     @classmethod
     def build(cls, samples, *, scale: float, template: np.ndarray,
-              free: np.ndarray | None = None) -> RelativeError:
+              free: np.ndarray | None = None, error: str = DEFAULT_ERROR) -> RelativeError:
         """The error of ``samples`` (a SampleSet) for intensities divided by ``scale``."""
+        form = error_form(error)
         target = samples.intensity / scale
         free = np.arange(template.size) if free is None else np.asarray(free)
-        epsilon = EPSILON_RELATIVE * float(np.median(target)) if target.size else EPSILON_RELATIVE
+        epsilon = max(EPSILON_RELATIVE * float(np.median(target)) if target.size else EPSILON_RELATIVE, 1e-12)
         weight = np.asarray(samples.weight, float)
+        pool = reference = None
+        if form.pooled and target.size:
+            cell = direction_cells(samples.wi, samples.wo)
+            pool = pooling_matrix(cell, weight)
+            target = pool @ target
+            weight = np.bincount(cell, weight)
+        elif form.cell_reference and target.size:
+            stats = cell_statistics(samples.wi, samples.wo, target, weight)
+            reference = (stats.mean + epsilon) * np.sqrt(1.0 + stats.relative_variance / CELL_VARIANCE_FLOOR)
         weight = weight / weight.mean() if weight.size else weight
-        return cls(brdf.Geometry.of(samples.wi, samples.wo), target, max(epsilon, 1e-12),
-                   np.array(template, float), free, np.sqrt(weight))
+        return cls(brdf.Geometry.of(samples.wi, samples.wo), target, epsilon,
+                   np.array(template, float), free, np.sqrt(weight), error, pool, reference)
 
     @property
     def size(self) -> int:
@@ -104,17 +220,20 @@ class RelativeError:
         return x
 
     def residuals_and_jacobian(self, x_free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """r_i (N,) and dr_i/dx_free (N, P), with dr/dM = (s + eps) / (M + eps)^2."""
+        """sqrt(w_i) r_i (N,) and its derivative by x_free (N, P)."""
         model, jac = brdf.evaluate_with_jacobian(self.full(x_free), geometry=self.geometry)
-        denom = model + self.epsilon
-        r = self.sqrt_weight * (model - self.target) / denom
-        drdm = self.sqrt_weight * (self.target + self.epsilon) / denom**2
-        return r, jac[:, self.free] * drdm[:, None]
+        jac = jac[:, self.free]
+        if self.pool is not None:
+            model, jac = self.pool @ model, self.pool @ jac
+        r, drdm = ERRORS[self.error].residual(model, self.target, self.epsilon, self.reference)
+        return self.sqrt_weight * r, jac * (self.sqrt_weight * drdm)[:, None]
 
     def residuals(self, x_free: np.ndarray) -> np.ndarray:
         """sqrt(w_i) r_i (N,): E without the penalty is their mean square."""
         model = brdf.evaluate(self.full(x_free), None, None, geometry=self.geometry)
-        return self.sqrt_weight * (model - self.target) / (model + self.epsilon)
+        if self.pool is not None:
+            model = self.pool @ model
+        return self.sqrt_weight * ERRORS[self.error].residual(model, self.target, self.epsilon, self.reference)[0]
 
     def value(self, x_free: np.ndarray) -> float:
         """E(X), with the plausibility penalty (an implausible X is not evaluated: m = 0 has no D)."""
@@ -145,7 +264,9 @@ class RelativeError:
         model, jac = brdf.evaluate_with_jacobian(x, geometry=self.geometry)
         basis = jac[:, linear]  # dM/dkd = 1/pi and dM/dks = the lobe's shape
         rest = model - basis @ x[linear]
-        w = self.sqrt_weight / (self.target + self.epsilon)
+        if self.pool is not None:
+            basis, rest = self.pool @ basis, self.pool @ rest
+        w = self.sqrt_weight / (np.maximum(self.target, 0.0) + self.epsilon)
         coefficients, _ = optimize.nnls(basis * w[:, None], (self.target - rest) * w)
         x[linear] = coefficients
         return x[self.free]

@@ -29,6 +29,16 @@ class FitResult:
     sample_counts : sizes of S_d and S_s.
     iterations : optimiser iterations summed over all starts and stages.
     warnings : conditions a technician should know about, each one sentence.
+    gloss_source : where the gloss lobe's samples came from: "highlights" (interior
+        highlights, found and checked), "edge-highlights" (plus patches near mirror points
+        at the sample's edge) or "near-specular" (plus S_d samples near the mirror
+        direction); None where the fit stopped before choosing.
+    gloss_samples : samples from each of those sources.
+    confidence : of the gloss lobe: "high" (interior highlights), "medium" (enough
+        samples near the peak from the other sources), "low" (extrapolated).
+    quality : the held-out S_d error against the data's own noise-and-sparkle floor:
+        held_out, floor, excess (beyond the floor, in quadrature), constant (the error of
+        the best constant BRDF) and explained (1 - held_out^2 / constant^2).
     """
 
     success: bool
@@ -46,6 +56,10 @@ class FitResult:
     seed: int
     warnings: tuple[str, ...] = ()
     details: dict = field(default_factory=dict)
+    gloss_source: str | None = None
+    gloss_samples: dict[str, int] = field(default_factory=dict)
+    confidence: str | None = None
+    quality: dict[str, float] = field(default_factory=dict)
 
     def f_hom(self, wi: np.ndarray, wo: np.ndarray) -> np.ndarray:
         """chi * f_CT (eq. 4): (..., 3) RGB in 1/sr for unit directions (..., 3)."""
@@ -74,6 +88,8 @@ class FitResult:
             "method": self.method,
             "seed": self.seed,
             "warnings": list(self.warnings),
+            "gloss": {"source": self.gloss_source, "samples": self.gloss_samples, "confidence": self.confidence},
+            "quality": self.quality,
             "details": self.details,
         }
 
@@ -102,6 +118,10 @@ class FitResult:
             seed=int(data["seed"]),
             warnings=tuple(data.get("warnings", ())),
             details=data.get("details", {}),
+            gloss_source=(data.get("gloss") or {}).get("source"),
+            gloss_samples=dict((data.get("gloss") or {}).get("samples") or {}),
+            confidence=(data.get("gloss") or {}).get("confidence"),
+            quality=dict(data.get("quality") or {}),
         )
 
     def save(self, path: str | Path) -> None:

@@ -31,11 +31,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from carpaint import colour_table
 from carpaint.brdf import CookTorrance
 from carpaint.extract import Samples, SampleSet
-from carpaint.fit.objective import RelativeError, scale_vector, unscale
+from carpaint.fit.cells import cell_statistics, data_floor
+from carpaint.fit.objective import DEFAULT_ERROR, RelativeError, error_form, paper_residual, scale_vector, unscale
 from carpaint.fit.optimisers import method as optimiser
 from carpaint.fit.result import FitResult
 
@@ -44,9 +46,17 @@ log = logging.getLogger(__name__)
 LOBE_CHOICES = (1, 2, 3)
 # K is kept when err_K <= min_K' err_K' * (1 + relative) + absolute.
 LOBE_TOLERANCE = {"relative": 0.05, "absolute": 0.002}
-MIN_GLOSS_SAMPLES = 50  # below this the result carries a warning
-MIN_GLOSS_FIT_SAMPLES = 12  # below this the fit is refused
-MAX_HELD_OUT_ERROR = 0.3
+MIN_GLOSS_SAMPLES = 50  # interior highlight samples for a gloss lobe of confidence "high"
+MIN_GLOSS_FIT_SAMPLES = 12  # below this the gloss set takes the next source (edge, near-specular)
+NEAR_SPECULAR_RAD = np.deg2rad(10.0)  # S_d samples this close to the mirror direction stand in for S_s
+GLOSS_PEAK_RAD = np.deg2rad(5.0)  # a gloss set reaching this close to the peak pins the gloss lobe
+# Held-out error beyond the data's own floor (in quadrature): above WARN_EXCESS_ERROR the
+# paint is outside the model family there (a warning; the family's best is still the
+# answer), above MAX_EXCESS_ERROR the data contradict any smooth BRDF (refused: poor-fit).
+WARN_EXCESS_ERROR = 0.3
+MAX_EXCESS_ERROR = 1.0
+NOISE_MAX_EXPLAINED = 0.5  # noise: the model explains less than this of the spread about a constant...
+NOISE_MIN_FLOOR = 0.05  # ...and samples at one direction spread by more than this
 CAMERA_OUTLIER_FACTOR = 3.0
 CAMERA_OUTLIER_MIN_ERROR = 0.05
 CAMERA_NEIGHBOURS = 6
@@ -68,10 +78,12 @@ class FitOptions:
     holdout_fraction: float = 0.1
     max_samples: int = 6000  # S_d is subsampled (stratified in theta_h) above this
     colour: str = "auto"
+    error: str = DEFAULT_ERROR
     seed: int = 0
 
     def validate(self) -> FitOptions:
         optimiser(self.method)
+        error_form(self.error)
         if self.lobes != "auto" and self.lobes not in LOBE_CHOICES:
             raise ValueError(f"lobes must be 'auto' or one of {LOBE_CHOICES}, got {self.lobes!r}")
         if self.strategy not in STRATEGIES:
@@ -175,7 +187,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
             x = d_start()
             x[gloss] = s_start()
             starts.append(x)
-        objective = RelativeError.build(both, scale=scale, template=starts[0])
+        objective = RelativeError.build(both, scale=scale, template=starts[0], error=options.error)
         starts = [objective.solve_linear(x0) for x0 in starts]
         best, iterations = _best_of(objective, starts, options.method, options.max_iterations)
         x = best.x
@@ -188,8 +200,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
         far_set = s_d.subset(far) if far.sum() >= 10 * n else s_d
         # Stage 1: X_d on S_d away from the peak, gloss lobe absent.
         template = d_start()
-        obj = RelativeError.build(far_set, scale=scale,
-                                  template=template, free=diffuse)
+        obj = RelativeError.build(far_set, scale=scale, template=template, free=diffuse, error=options.error)
         starts = [obj.solve_linear(d_start()[diffuse]) for _ in range(options.starts_diffuse)]
         if warm_start is not None:
             starts[0] = warm_start[diffuse]
@@ -197,7 +208,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
         iterations += its
         x = obj.full(best.x)
         # Stage 2: X_s on S_s with X_d fixed.
-        obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss)
+        obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
         starts = [obj_s.solve_linear(s_start()) for _ in range(options.starts_gloss)]
         if warm_start is not None:
             starts[0] = warm_start[gloss]
@@ -208,12 +219,12 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
         previous = np.inf
         success, message = best.success, best.message
         for _ in range(options.rounds):
-            obj_d = RelativeError.build(s_d, scale=scale, template=x, free=diffuse)
+            obj_d = RelativeError.build(s_d, scale=scale, template=x, free=diffuse, error=options.error)
             res = optimiser(options.method)(obj_d, x[diffuse], max_iterations=options.max_iterations)
             iterations += res.iterations
             if obj_d.value(res.x) <= obj_d.value(x[diffuse]):
                 x = obj_d.full(res.x)
-            obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss)
+            obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
             res = optimiser(options.method)(obj_s, x[gloss], max_iterations=options.max_iterations)
             iterations += res.iterations
             if obj_s.value(res.x) <= obj_s.value(x[gloss]):
@@ -224,7 +235,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
                 break
             previous = total
         # Stage 4: joint refinement from the staged solution.
-        obj = RelativeError.build(both, scale=scale, template=x)
+        obj = RelativeError.build(both, scale=scale, template=x, error=options.error)
         res = optimiser(options.method)(obj, x, max_iterations=options.max_iterations)
         iterations += res.iterations
         if obj.value(res.x) <= obj.value(x):
@@ -243,7 +254,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
     errors = {}
     for name, s in (("S_d", s_d), ("S_s", s_s)):
         if s.size:
-            obj = RelativeError.build(s, scale=scale, template=scaled)
+            obj = RelativeError.build(s, scale=scale, template=scaled, error=options.error)
             errors[name] = _rms(obj, scaled)
     return IntensityFit(physical, errors, iterations, success, message)
 
@@ -255,13 +266,13 @@ def balanced(s_d: SampleSet, s_s: SampleSet) -> SampleSet:
     return SampleSet.concatenate(parts)
 
 
-def held_out_error(x: np.ndarray, s_d: SampleSet, s_s: SampleSet) -> float:
+def held_out_error(x: np.ndarray, s_d: SampleSet, s_s: SampleSet, *, error: str = DEFAULT_ERROR) -> float:
     """sqrt((E_d + E_s) / 2) of the physical parameters x on held-out samples."""
     parts = []
     for s in (s_d, s_s):
         if s.size:
             scale = float(np.median(s.intensity))
-            obj = RelativeError.build(s, scale=scale, template=scale_vector(x, scale))
+            obj = RelativeError.build(s, scale=scale, template=scale_vector(x, scale), error=error)
             parts.append(float(np.mean(obj.residuals(obj.template) ** 2)))
     return float(np.sqrt(np.mean(parts)))
 
@@ -281,16 +292,103 @@ def _subsample(s: SampleSet, limit: int, rng) -> SampleSet:
     return s.subset(np.sort(np.array([rng.choice(stratum) for stratum in strata])))
 
 
-def _failed(status: str, message: str, options: FitOptions, samples: Samples, warnings=()) -> FitResult:
+def _failed(status: str, message: str, options: FitOptions, samples: Samples, warnings=(), **extra) -> FitResult:
     return FitResult(
         success=False, status=status, message=message, brdf=None, lobe_count=0, lobe_errors={},
         colour=None, colour_errors={}, residuals={},
         sample_counts={"S_d": samples.diffuse.size, "S_s": samples.gloss.size}, iterations=0,
-        method=options.method, seed=options.seed, warnings=tuple(samples.warnings) + tuple(warnings),
+        method=options.method, seed=options.seed, warnings=tuple(samples.warnings) + tuple(warnings), **extra,
     )
 
 
-def _camera_outliers(x: np.ndarray, samples: Samples) -> list[tuple[str, float, float]]:
+@dataclass(frozen=True)
+class GlossSet:
+    """Where the gloss lobe's samples came from (``docs/fitting.md``, section 7)."""
+
+    diffuse: SampleSet  # S_d, less the samples moved to the gloss set
+    gloss: SampleSet
+    source: str  # "highlights", "edge-highlights" or "near-specular": the last source drawn on
+    counts: dict[str, int]  # samples from each source
+    confidence: str  # "high", "medium" or "low"
+    warning: str | None
+
+
+def gloss_set(samples: Samples) -> GlossSet:
+    """The gloss set, by source in turn until it is large enough.
+
+    1. patches of interior highlights (found and checked against the geometry): enough
+       when there are MIN_GLOSS_SAMPLES;
+    2. plus the patches near edge highlights (the mirror point within the margin or just
+       beyond the sample, cut to the part inside);
+    3. plus the S_d samples within NEAR_SPECULAR_RAD of the mirror direction (at least
+       the MIN_GLOSS_SAMPLES closest), moved out of S_d, when 1 and 2 hold fewer than
+       MIN_GLOSS_FIT_SAMPLES.
+
+    The confidence is "high" for 1 alone; "medium" when at least MIN_GLOSS_FIT_SAMPLES
+    gloss samples lie within GLOSS_PEAK_RAD of the peak; "low" otherwise (the gloss lobe
+    is then extrapolated from its flanks, and the result says so).
+    """
+    s_d, interior, edge = samples.diffuse, samples.gloss, samples.edge_gloss
+    counts = {"highlights": interior.size, "edge-highlights": 0, "near-specular": 0}
+    if interior.size >= MIN_GLOSS_SAMPLES:
+        return GlossSet(s_d, interior, "highlights", counts, "high", None)
+    gloss, source = interior, "highlights"
+    if edge.size:
+        gloss, source = SampleSet.concatenate([interior, edge]), "edge-highlights"
+        counts["edge-highlights"] = edge.size
+    if gloss.size < MIN_GLOSS_FIT_SAMPLES and s_d.size:
+        theta = s_d.theta_h
+        near = theta < NEAR_SPECULAR_RAD
+        if near.sum() < MIN_GLOSS_SAMPLES:
+            near = np.zeros(s_d.size, bool)
+            near[np.argsort(theta)[: min(MIN_GLOSS_SAMPLES, s_d.size // 10)]] = True
+        gloss, source = SampleSet.concatenate([gloss, s_d.subset(near)]), "near-specular"
+        counts["near-specular"] = int(near.sum())
+        s_d = s_d.subset(~near)
+    at_peak = int((gloss.theta_h <= GLOSS_PEAK_RAD).sum()) if gloss.size else 0
+    if at_peak >= MIN_GLOSS_FIT_SAMPLES:
+        confidence, warning = "medium", None
+    else:
+        closest = np.rad2deg(gloss.theta_h.min()) if gloss.size else float("nan")
+        confidence = "low"
+        warning = (f"gloss lobe extrapolated: {at_peak} gloss samples within {np.rad2deg(GLOSS_PEAK_RAD):.0f} "
+                   f"degrees of the mirror direction (closest {closest:.1f} degrees); its width and peak are "
+                   f"uncertain")
+    if source != "highlights" or interior.size < MIN_GLOSS_SAMPLES:
+        note = (f"few interior highlights ({interior.size} samples): gloss lobe fitted from {source} "
+                f"({', '.join(f'{k} {v}' for k, v in counts.items() if v)})")
+        warning = note if warning is None else f"{note}; {warning}"
+    return GlossSet(s_d, gloss, source, counts, confidence, warning)
+
+
+def _relative_rms(model: np.ndarray, s: SampleSet) -> float:
+    """Weighted RMS of (M - s) / M: the spread of the data about the model."""
+    if s.size == 0:
+        return float("nan")
+    r = paper_residual(model, s.intensity, 1e-3 * float(np.median(s.intensity)))[0]
+    return float(np.sqrt(np.sum(s.weight * r**2) / np.sum(s.weight)))
+
+
+def fit_quality(x: np.ndarray, train: SampleSet, test: SampleSet, everything: SampleSet) -> dict[str, float]:
+    """Held-out error of x against the data's own floor, and how much of the spread x explains.
+
+    ``held_out``: weighted relative RMS of S_d test samples about the model; ``floor``:
+    the same about the mean of each sample's direction cell over all of S_d (noise plus
+    sparkle, :func:`carpaint.fit.cells.data_floor`); ``excess``: sqrt(held_out^2 -
+    floor^2), what the model misses beyond the floor; ``explained``: 1 - held_out^2 /
+    constant^2, with ``constant`` the held-out error of the best constant BRDF.
+    """
+    model = CookTorrance.from_vector(x)(test.wi, test.wo)
+    held = _relative_rms(model, test)
+    stats = cell_statistics(everything.wi, everything.wo, everything.intensity, everything.weight)
+    floor = data_floor(stats, everything.weight)
+    constant = _relative_rms(np.full(test.size, np.average(train.intensity, weights=train.weight)), test)
+    excess = float(np.sqrt(max(held**2 - (floor if np.isfinite(floor) else 0.0) ** 2, 0.0)))
+    return {"held_out": held, "floor": floor, "excess": excess, "constant": constant,
+            "explained": float(1.0 - held**2 / constant**2) if constant > 0 else float("nan")}
+
+
+def _camera_outliers(x: np.ndarray, samples: Samples, error: str) -> list[tuple[str, float, float]]:
     """Cameras whose S_d error is far above their neighbours': likely mispositioned.
 
     A camera is compared with the median of its nearest cameras on the dome, not with all
@@ -299,7 +397,8 @@ def _camera_outliers(x: np.ndarray, samples: Samples) -> list[tuple[str, float, 
     """
     s_d = samples.diffuse
     scale = float(np.median(s_d.intensity))
-    obj = RelativeError.build(s_d, scale=scale, template=scale_vector(x, scale))
+    obj = RelativeError.build(s_d, scale=scale, template=scale_vector(x, scale),
+                              error="paper" if error_form(error).pooled else error)
     r2 = obj.residuals(obj.template) ** 2
     cams = np.unique(s_d.camera)
     if cams.size < CAMERA_NEIGHBOURS + 1:
@@ -318,10 +417,17 @@ def _camera_outliers(x: np.ndarray, samples: Samples) -> list[tuple[str, float, 
 
 def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
                 progress: Callable[[str], None] | None = None) -> FitResult:
-    """Fit f_hom (f_CT and chi) to extracted samples. Expected failures return a failed result."""
-    options = options.validate()
-    s_d_all, s_s_all = samples.diffuse, samples.gloss
-    warnings = []
+    """Fit f_hom (f_CT and chi) to extracted samples. Expected failures return a failed result.
+
+    The fit's small dense matrices (P <= 10 columns) run on one BLAS thread: on a shared
+    machine OpenBLAS's thread pool made each SVD ten times slower (``docs/fitting.md``).
+    """
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _fit_samples(samples, options.validate(), progress)
+
+
+def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
+    s_d_all = samples.diffuse
     if s_d_all.size == 0:
         return _failed("no-data", "no usable S_d samples: every image is empty or invalid", options, samples)
     peak = float(np.nanmax(s_d_all.rgb))
@@ -337,14 +443,11 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
         at = f" at {level:.6g}" if level is not None else ""
         return _failed("saturated", f"input is saturated: {clipped} of {images} images are clipped{at}; "
                                     f"re-measure with shorter exposures or merge HDR first", options, samples)
-    if s_s_all.size == 0:
-        return _failed("no-gloss", "no gloss samples: no image with the mirror direction in view has a "
-                                   "usable highlight, so the gloss lobe cannot be fitted", options, samples)
-    if s_s_all.size < MIN_GLOSS_FIT_SAMPLES:
-        return _failed("few-gloss", f"gloss lobe under-sampled: {s_s_all.size} S_s samples, at least "
-                                    f"{MIN_GLOSS_FIT_SAMPLES} are needed to fit its three parameters", options, samples)
-    if s_s_all.size < MIN_GLOSS_SAMPLES:
-        warnings.append(f"gloss lobe under-sampled: {s_s_all.size} samples (fewer than {MIN_GLOSS_SAMPLES})")
+    chosen_gloss = gloss_set(samples)
+    s_d_all, s_s_all = chosen_gloss.diffuse, chosen_gloss.gloss
+    warnings = [chosen_gloss.warning] if chosen_gloss.warning else []
+    gloss_fields = {"gloss_source": chosen_gloss.source, "gloss_samples": chosen_gloss.counts,
+                    "confidence": chosen_gloss.confidence}
     rng = np.random.default_rng(options.seed)
     hold_d = _split(s_d_all.size, options.holdout_fraction, rng)
     hold_s = _split(s_s_all.size, options.holdout_fraction, rng) if s_s_all.size >= 20 else np.zeros(
@@ -359,41 +462,58 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
             progress(f"fitting K = {k}")
         fits[k] = fit_intensity(train_d, train_s, k, options, rng,
                                 warm=fits[k - 1].x if k - 1 in fits else None)
-        errors[k] = held_out_error(fits[k].x, test_d, test_s)
+        errors[k] = held_out_error(fits[k].x, test_d, test_s, error=options.error)
         log.info("K=%d held-out error %.4f", k, errors[k])
     best = min(errors.values())
     limit = best * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
     chosen = min(k for k in choices if errors[k] <= limit)
     fit = fits[chosen]
     if samples.cameras_m is not None and not samples.details.get("outliers_removed"):
-        outliers = _camera_outliers(fit.x, samples)
+        outliers = _camera_outliers(fit.x, replace(samples, diffuse=s_d_all), options.error)
         if outliers:
             bad = [samples.camera_ids.index(c) for c, _, _ in outliers]
             notes = [f"camera {c}: S_d error {e:.0%} against at most {t:.0%} for its neighbours on the dome; its "
                      f"position is likely wrong, camera excluded" for c, e, t in outliers]
             for note in notes:
                 log.warning(note)
-            cleaned = replace(samples, diffuse=s_d_all.subset(~np.isin(s_d_all.camera, bad)),
-                              gloss=s_s_all.subset(~np.isin(s_s_all.camera, bad)),
+
+            def keep(s: SampleSet) -> SampleSet:
+                return s.subset(~np.isin(s.camera, bad))
+
+            cleaned = replace(samples, diffuse=keep(samples.diffuse), gloss=keep(samples.gloss),
+                              edge_gloss=keep(samples.edge_gloss),
                               warnings=tuple(samples.warnings) + tuple(notes),
                               excluded_cameras=tuple(samples.excluded_cameras) + tuple(c for c, _, _ in outliers),
                               details={**samples.details, "outliers_removed": True})
-            return fit_samples(cleaned, options, progress=progress)
+            return _fit_samples(cleaned, options, progress)
+    quality = fit_quality(fit.x, train_d, test_d, s_d_all)
+    counts = {"S_d": s_d_all.size, "S_s": s_s_all.size}
+    if quality["explained"] < NOISE_MAX_EXPLAINED and quality["floor"] > NOISE_MIN_FLOOR:
+        return _failed("noise", f"the data do not depend on direction: the model explains "
+                                f"{max(quality['explained'], 0.0):.0%} of their spread about a constant while "
+                                f"samples at one direction spread by {quality['floor']:.0%}; this is noise or "
+                                f"inconsistent geometry, not a paint", options, samples, warnings,
+                       quality=quality, **gloss_fields)
     both = SampleSet.concatenate([s_d_all, s_s_all])
     holdout = np.concatenate([hold_d, hold_s])
     colour = colour_table.choose(both.wi, both.wo, both.rgb, holdout=holdout, prefer=options.colour)
     success, status, message = True, "ok", f"fitted K = {chosen}: {fit.message}"
-    if errors[chosen] > MAX_HELD_OUT_ERROR:
+    missed = (f"held-out error {quality['held_out']:.0%} against a floor of {quality['floor']:.0%} from noise "
+              f"and sparkle ({quality['excess']:.0%} beyond it")
+    if quality["excess"] > MAX_EXCESS_ERROR:
         success, status = False, "poor-fit"
-        message = (f"model does not explain the data: held-out error {errors[chosen]:.0%} "
-                   f"(limit {MAX_HELD_OUT_ERROR:.0%}); check for saturation, noise or calibration")
+        message = (f"model does not explain the data: {missed}, limit {MAX_EXCESS_ERROR:.0%}); check for "
+                   f"saturation, noise or calibration")
+    elif quality["excess"] > WARN_EXCESS_ERROR:
+        warnings.append(f"the model misses the data: {missed}): the paint is outside the model family there")
     return FitResult(
         success=success, status=status, message=message,
         brdf=CookTorrance.from_vector(fit.x), lobe_count=chosen, lobe_errors=errors,
         colour=colour.table, colour_errors=colour.errors, residuals=fit.train_error,
-        sample_counts={"S_d": s_d_all.size, "S_s": s_s_all.size}, iterations=sum(f.iterations for f in fits.values()),
+        sample_counts=counts, iterations=sum(f.iterations for f in fits.values()),
         method=options.method, seed=options.seed,
         warnings=tuple(samples.warnings) + tuple(warnings),
-        details={"strategy": options.strategy, "colour_choice": colour.reason,
+        details={"strategy": options.strategy, "error": options.error, "colour_choice": colour.reason,
                  "excluded_cameras": list(samples.excluded_cameras)},
+        quality=quality, **gloss_fields,
     )

@@ -5,8 +5,9 @@ console script is installed. Errors must be one line on stderr and exit status 2
 never a traceback (DESIGN.md "Command line").
 
 The end-to-end bundle has 40 cameras: on the default dome fewer than 38 cameras put no
-reflection point on the sample (each camera's own flash sees it at the sample's edge
-at best), so a smaller bundle has no S_s and its fit fails with "no-gloss" (tested too).
+reflection point well inside the sample (each camera's own flash sees it at the sample's
+edge at best); a smaller bundle still fits, its gloss lobe from edge highlights or
+near-specular samples, and says so (tested too).
 """
 
 from __future__ import annotations
@@ -110,13 +111,31 @@ class TestEndToEnd:
         expected = FitResult.load(pipeline["fit"]).f_hom(dirs[:, 0], dirs[:, 1])
         np.testing.assert_allclose(values, expected, rtol=1e-12)
 
-    def test_too_few_cameras_fail_the_fit_by_name(self, tmp_path, capsys):
+    def test_a_sparse_dome_fits_and_says_where_its_gloss_came_from(self, tmp_path, capsys):
         bundle, fit = tmp_path / "bundle", tmp_path / "FIT.json"
         assert cli.main(["synth", "solid-1-lobe", "-o", str(bundle), "--cameras", "20", *SMALL]) == 0
         capsys.readouterr()
+        assert cli.main(["fit", str(bundle), "-o", str(fit)]) == 0
+        out = capsys.readouterr().out
+        result = FitResult.load(fit)
+        assert result.success and result.gloss_source != "highlights"
+        assert f"gloss: from {result.gloss_source}" in out and f"confidence {result.confidence}" in out
+
+    def test_a_refused_fit_is_written_and_cannot_be_evaluated(self, tmp_path, capsys):
+        from carpaint import synth
+        from carpaint.bundle import BundleWriter
+
+        bundle, fit = tmp_path / "bundle", tmp_path / "FIT.json"
+        dome = synth.dome(12)
+        writer = BundleWriter(bundle, size_m=(0.1, 0.1), resolution=(8, 8), camera_ids=dome.camera_ids,
+                              cameras_m=dome.cameras_m, light_ids=dome.light_ids, lights_m=dome.lights_m)
+        for camera in dome.camera_ids:
+            for light in dome.light_ids:
+                writer.add(camera, light, np.zeros((8, 8, 3)))
+        writer.close()
         assert cli.main(["fit", str(bundle), "-o", str(fit)]) == 1
         out = capsys.readouterr().out
-        assert out.startswith("fit: FAILED (no-gloss)")
+        assert out.startswith("fit: FAILED (black)")
         assert not FitResult.load(fit).success  # still written: the record of the failure
         # ...and evaluating a failed fit is a clear error.
         code = cli.main(["eval", str(fit), str(save_dirs(tmp_path / "d.npy", unit_dirs(5))), "-o",

@@ -12,7 +12,7 @@ from carpaint.brdf import CookTorrance
 from carpaint.extract import Samples, SampleSet
 from carpaint.fit import FIT_METHODS, FitOptions, FitResult, fit_samples
 from carpaint.fit.floor import dense_truth_samples, model_floor
-from carpaint.fit.objective import PENALTY, RelativeError, plausible
+from carpaint.fit.objective import ERRORS, PENALTY, RelativeError, plausible
 from carpaint.fit.staged import fit_intensity
 from carpaint.frame import uniform_cap_directions
 from carpaint.virtual_paint import preset
@@ -29,10 +29,12 @@ def _random_samples(x: np.ndarray, count: int = 3000, seed: int = 0) -> SampleSe
                      rng.uniform(1, 16, count))
 
 
-def test_gradient_matches_finite_differences():
+@pytest.mark.parametrize("error", sorted(ERRORS))
+def test_gradient_matches_finite_differences(error):
     x = np.array([0.1, 0.5, 0.3, 0.2, 1.0, 0.06, 0.05])
     samples = _random_samples(x)
-    objective = RelativeError.build(samples, scale=1.0, template=x * [1.3, 0.7, 1.2, 0.8, 1.1, 1.3, 0.9])
+    objective = RelativeError.build(samples, scale=1.0, template=x * [1.3, 0.7, 1.2, 0.8, 1.1, 1.3, 0.9],
+                                    error=error)
     x0 = objective.template.copy()
     value, gradient = objective.value_and_gradient(x0)
     numeric = np.empty_like(x0)
@@ -44,6 +46,49 @@ def test_gradient_matches_finite_differences():
         numeric[n] = (objective.value(up) - objective.value(down)) / (2 * step)
     assert value == pytest.approx(objective.value(x0))
     np.testing.assert_allclose(gradient, numeric, rtol=1e-4, atol=1e-9)
+
+
+def _glinting_patch(count: int = 4000, seed: int = 0) -> SampleSet:
+    """One direction, many texels: a dim base and rare, heavy-tailed flake glints (CV > 1)."""
+    rng = np.random.default_rng(seed)
+    base = 0.02 * (1 + 0.02 * rng.standard_normal(count))
+    glint = np.where(rng.random(count) < 0.08, 0.15 * (rng.pareto(2.5, count) + 1), 0.0)
+    value = base + glint
+    wi = np.tile([0.3, 0.1, np.sqrt(1 - 0.1)], (count, 1))
+    wo = np.tile([-0.5, 0.2, np.sqrt(1 - 0.29)], (count, 1))
+    return SampleSet(wi, wo, np.repeat(value[:, None], 3, axis=1), np.zeros(count, int), np.arange(count),
+                     rng.choice([4.0, 16.0, 64.0], count))
+
+
+def _constant_minimiser(samples: SampleSet, error: str) -> float:
+    """argmin over a constant BRDF M (kd alone) of the fit error on ``samples``."""
+    from scipy.optimize import minimize_scalar
+
+    scale = float(np.median(samples.intensity))
+    objective = RelativeError.build(samples, scale=scale, template=np.array([1.0]), error=error)
+    best = minimize_scalar(lambda kd: objective.value(np.array([kd])), bounds=(1e-6, 100.0), method="bounded",
+                           options={"xatol": 1e-9})
+    return best.x / np.pi * scale
+
+
+@pytest.mark.parametrize("error", ["gamma", "log-mean", "cell-variance"])
+def test_minimiser_on_a_heavy_tailed_patch_is_its_mean(error):
+    """The homogeneous BRDF is the spatial mean: the error's minimiser must be it, glints and all."""
+    samples = _glinting_patch()
+    mean = np.average(samples.intensity, weights=samples.weight)
+    cv = np.sqrt(np.average((samples.intensity - mean) ** 2, weights=samples.weight)) / mean
+    assert cv > 1.0  # sparkle-dominated, as in the issue
+    assert _constant_minimiser(samples, error) == pytest.approx(mean, rel=0.02)
+
+
+def test_the_papers_error_is_biased_by_one_plus_cv_squared():
+    """The diagnosis of issue 11: (M - s) / (M + eps) is minimised at E[s^2] / E[s]."""
+    samples = _glinting_patch()
+    w, s = samples.weight, samples.intensity
+    mean = np.average(s, weights=w)
+    expected = np.average(s**2, weights=w) / mean
+    assert expected > 1.9 * mean
+    assert _constant_minimiser(samples, "paper") == pytest.approx(expected, rel=0.02)
 
 
 def test_penalty_marks_implausible_parameters():

@@ -79,10 +79,10 @@ def test_very_few_gloss_samples(clean, kept):
     result = fit_samples(extract.Samples(samples.diffuse, gloss, camera_ids=samples.camera_ids,
                                          cameras_m=samples.cameras_m))
     _check(result, preset("solid-3-lobe"), cause="gloss")
-    if kept < 12:
-        assert not result.success
-    elif result.success:
-        assert any("under-sampled" in w for w in result.warnings)
+    assert result.success, result.message  # the gloss set falls back, it does not refuse
+    assert result.gloss_source == ("near-specular" if kept < 12 else "highlights")
+    assert result.confidence != "high"
+    assert any("few interior highlights" in w for w in result.warnings), result.warnings
 
 
 def test_strong_noise(make_samples):

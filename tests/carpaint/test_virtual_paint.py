@@ -268,3 +268,45 @@ class TestTexture:
         wo = np.broadcast_to(direction(20.0, 180.0), (height, width, 3))
         values = silver_texture.brdf(wi, wo)
         assert np.std(values[..., 0]) > 0.05 * np.mean(values[..., 0])
+
+
+# --------------------------------------------------------------------------- out-of-family lobes
+
+
+class TestGGXLobe:
+    """The GGX lobe outside the model family: normalised as the family's Beckmann, reciprocal."""
+
+    def test_distribution_is_normalised_as_the_familys(self):
+        from carpaint.virtual_paint import GGXLobe
+
+        # D cos(theta_h) integrates to pi over the hemisphere of h (AxF: Beckmann without 1/pi).
+        theta = np.linspace(0, np.pi / 2, 200001)
+        for alpha in (0.05, 0.2, 0.5):
+            lobe = GGXLobe(1.0, alpha, 1.0)
+            tan2 = np.tan(theta[:-1]) ** 2
+            d = alpha**2 / (np.cos(theta[:-1]) ** 4 * (alpha**2 + tan2) ** 2)
+            integral = np.trapezoid(np.append(d * np.cos(theta[:-1]) * np.sin(theta[:-1]), 0.0), theta) * 2 * np.pi
+            assert integral == pytest.approx(np.pi, rel=1e-3)
+            wi, wo = direction(30.0, 0.0), direction(30.0, 180.0)  # mirror pair: theta_h = 0
+            geometry = 1.0 / (np.pi * np.cos(np.deg2rad(30.0)) ** 2)  # G = 1, F = 1
+            assert lobe(wi, wo) == pytest.approx(geometry / alpha**2, rel=1e-9)
+
+    @given(st.floats(0, 80), st.floats(0, 360), st.floats(0, 80), st.floats(0, 360))
+    def test_reciprocal_and_zero_below_the_horizon(self, ti, pi_, to, po):
+        from carpaint.virtual_paint import GGXLobe
+
+        lobe = GGXLobe(0.7, 0.1, 0.05)
+        wi, wo = direction(ti, pi_), direction(to, po)
+        assert lobe(wi, wo) == pytest.approx(lobe(wo, wi), rel=1e-9, abs=1e-12)
+        below = wo * np.array([1, 1, -1])
+        assert lobe(wi, below) == 0.0
+
+    def test_adds_to_the_homogeneous_part(self):
+        from carpaint.brdf import CookTorrance
+        from carpaint.virtual_paint import GGXLobe
+
+        lobe = GGXLobe(0.5, 0.08, 0.04)
+        paint = VirtualPaint("ggx", CookTorrance(0.03, ()), extra_lobes=(lobe,))
+        wi, wo = direction(20.0, 0.0), direction(25.0, 170.0)
+        assert paint.intensity_brdf(wi, wo) == pytest.approx(0.03 / np.pi + lobe(wi, wo), rel=1e-12)
+        np.testing.assert_allclose(paint.mean_brdf(wi, wo).mean(), paint.intensity_brdf(wi, wo), rtol=1e-12)
