@@ -10,8 +10,14 @@ against wall time, one point per configuration, the Pareto front marked, the def
 configuration circled). ``--memory`` also measures the peak memory of extraction on a
 151 x 151-image bundle at 64 x 64 px (rendered first: a few minutes, ~0.5 GB on disk).
 
-Targets (issue 2): extraction plus a K = 3 fit under 2 s; the default configuration on
-the Pareto front; extraction peak memory under 1 GB.
+The full-dome row (issue 11; ``--full-dome-only`` runs it alone): a 151 x 151-image
+bundle at 32 x 32 px read, extracted and fitted in one fresh process, with the time to
+only read its images measured in the same process, and the 1-minute load average
+around it (the machine is shared: the ratio to the read time is the robust figure).
+
+Targets: extraction plus a K = 3 fit under 2 s (issue 2); the default configuration on
+the Pareto front; extraction peak memory under 1 GB; the full dome extracted and fitted
+in under 15 s and at most 3 x the time to read it (issue 11).
 """
 
 from __future__ import annotations
@@ -80,15 +86,87 @@ def extraction_memory(root: Path, workdir: Path) -> dict:
             "all_images_as_float32_mb": images * 64 * 64 * 3 * 4 / 2**20}
 
 
+FULL_DOME_CODE = """
+import json, os, resource, sys, time
+from carpaint import bundle, extract
+from carpaint.fit import fit_samples
+root = sys.argv[1]
+load = os.getloadavg()[0]
+b = bundle.open_bundle(root)
+t = time.perf_counter()
+for _ in b.iter_images():
+    pass
+read_s = time.perf_counter() - t
+t = time.perf_counter()
+for _ in b.iter_images(threads=extract.READ_THREADS):
+    pass
+read_threaded_s = time.perf_counter() - t
+t = time.perf_counter()
+samples = extract.extract(b)
+extract_s = time.perf_counter() - t
+t = time.perf_counter()
+result = fit_samples(samples)
+fit_s = time.perf_counter() - t
+print(json.dumps({"read_s": read_s, "read_threaded_s": read_threaded_s, "extract_s": extract_s, "fit_s": fit_s,
+                  "total_s": extract_s + fit_s, "status": result.status, "K": result.lobe_count,
+                  "samples": {"S_d": samples.diffuse.size, "S_s": samples.gloss.size},
+                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  "load_1min": [load, os.getloadavg()[0]]}))
+"""
+
+
+def full_dome(root: Path, workdir: Path, repeats: int) -> dict:
+    """The full-dome row: 151 x 151 images at 32 x 32, read, extracted and fitted in one fresh process.
+
+    Reading alone is timed first in the same process, both as the reader streams by
+    default and as extraction reads (ahead on ``extract.READ_THREADS`` threads); the
+    ratio is (extract + fit) / the faster of the two, so reading ahead cannot flatter it.
+    """
+    bundle_dir = workdir / "dome151-32"
+    if not (bundle_dir / "manifest.json").exists():
+        start = time.perf_counter()
+        synth.synthesize(preset("silver-metallic"), bundle_dir, geometry=synth.dome(151), resolution=(32, 32),
+                         noise=0.02, seed=1)
+        print(f"rendered 151 x 151 x 32 x 32 bundle in {time.perf_counter() - start:.0f} s", flush=True)
+    runs = []
+    for _ in range(repeats):
+        out = subprocess.run([sys.executable, "-c", FULL_DOME_CODE, str(bundle_dir)], capture_output=True, text=True,
+                             check=True, cwd=root)
+        run = json.loads(out.stdout.strip().splitlines()[-1])
+        run["ratio_to_read"] = run["total_s"] / min(run["read_s"], run["read_threaded_s"])
+        runs.append(run)
+        print(f"full dome: read {run['read_s']:.2f} s (ahead: {run['read_threaded_s']:.2f} s), extract "
+              f"{run['extract_s']:.2f} s, fit {run['fit_s']:.2f} s, total {run['total_s']:.2f} s = "
+              f"{run['ratio_to_read']:.2f} x read; peak RSS {run['peak_rss_mb']:.0f} MB; load {run['load_1min']}",
+              flush=True)
+    best = min(runs, key=lambda r: r["ratio_to_read"])
+    median = sorted(runs, key=lambda r: r["total_s"])[len(runs) // 2]
+    return {"images": 151 * 151, "resolution": [32, 32], "paint": "silver-metallic", "noise": 0.02, "runs": runs,
+            "median_total_s": median["total_s"], "median_ratio_to_read": float(np.median([r["ratio_to_read"]
+                                                                                          for r in runs])),
+            "best_ratio_to_read": best["ratio_to_read"],
+            "targets": {"total_s": 15.0, "ratio_to_read": 3.0}}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--memory", action="store_true", help="also measure extraction memory at full scale")
     parser.add_argument("--workdir", default=None, help="where bundles are rendered (default: a temp dir)")
+    parser.add_argument("--full-dome-only", action="store_true",
+                        help="only the full-dome row (151 x 151 at 32 x 32), merged into an existing fit.json")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of the full-dome row")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     workdir = Path(args.workdir or tempfile.mkdtemp(prefix="paintlab-bench-"))
+    if args.full_dome_only:
+        path = out / "fit.json"
+        summary = json.loads(path.read_text()) if path.exists() else {}
+        summary["full_dome_151x151_32px"] = full_dome(Path.cwd(), workdir, args.repeats)
+        path.write_text(json.dumps(summary, indent=1))
+        print(f"wrote the full-dome row into {path}")
+        return 0
     rng = np.random.default_rng(12345)
     cap = np.deg2rad(70.0)
     wi = frame.uniform_cap_directions(rng, 20000, max_theta_rad=cap)
@@ -149,6 +227,7 @@ def main() -> int:
         "default_method_K3_extract_plus_fit_s": k3["seconds"],
         "configurations": records,
     }
+    summary["full_dome_151x151_32px"] = full_dome(Path.cwd(), workdir, args.repeats)
     if args.memory:
         summary["extraction_memory_151x151_64px"] = extraction_memory(Path.cwd(), workdir)
         print(json.dumps(summary["extraction_memory_151x151_64px"], indent=1), flush=True)

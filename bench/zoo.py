@@ -12,7 +12,7 @@ f_hom over 20,000 direction pairs uniform over the 70-degree cap, as the tests):
 
 * **fit**: ``paintlab fit``'s defaults (extract, then ``fit_samples``);
 * **oracle**: the model family's best fit to the exact mean BRDF at dense directions
-  (:func:`carpaint.fit.floor.model_floor`, 12 starts, the better of two errors);
+  (:func:`carpaint.fit.floor.model_floor`, then refined by TRF on the compared metric);
 * **naive**: a deliberately naive pipeline written here: a 4 x 4 box filter over every
   whole image, TRF on log intensity, no gloss set, K by held-out error.
 
@@ -138,6 +138,9 @@ def draw_cases(count: int = 32, seed: int = 11) -> list[Case]:
         elif kind_ggx == "broad":
             extra = (GGXLobe(*broad.pop()),)
         kd = 0.0 if r.random() < 0.15 else r.uniform(0.0, 0.1)
+        if kd == 0.0:  # no diffuse term: the flop is a broad GGX lobe's tail (never 0, unlike Beckmann's)
+            extra = extra + (GGXLobe(r.uniform(0.1, 0.3), r.uniform(0.3, 0.5), r.uniform(0.05, 0.3)),)
+            kind_ggx = "flop" if kind_ggx == "none" else f"{kind_ggx}+flop"
         base = CookTorrance(kd, tuple(broad) + ((gloss,) if gloss else ())).sorted()
         layer = None
         if flakes[i] != "none":
@@ -206,23 +209,62 @@ def naive_fit(b: bundle.Bundle, *, seed: int = 0):
     return (lambda wi, wo: table(wi, wo) * model(wi, wo)[..., None]), best[2]
 
 
+ORACLE_VERSION = 2  # cached cases with another version get their oracle recomputed
+ORACLE_ERRORS = ("sample-floor",)
+ORACLE_STARTS = 4
+
+
 def oracle(paint: VirtualPaint, wi, wo, truth) -> tuple[float, dict]:
-    """The family's best fit to the exact mean BRDF: the better of two errors, 12 starts, K = 3."""
+    """The family's best fit to the exact mean BRDF, in the metric of the comparison.
+
+    ``model_floor`` (ORACLE_STARTS starts, K by held-out error) gives a start and the
+    colour table; each start is then refined by TRF on exactly what is compared, the
+    relative error of f_CT against the true intensity at 20,000 other uniform pairs
+    (``model_floor`` weighs its near-mirror pairs as much as the uniform ones, so alone
+    it is not the family's best in this metric: it lost to the naive pipeline on z00).
+    """
+    from scipy.optimize import least_squares
+
+    from carpaint import brdf
+    from carpaint.fit.objective import lower_bounds, upper_bounds
+
+    rng = np.random.default_rng(777)
+    cap = np.deg2rad(70.0)
+    fit_wi = frame.uniform_cap_directions(rng, 20000, max_theta_rad=cap)
+    fit_wo = frame.uniform_cap_directions(rng, 20000, max_theta_rad=cap)
+    target = paint.mean_brdf(fit_wi, fit_wo).mean(axis=-1)
+    geometry = brdf.Geometry.of(fit_wi, fit_wo)
     best = None
-    for error in ("sample-floor", "gamma"):
-        result = model_floor(paint, starts=12, error=error)
-        e = relative_rms(result.f_hom(wi, wo), truth) if result.brdf is not None else float("inf")
-        if best is None or e < best[0]:
-            best = (e, {"error": error, "brdf": result.brdf.to_json() if result.brdf else None})
-    return best
+    for error in ORACLE_ERRORS:
+        result = model_floor(paint, starts=ORACLE_STARTS, error=error)
+        if result.brdf is None:
+            continue
+        candidates = [("model_floor", result.brdf.vector)]
+        x0 = result.brdf.vector
+        lo, hi = lower_bounds(x0.size), upper_bounds(x0.size)
+        refined = least_squares(lambda x: (brdf.evaluate(x, None, None, geometry=geometry) - target) / target,
+                                np.clip(x0, lo, hi), bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=400,
+                                jac=lambda x: brdf.evaluate_with_jacobian(x, geometry=geometry)[1] / target[:, None])
+        candidates.append(("refined", refined.x))
+        for how, x in candidates:
+            model = CookTorrance.from_vector(x)
+            e = relative_rms(result.colour(wi, wo) * model(wi, wo)[..., None], truth)
+            if best is None or e < best[0]:
+                best = (e, {"error": error, "how": how, "brdf": model.to_json(), "version": ORACLE_VERSION})
+    return best if best is not None else (float("inf"), {"version": ORACLE_VERSION})
 
 
-def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool) -> dict:
+def evaluation(case: Case):
+    """The 20,000 direction pairs every error is measured at (uniform on the 70-degree cap), and the truth there."""
     rng = np.random.default_rng(12345)
     cap = np.deg2rad(70.0)
     wi = frame.uniform_cap_directions(rng, 20000, max_theta_rad=cap)
     wo = frame.uniform_cap_directions(rng, 20000, max_theta_rad=cap)
-    truth = case.paint.mean_brdf(wi, wo)
+    return wi, wo, case.paint.mean_brdf(wi, wo)
+
+
+def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool) -> dict:
+    wi, wo, truth = evaluation(case)
     root = workdir / case.name
     t0 = time.perf_counter()
     if not (root / "manifest.json").exists():
@@ -338,9 +380,9 @@ def render_doc(data: dict) -> str:
         f"`bench/zoo.py` draws {s['cases']} virtual paints and domes from fixed seeds (seed {data['seed']}) and",
         "fits each as `paintlab fit` would; errors are relative RMS of f_hom against the paint's true mean",
         "BRDF over 20,000 direction pairs uniform on the 70-degree cap. The **oracle** is the model family's",
-        "best fit to the exact mean BRDF at dense directions (12 starts); the **naive** baseline boxes every",
-        "whole image 4 x 4, fits log intensity by TRF and has no gloss set. The bar: fit <= 1.3 x oracle +",
-        "0.02 and fit <= naive. Regenerate with `.venv/bin/python bench/zoo.py` "
+        "best fit to the exact mean BRDF at dense directions (refined on the compared metric); the **naive**",
+        "baseline boxes every whole image 4 x 4, fits log intensity by TRF and has no gloss set. The bar: fit <=",
+        "1.3 x oracle + 0.02 and fit <= naive. Regenerate with `.venv/bin/python bench/zoo.py` "
         f"({data['seconds'] / 60:.0f} min on this 2-core machine, load {data['load']}).",
         "",
         f"**{s['within_bar']} of {s['cases']} cases within the bar**; fit/oracle median {s['median_ratio']:.2f}, "
@@ -407,6 +449,10 @@ def main() -> int:
         cached = workdir / "results" / f"{case.name}.json"
         if cached.exists() and not args.fresh:
             result = json.loads(cached.read_text())
+            if result.get("oracle_fit", {}).get("version") != ORACLE_VERSION:
+                result["oracle"], result["oracle_fit"] = oracle(case.paint, *evaluation(case))
+                result = judge(result)
+                cached.write_text(json.dumps(result, indent=1, default=float))
         else:
             loads.append(os.getloadavg()[0])
             result = run_case(case, workdir, quick=args.quick, keep=args.keep)

@@ -13,8 +13,11 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 from pathlib import Path
 
 import numpy as np
@@ -77,9 +80,30 @@ class Bundle:
             raise BundleError(f"{path}: every pixel is NaN (no valid data in this image)")
         return rgb
 
-    def iter_images(self) -> Iterator[tuple[ImageRef, np.ndarray]]:
-        for ref in self.images:
-            yield ref, self.read_image(ref)
+    def iter_images(self, *, threads: int = 1, ahead: int = 64) -> Iterator[tuple[ImageRef, np.ndarray]]:
+        """The images in manifest order, one at a time.
+
+        With ``threads`` > 1, up to ``ahead`` images are decoded ahead on that many threads
+        (OpenEXR releases the GIL while it decodes), so memory stays bounded by ``ahead``
+        images whatever the bundle's size.
+        """
+        if threads <= 1:
+            for ref in self.images:
+                yield ref, self.read_image(ref)
+            return
+        refs = iter(self.images)
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            pending = deque((ref, pool.submit(self.read_image, ref)) for ref in islice(refs, ahead))
+            try:
+                while pending:
+                    ref, future = pending.popleft()
+                    following = next(refs, None)
+                    if following is not None:
+                        pending.append((following, pool.submit(self.read_image, following)))
+                    yield ref, future.result()
+            finally:
+                for _, future in pending:
+                    future.cancel()
 
 
 def _fail(where: Path | str, what: str) -> BundleError:

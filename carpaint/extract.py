@@ -102,6 +102,10 @@ class PatchRule:
     def base_patch(self, width: int) -> int:
         return max(2, width // self.blocks_per_side)
 
+    def smallest_patch(self, width: int) -> int:
+        """2 px, or 1 px for a coarse rectification (under 16 px a side: a texel is 6 mm or more)."""
+        return 2 if width >= 16 else 1
+
     def level(self, theta_h_rad: np.ndarray) -> np.ndarray:
         deg = np.rad2deg(theta_h_rad)
         return sum((deg < t).astype(int) for t in self.halve_below_deg)
@@ -115,7 +119,7 @@ class HighlightRule:
     tolerance: float = 0.5  # flood fill keeps pixels >= tolerance * seed value
     min_area_fraction: float = 0.004  # area threshold, as a fraction of the image
     min_area_px: int = 4
-    patch_px: int = 4
+    patch_px: int = 4  # S_s patch side, and at most 1/8 of the image side (see ``patch``)
     # Calibration: allowed highlight-to-prediction distance, the larger of a fixed
     # number of pixels and a fraction of the highlight's radius (a broad lobe's peak is
     # shifted by the cosine and Fresnel factors and the diffuse background).
@@ -128,6 +132,12 @@ class HighlightRule:
     # the peak may be cut off). The fit uses them only where interior highlights are few.
     edge_reach_fraction: float = 0.25
     edge_window_fraction: float = 0.35
+
+    def patch(self, width: int) -> int:
+        """S_s patch side for an image ``width`` px wide: ``patch_px``, but no more than 1/8 of
+        the side (at 8 px a 4 px patch would average half a narrow gloss highlight into one
+        sample, widening the fitted lobe twofold)."""
+        return max(1, min(self.patch_px, width // 8))
 
 
 @dataclass(frozen=True)
@@ -159,6 +169,7 @@ class Samples:
 CLIP_MIN_FRACTION = 0.003
 CLIP_MIN_PIXELS = 4
 EXTRACT_BATCH = 64  # images box-filtered together: bounded memory, less per-image overhead
+READ_THREADS = 2  # images decoded ahead while a batch is processed
 SATURATION_MIN_IMAGES = 3  # images sharing one exact top value before it is called a saturation level
 SATURATION_MIN_FRACTION = 0.05
 
@@ -224,20 +235,6 @@ def _patch_means(image: np.ndarray, patch: int, min_valid: float = 0.5):
     return means, ok
 
 
-def _patch_means_in_blocks(blocks: np.ndarray, factor: int, patch: int, min_valid: float = 0.5):
-    """Patch means and validity for blocks (B, bh, s, bw, s, 3), s = factor * patch.
-
-    Returns means (B, bh, factor, bw, factor, 3) and ok (B, bh, factor, bw, factor).
-    """
-    b, bh, _, bw, _, _ = blocks.shape
-    sub = blocks.reshape(b, bh, factor, patch, bw, factor, patch, 3)
-    valid = ~np.isnan(sub).any(axis=-1)
-    count = valid.sum(axis=(3, 6))
-    total = np.where(valid[..., None], sub, 0.0).sum(axis=(3, 6))
-    ok = count >= min_valid * patch * patch
-    return total / np.maximum(count, 1)[..., None], ok
-
-
 def _plane_to_pixel(point_m: np.ndarray, size_m, resolution) -> tuple[float, float]:
     """Continuous (column, row) pixel coordinates of a point on the sample plane."""
     (sx, sy), (width, height) = size_m, resolution
@@ -261,8 +258,11 @@ def mirror_point(light_m: np.ndarray, camera_m: np.ndarray) -> np.ndarray:
 
 
 def diffuse_samples(bundle: Bundle, refs: list[ImageRef], indices: np.ndarray, images: np.ndarray,
-                    rule: PatchRule) -> SampleSet:
-    """S_d samples of a batch of images (B, H, W, 3) (adaptive box filter), vectorised over the batch."""
+                    rule: PatchRule, *, any_invalid: bool | None = None) -> SampleSet:
+    """S_d samples of a batch of images (B, H, W, 3) (adaptive box filter), vectorised over the batch.
+
+    ``any_invalid``: whether any pixel may be NaN (found out here when None).
+    """
     width, height = bundle.resolution
     base = rule.base_patch(width)
     lights_m = bundle.lights_m[[r.light_index for r in refs]]
@@ -275,20 +275,33 @@ def diffuse_samples(bundle: Bundle, refs: list[ImageRef], indices: np.ndarray, i
     wi_b, wo_b = directions_from_points(lights_m[:, None, None], cameras_m[:, None, None], centres[None])
     block_level = rule.level(half_diff(wi_b, wo_b)[0])  # (B, bh, bw)
     blocks = images[:, : bh * base, : bw * base].reshape(len(refs), bh, base, bw, base, 3)
+    if any_invalid is None:
+        any_invalid = bool(np.isnan(images).any())
     parts = []
     for level in range(len(rule.halve_below_deg) + 1):
-        patch = max(2, base >> level)
-        if not (block_level == level).any():
+        patch = max(rule.smallest_patch(width), base >> level)
+        b, block_row, block_col = np.nonzero(block_level == level)
+        if b.size == 0:
             continue
         # Tile each base block from its own corner, so a patch never leaves its block
         # and no pixel is averaged twice; where patch does not divide base (base 5 or
         # 175, say) the block's last base % patch rows and columns are left out.
         factor = base // patch
-        means, ok = _patch_means_in_blocks(blocks[:, :, : factor * patch, :, : factor * patch], factor, patch)
-        b, block_row, sub_row, block_col, sub_col = np.nonzero((block_level == level)[:, :, None, :, None] & ok)
+        chosen = blocks[b, block_row, : factor * patch, block_col, : factor * patch]  # (n, fp, fp, 3)
+        sub = chosen.reshape(b.size, factor, patch, factor, patch, 3)
+        if any_invalid:
+            valid = ~np.isnan(sub).any(axis=-1)
+            count = valid.sum(axis=(2, 4))
+            means = np.where(valid[..., None], sub, 0.0).sum(axis=(2, 4)) / np.maximum(count, 1)[..., None]
+            ok = count >= 0.5 * patch * patch
+        else:
+            means = sub.sum(axis=(2, 4), dtype=np.float64) / (patch * patch)
+            ok = np.ones(means.shape[:3], bool)
+        n, sub_row, sub_col = np.nonzero(ok)
+        b, block_row, block_col = b[n], block_row[n], block_col[n]
         rows = block_row * base + sub_row * patch
         cols = block_col * base + sub_col * patch
-        parts.append((b, means[b, block_row, sub_row, block_col, sub_col], np.full(b.size, float(patch * patch)),
+        parts.append((b, means[n, sub_row, sub_col], np.full(b.size, float(patch * patch)),
                       _pixel_to_plane(cols + (patch - 1) / 2, rows + (patch - 1) / 2, bundle.size_m,
                                       bundle.resolution)))
     if not parts:
@@ -373,7 +386,7 @@ def edge_gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: n
     rx, ry = rule.edge_reach_fraction * width, rule.edge_reach_fraction * height
     if not (-rx <= col <= width - 1 + rx and -ry <= row <= height - 1 + ry):
         return SampleSet.empty()
-    p = rule.patch_px
+    p = rule.patch(width)
     means, ok = _patch_means(image, p)
     centre_col = np.arange(means.shape[1]) * p + (p - 1) / 2
     centre_row = np.arange(means.shape[0]) * p + (p - 1) / 2
@@ -411,7 +424,7 @@ def _highlight_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: n
     if offset > max(rule.max_offset_px, rule.max_offset_radius_fraction * radius_px):
         return SampleSet.empty(), check(found, offset, False,
                                         f"highlight {offset:.1f} px from the predicted reflection point")
-    p = rule.patch_px
+    p = rule.patch(width)
     rr, cc = np.nonzero(region)
     r0, r1 = max(0, rr.min() - p), min(height, rr.max() + 1 + p)
     c0, c1 = max(0, cc.min() - p), min(width, cc.max() + 1 + p)
@@ -429,39 +442,102 @@ def _highlight_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: n
     return samples, check(found, offset, True, "")
 
 
+def _batch_tops(images: np.ndarray, any_invalid: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per image and channel of a batch (B, H, W, 3): the top value and how many pixels hold it."""
+    if any_invalid:
+        with np.errstate(invalid="ignore"), python_warnings.catch_warnings():
+            python_warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN channels
+            top = np.nanmax(images, axis=(1, 2))
+    else:
+        top = images.max(axis=(1, 2))
+    count = np.count_nonzero(images >= top[:, None, None, :], axis=(1, 2))
+    return top, count
+
+
+def _mirror_pixels(bundle: Bundle) -> np.ndarray:
+    """Predicted mirror point of every image, as continuous (column, row) pixel coordinates (N, 2)."""
+    lights = bundle.lights_m[[r.light_index for r in bundle.images]]
+    cameras = bundle.cameras_m[[r.camera_index for r in bundle.images]]
+    t = cameras[:, 2] / (cameras[:, 2] + lights[:, 2])
+    mirrored = lights * np.array([1.0, 1.0, -1.0])
+    point = cameras + t[:, None] * (mirrored - cameras)
+    (sx, sy), (width, height) = bundle.size_m, bundle.resolution
+    return np.stack([(point[:, 0] + sx / 2) * width / sx - 0.5, (sy / 2 - point[:, 1]) * height / sy - 0.5], -1)
+
+
+def _gloss_kind(bundle: Bundle, rule: HighlightRule) -> np.ndarray:
+    """0: no mirror point near the sample; 1: an interior highlight; 2: an edge highlight."""
+    width, height = bundle.resolution
+    col, row = _mirror_pixels(bundle).T
+    mx, my = rule.margin_fraction * width, rule.margin_fraction * height
+    interior = (mx - 0.5 <= col) & (col <= width - 0.5 - mx) & (my - 0.5 <= row) & (row <= height - 0.5 - my)
+    rx, ry = rule.edge_reach_fraction * width, rule.edge_reach_fraction * height
+    reach = (-rx <= col) & (col <= width - 1 + rx) & (-ry <= row) & (row <= height - 1 + ry)
+    return np.where(interior, 1, np.where(reach, 2, 0))
+
+
 def extract(bundle: Bundle, *, patch_rule: PatchRule = PatchRule(),
             highlight_rule: HighlightRule = HighlightRule(),
             progress: Callable[[int, int], None] | None = None) -> Samples:
-    """Extract S_d and S_s from every image of ``bundle``, streaming."""
+    """Extract S_d and S_s from every image of ``bundle``, streaming.
+
+    Images are read ahead on ``READ_THREADS`` threads (the EXR decoder releases the GIL)
+    and processed in batches of ``EXTRACT_BATCH``: memory holds two batches at most.
+    Which images can hold a highlight follows from the geometry alone, before any pixel.
+    """
     diffuse, gloss, edge, checks, clipped = [], [], [], [], []
     levels: Counter[float] = Counter()
     brightest = 0.0
     total = len(bundle.images)
-    batch: list[tuple[int, ImageRef, np.ndarray]] = []
+    kind = _gloss_kind(bundle, highlight_rule)
+    width, height = bundle.resolution
+    buffer = np.empty((EXTRACT_BATCH, height, width, 3), np.float32)  # one batch, reused
+    batch: list[tuple[int, ImageRef]] = []
 
     def flush():
-        if batch:
-            n_, refs, images = zip(*batch, strict=True)
-            diffuse.append(diffuse_samples(bundle, list(refs), np.array(n_), np.stack(images), patch_rule))
-            batch.clear()
+        nonlocal brightest
+        if not batch:
+            return
+        n_, refs = zip(*batch, strict=True)
+        stacked = buffer[: len(batch)]
+        any_invalid = bool(np.isnan(stacked).any())
+        top, count = _batch_tops(stacked, any_invalid)
+        if np.isfinite(top).any():
+            brightest = max(brightest, float(np.nanmax(top)))
+        # Only images with a plateau at their top can be clipped (inspect_clipping's first test).
+        plateau = ((count >= CLIP_MIN_PIXELS) & (count >= CLIP_MIN_FRACTION * stacked.shape[1] * stacked.shape[2])
+                   & np.isfinite(top) & (top > 0)).any(axis=1)
+        keep = np.ones(len(batch), bool)
+        for b in range(len(batch)):
+            if plateau[b]:
+                stacked[b], masked, tops = inspect_clipping(stacked[b])
+                if masked:
+                    clipped.append(f"{refs[b].camera}/{refs[b].light}")
+                    keep[b] = not np.isnan(stacked[b]).all()
+            elif np.isfinite(top[b]).all() and (top[b] > 0).all():
+                tops = {float(t) for t, c in zip(top[b], count[b], strict=True) if c >= CLIP_MIN_PIXELS}
+            else:
+                tops = set()
+            levels.update(tops)
+            if keep[b] and kind[n_[b]] == 1:
+                samples, check = gloss_samples(bundle, refs[b], n_[b], stacked[b], highlight_rule)
+                if check is not None:
+                    checks.append(check)
+                    gloss.append(samples)
+            elif keep[b] and kind[n_[b]] == 2:
+                edge.append(edge_gloss_samples(bundle, refs[b], n_[b], stacked[b], highlight_rule))
+        kept = np.flatnonzero(keep)
+        if kept.size:
+            diffuse.append(diffuse_samples(bundle, [refs[b] for b in kept], np.array(n_)[kept],
+                                           stacked if kept.size == len(batch) else stacked[kept], patch_rule,
+                                           any_invalid=any_invalid or bool(clipped)))
+        batch.clear()
 
-    for n, (ref, image) in enumerate(bundle.iter_images()):
-        brightest = max(brightest, float(np.nanmax(image)) if np.isfinite(image).any() else 0.0)
-        image, masked, tops = inspect_clipping(image)
-        levels.update(tops)
-        if masked:
-            clipped.append(f"{ref.camera}/{ref.light}")
-            if np.isnan(image).all():
-                continue
-        batch.append((n, ref, image))
+    for n, (ref, image) in enumerate(bundle.iter_images(threads=READ_THREADS)):
+        buffer[len(batch)] = image
+        batch.append((n, ref))
         if len(batch) >= EXTRACT_BATCH:
             flush()
-        samples, check = gloss_samples(bundle, ref, n, image, highlight_rule)
-        if check is not None:
-            checks.append(check)
-            gloss.append(samples)
-        else:
-            edge.append(edge_gloss_samples(bundle, ref, n, image, highlight_rule))
         if progress is not None:
             progress(n + 1, total)
     flush()

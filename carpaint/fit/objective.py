@@ -27,8 +27,8 @@ and the residual r_i is one of the errors in ``ERRORS`` (``FitOptions.error``):
   the sample's direction cell, sigma_i = (mean_c + eps) sqrt(1 + var_c / CELL_VARIANCE_FLOOR),
   a per-sample variance that the data themselves give (sparkly cells weigh less).
 
-``epsilon`` is relative to the data: ``EPSILON_RELATIVE`` times the median sample
-intensity; w_i is the number of pixels sample i averages (see ``SampleSet.weight``).
+``epsilon`` is relative to the data: ``EPSILON_RELATIVE`` times the median positive
+sample intensity; w_i is the number of pixels sample i averages (see ``SampleSet.weight``).
 ``docs/fitting.md`` explains the choice and ``docs/stability.md`` the comparison.
 
 The objective works on a *scaled* problem: intensities are divided by the median of S
@@ -62,6 +62,17 @@ PENALTY = 1e6
 M_MIN = 1e-3
 M_MAX = 2.0
 DEFAULT_ERROR = "gamma"
+
+
+def typical_intensity(values: np.ndarray) -> float:
+    """The median of the positive values: the scale of a sample set (1 when none is positive).
+
+    Not the plain median: a paint that is black in most directions (kd = 0, narrow
+    lobes) has a median of 0 in half-float bundles, and still a BRDF to fit.
+    """
+    values = np.asarray(values, float)
+    positive = values[values > 0]
+    return float(np.median(positive)) if positive.size else 1.0
 
 
 def _deviance_ratio(y: np.ndarray) -> np.ndarray:
@@ -195,7 +206,7 @@ class RelativeError:
         form = error_form(error)
         target = samples.intensity / scale
         free = np.arange(template.size) if free is None else np.asarray(free)
-        epsilon = max(EPSILON_RELATIVE * float(np.median(target)) if target.size else EPSILON_RELATIVE, 1e-12)
+        epsilon = max(EPSILON_RELATIVE * typical_intensity(target) if target.size else EPSILON_RELATIVE, 1e-12)
         weight = np.asarray(samples.weight, float)
         pool = reference = None
         if form.pooled and target.size:

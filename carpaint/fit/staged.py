@@ -37,7 +37,16 @@ from carpaint import colour_table
 from carpaint.brdf import CookTorrance
 from carpaint.extract import Samples, SampleSet
 from carpaint.fit.cells import cell_statistics, data_floor
-from carpaint.fit.objective import DEFAULT_ERROR, RelativeError, error_form, paper_residual, scale_vector, unscale
+from carpaint.fit.objective import (
+    CELL_VARIANCE_FLOOR,
+    DEFAULT_ERROR,
+    RelativeError,
+    error_form,
+    paper_residual,
+    scale_vector,
+    typical_intensity,
+    unscale,
+)
 from carpaint.fit.optimisers import method as optimiser
 from carpaint.fit.result import FitResult
 
@@ -61,6 +70,8 @@ CAMERA_OUTLIER_FACTOR = 3.0
 CAMERA_OUTLIER_MIN_ERROR = 0.05
 CAMERA_NEIGHBOURS = 6
 MAX_CLIPPED_FRACTION = 0.25
+STATISTICS_SAMPLES = 150_000  # S_d samples for the floor and the camera check (of ~700k on a full dome)
+MIN_LIT_FRACTION = 0.01  # black: fewer S_d samples than this above 1e-9 1/sr
 STRATEGIES = ("staged", "joint")
 
 
@@ -146,7 +157,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
     ``warm`` is an optional fit with one lobe fewer (physical parameters): one start
     then is that fit plus a new random lobe, so adding a lobe never makes the fit worse.
     """
-    scale = float(np.median(s_d.intensity))
+    scale = typical_intensity(s_d.intensity)
     n = 1 + 3 * lobe_count
     gloss = np.arange(n - 3, n)
     diffuse = np.arange(0, n - 3)
@@ -271,10 +282,33 @@ def held_out_error(x: np.ndarray, s_d: SampleSet, s_s: SampleSet, *, error: str 
     parts = []
     for s in (s_d, s_s):
         if s.size:
-            scale = float(np.median(s.intensity))
+            scale = typical_intensity(s.intensity)
             obj = RelativeError.build(s, scale=scale, template=scale_vector(x, scale), error=error)
             parts.append(float(np.mean(obj.residuals(obj.template) ** 2)))
     return float(np.sqrt(np.mean(parts)))
+
+
+def error_floor(s: SampleSet, error: str) -> float:
+    """The fit error of a model that reproduced every direction cell's mean: the data's floor.
+
+    sqrt of the weighted mean square of ``error``'s residuals about the cell means (cells
+    of one sample left out, each cell's share corrected by n / (n - 1)); 0 for a pooled
+    error, which compares cell means themselves.
+    """
+    if error_form(error).pooled or s.size == 0:
+        return 0.0
+    s = _every_kth(s, STATISTICS_SAMPLES)
+    scale = typical_intensity(s.intensity)
+    stats = cell_statistics(s.wi, s.wo, s.intensity / scale, s.weight)
+    keep = stats.count > 1
+    if not keep.any():
+        return 0.0
+    epsilon = 1e-2 * typical_intensity(s.intensity / scale)
+    reference = (stats.mean + epsilon) * np.sqrt(1.0 + stats.relative_variance / CELL_VARIANCE_FLOOR)
+    r = error_form(error).residual(stats.mean, s.intensity / scale, epsilon, reference)[0]
+    correction = stats.count / np.maximum(stats.count - 1, 1)
+    w = s.weight * keep
+    return float(np.sqrt(np.sum(w * correction * r**2) / np.sum(w)))
 
 
 def _split(size: int, fraction: float, rng) -> np.ndarray:
@@ -288,8 +322,9 @@ def _subsample(s: SampleSet, limit: int, rng) -> SampleSet:
     if s.size <= limit:
         return s
     order = np.argsort(s.theta_h)
-    strata = np.array_split(order, limit)
-    return s.subset(np.sort(np.array([rng.choice(stratum) for stratum in strata])))
+    edges = np.linspace(0, s.size, limit + 1).astype(int)  # the strata of np.array_split
+    picks = edges[:-1] + (rng.random(limit) * np.diff(edges)).astype(int)
+    return s.subset(np.sort(order[picks]))
 
 
 def _failed(status: str, message: str, options: FitOptions, samples: Samples, warnings=(), **extra) -> FitResult:
@@ -361,11 +396,16 @@ def gloss_set(samples: Samples) -> GlossSet:
     return GlossSet(s_d, gloss, source, counts, confidence, warning)
 
 
+def _every_kth(s: SampleSet, limit: int) -> SampleSet:
+    """At most ``limit`` samples, evenly spaced (S_d is in image order: every image keeps some)."""
+    return s if s.size <= limit else s.subset(np.linspace(0, s.size - 1, limit).astype(int))
+
+
 def _relative_rms(model: np.ndarray, s: SampleSet) -> float:
     """Weighted RMS of (M - s) / M: the spread of the data about the model."""
     if s.size == 0:
         return float("nan")
-    r = paper_residual(model, s.intensity, 1e-3 * float(np.median(s.intensity)))[0]
+    r = paper_residual(model, s.intensity, 1e-3 * typical_intensity(s.intensity))[0]
     return float(np.sqrt(np.sum(s.weight * r**2) / np.sum(s.weight)))
 
 
@@ -380,6 +420,7 @@ def fit_quality(x: np.ndarray, train: SampleSet, test: SampleSet, everything: Sa
     """
     model = CookTorrance.from_vector(x)(test.wi, test.wo)
     held = _relative_rms(model, test)
+    everything = _every_kth(everything, STATISTICS_SAMPLES)
     stats = cell_statistics(everything.wi, everything.wo, everything.intensity, everything.weight)
     floor = data_floor(stats, everything.weight)
     constant = _relative_rms(np.full(test.size, np.average(train.intensity, weights=train.weight)), test)
@@ -395,8 +436,8 @@ def _camera_outliers(x: np.ndarray, samples: Samples, error: str) -> list[tuple[
     of them: where the model fits a region of directions less well (grazing views, say)
     all cameras there share the larger error.
     """
-    s_d = samples.diffuse
-    scale = float(np.median(s_d.intensity))
+    s_d = _every_kth(samples.diffuse, STATISTICS_SAMPLES)
+    scale = typical_intensity(s_d.intensity)
     obj = RelativeError.build(s_d, scale=scale, template=scale_vector(x, scale),
                               error="paper" if error_form(error).pooled else error)
     r2 = obj.residuals(obj.template) ** 2
@@ -431,10 +472,10 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
     if s_d_all.size == 0:
         return _failed("no-data", "no usable S_d samples: every image is empty or invalid", options, samples)
     peak = float(np.nanmax(s_d_all.rgb))
-    if not np.isfinite(peak) or peak <= 1e-9 or np.median(s_d_all.intensity) <= 1e-9:
-        return _failed("black", f"input is black: brightest sample {peak:.3g} 1/sr, median "
-                                f"{np.median(s_d_all.intensity):.3g}; check exposure and calibration",
-                       options, samples)
+    lit = float(np.mean(s_d_all.intensity > 1e-9))
+    if not np.isfinite(peak) or peak <= 1e-9 or lit < MIN_LIT_FRACTION:
+        return _failed("black", f"input is black: brightest sample {peak:.3g} 1/sr, {lit:.1%} of the samples "
+                                f"above 1e-9 1/sr; check exposure and calibration", options, samples)
     details = samples.details
     clipped = max(details.get("clipped_images", 0), details.get("saturated_images", 0))
     images = details.get("images", 1)
@@ -464,9 +505,13 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                                 warm=fits[k - 1].x if k - 1 in fits else None)
         errors[k] = held_out_error(fits[k].x, test_d, test_s, error=options.error)
         log.info("K=%d held-out error %.4f", k, errors[k])
-    best = min(errors.values())
-    limit = best * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
-    chosen = min(k for k in choices if errors[k] <= limit)
+    # A lobe is judged by what it buys beyond the data's own floor: where sparkle spreads
+    # the samples by 50%, the held-out errors of all K are dominated by it, and 5% of the
+    # total would hide a lobe that halves the model's own error.
+    floor = error_floor(test_d, options.error)
+    excess = {k: float(np.sqrt(max(e**2 - floor**2 / 2, 0.0))) for k, e in errors.items()}
+    limit = min(excess.values()) * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
+    chosen = min(k for k in choices if excess[k] <= limit)
     fit = fits[chosen]
     if samples.cameras_m is not None and not samples.details.get("outliers_removed"):
         outliers = _camera_outliers(fit.x, replace(samples, diffuse=s_d_all), options.error)
@@ -514,6 +559,7 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
         method=options.method, seed=options.seed,
         warnings=tuple(samples.warnings) + tuple(warnings),
         details={"strategy": options.strategy, "error": options.error, "colour_choice": colour.reason,
+                 "lobe_excess": excess, "error_floor": floor,
                  "excluded_cameras": list(samples.excluded_cameras)},
         quality=quality, **gloss_fields,
     )

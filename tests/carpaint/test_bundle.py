@@ -500,3 +500,21 @@ def test_iter_images_streams_in_bounded_memory(large_bundle):
     assert count == 400 and checksum > 0
     assert peak < 3_000_000, f"peak {peak / 1e6:.1f} MB while streaming {total / 1e6:.1f} MB of images"
     assert peak < total / 6
+
+
+def test_reading_ahead_on_threads_gives_the_same_images_in_order(large_bundle):
+    sequential = [(ref, rgb) for ref, rgb in large_bundle.iter_images()]
+    threaded = list(large_bundle.iter_images(threads=2, ahead=16))
+    assert [ref for ref, _ in threaded] == [ref for ref, _ in sequential]
+    for (_, a), (_, b) in zip(threaded, sequential, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_reading_ahead_streams_in_bounded_memory_and_stops_early(large_bundle):
+    def stream():
+        for n, (_ref, _rgb) in enumerate(large_bundle.iter_images(threads=2, ahead=16)):
+            if n == 200:
+                break  # the pending reads are cancelled, nothing hangs
+
+    peak = _peak_while(stream)
+    assert peak < 40 * IMAGE_BYTES, f"peak {peak / 1e6:.1f} MB reading 16 ahead"

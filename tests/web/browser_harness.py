@@ -187,12 +187,15 @@ class Fitted:
 
 
 def fitted(make_bundle, preset: str, **bundle_args) -> Fitted:
+    return fit_bundle(make_bundle(preset, **bundle_args), preset)
+
+
+def fit_bundle(bundle, preset: str) -> Fitted:
     import hashlib
 
     from carpaint import extract
     from carpaint.fit import FitOptions, fit_samples
 
-    bundle = make_bundle(preset, **bundle_args)
     samples = extract.extract(bundle)
     result = fit_samples(samples, FitOptions())
     fit_json = json.loads(json.dumps(result.to_json()))  # what `paintlab fit` writes

@@ -6,7 +6,17 @@ import os
 from collections.abc import Iterator
 
 import pytest
-from browser_harness import CHROMIUM, CHROMIUM_ARGS, Fitted, Server, fitted, missing, start_server, stop_server
+from browser_harness import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    Fitted,
+    Server,
+    fit_bundle,
+    fitted,
+    missing,
+    start_server,
+    stop_server,
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +61,20 @@ def pearl_fit(make_bundle) -> Fitted:
 
 
 @pytest.fixture(scope="session")
-def failed_fit(make_bundle) -> Fitted:
-    """A failed fit: a 20-camera dome sees no usable highlight at 24 x 24 ("no-gloss")."""
-    return fitted(make_bundle, "green-blue-pearl", cameras=20, resolution=24)
+def failed_fit(tmp_path_factory) -> Fitted:
+    """A failed fit: a bundle of pure noise, which no paint explains ("noise"). (A sparse dome
+    fits since issue 11: its gloss lobe then comes from edge highlights or near-specular samples.)"""
+    import numpy as np
+
+    from carpaint import bundle as bundle_io
+    from carpaint import synth
+
+    dome = synth.dome(20)
+    rng = np.random.default_rng(3)
+    writer = bundle_io.BundleWriter(tmp_path_factory.mktemp("noise"), size_m=synth.SAMPLE_SIZE_M, resolution=(24, 24),
+                                    camera_ids=dome.camera_ids, cameras_m=dome.cameras_m,
+                                    light_ids=dome.light_ids, lights_m=dome.lights_m)
+    for camera in dome.camera_ids:
+        for light in dome.light_ids:
+            writer.add(camera, light, rng.random((24, 24, 3)))
+    return fit_bundle(bundle_io.open_bundle(writer.close()), "green-blue-pearl")
