@@ -31,21 +31,73 @@ STRESS_CASES = """\
 ## Stress cases
 
 Each case either succeeds within tolerance or fails with a message that names the
-cause (`tests/carpaint/test_fit_stability.py`; in-family 3-lobe paint, 40 x 40 images,
-tolerance 2% relative RMS of f_hom against truth and gloss m within 10%).
+cause (`tests/carpaint/test_fit_stability.py`, `tests/carpaint/test_fit_degradation.py`;
+in-family 3-lobe paint, 40 x 40 images, tolerance 2% relative RMS of f_hom against truth
+and gloss m within 10%). Since issue 11 only unusable data are refused.
 
 | case | what happens | test |
 |---|---|---|
-| no gloss samples | fails: `no-gloss`, "no image with the mirror direction in view has a usable highlight" | `test_very_few_gloss_samples[0]` |
-| 5 gloss samples | fails: `few-gloss`, "gloss lobe under-sampled: 5 S_s samples, at least 12 are needed" | `test_very_few_gloss_samples[5]` |
-| 30 gloss samples | succeeds within tolerance, warning "gloss lobe under-sampled" | `test_very_few_gloss_samples[30]` |
+| no gloss samples | succeeds within tolerance: the gloss lobe from near-specular S_d samples (`gloss_source: near-specular`, confidence below high, a warning says so) | `test_very_few_gloss_samples[0]` |
+| 5 gloss samples | the same | `test_very_few_gloss_samples[5]` |
+| 30 gloss samples | succeeds within tolerance, warning "few interior highlights" | `test_very_few_gloss_samples[30]` |
+| a 36-camera dome (no mirror point inside the margin) | succeeds: gloss from edge highlights or near-specular samples, reported with counts and a confidence; within 5% | `test_a_36_camera_dome_fits_with_its_gloss_source_reported` |
 | 20% noise per pixel | succeeds within 3% (patch averaging) | `test_strong_noise` |
+| a bundle of pure noise (uniform or exponential pixels) | fails: `noise`, "the data do not depend on direction" | `test_a_bundle_of_pure_noise_is_refused` |
+| a matte paint (flat in direction, like noise, but consistent) | succeeds within 2% | `test_a_matte_paint_is_not_mistaken_for_noise` |
 | all-black images | fails: `black`, "input is black: brightest sample 0 1/sr" | `test_all_black_input` |
 | nine images in ten clipped | fails: `saturated`, "input is saturated: N of M images are clipped" | `test_saturated_input_is_refused` |
-| every highlight image clipped | clipped pixels excluded; each highlight dropped ("touches clipped or invalid pixels"); fails: `no-gloss` | `test_clipped_highlights_are_masked_not_fitted` |
+| every highlight image clipped | clipped pixels excluded; each highlight dropped ("touches clipped or invalid pixels"); the gloss set falls back; succeeds within tolerance or names the gloss | `test_clipped_highlights_are_masked_not_fitted` |
 | a camera 5 cm off, highlight in view | its highlight lands 8 px from the prediction: camera excluded by name; succeeds | `test_camera_position_far_off[with-highlight]` |
 | a camera 5 cm off, no highlight | its S_d error stands out from its dome neighbours': camera excluded by name; succeeds | `test_camera_position_far_off[without-highlight]` |
 """
+
+ZOO = Path("bench/results/zoo.json")
+
+
+def zoo_section() -> list[str]:
+    """The zoo's hard cases and the estimators, from bench/results/zoo.json (bench/zoo.py)."""
+    if not ZOO.exists():
+        return []
+    data = json.loads(ZOO.read_text())
+    hard = [r for r in data["results"]
+            if r["cameras"] <= 36 or r["flakes"] == "coarse" or r["ggx"] != "none"]
+    lines = [
+        "## The zoo's hard cases",
+        "",
+        "From `bench/zoo.py` (all cases and the chart: `docs/zoo.md`): sparse domes (36 cameras or",
+        "fewer), coarse glitter (a few large flakes per texel: the sparkle that biased the paper's",
+        "error) and gloss or flop lobes outside the family (GGX). Errors are relative RMS of f_hom",
+        "against the true mean BRDF; the bar is 1.3 x oracle + 0.02 and no worse than the naive",
+        "baseline.",
+        "",
+        "| case | dome | texels | flakes | GGX | status | gloss (confidence) | fit | oracle | naive | within the bar |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in hard:
+        fit = f"{r['error']:.3f}" if r["error"] is not None else "-"
+        naive = f"{r['naive']:.3f}" if r["naive"] is not None else "-"
+        ok = "yes" if r["within_bar"] and not r["loses_to_naive"] else "**no**"
+        lines.append(f"| {r['name']} | {r['cameras']} {r['layout']} | {r['texels']} | {r['flakes']} | {r['ggx']} | "
+                     f"{r['status']} | {r['gloss_source']} ({r['confidence']}) | {fit} | {r['oracle']:.3f} | "
+                     f"{naive} | {ok} |")
+    candidates = data["summary"].get("candidates") or {}
+    lines += [
+        "",
+        "## The estimator",
+        "",
+        "The paper's error (M - s) / (M + eps) is minimised at E[s^2] / E[s] = mean (1 + CV^2): on a",
+        "glinting patch (CV > 1) 1.9 x the mean (`test_the_papers_error_is_biased_by_one_plus_cv_squared`).",
+        "The default is now the gamma deviance, whose minimiser is the mean for any distribution",
+        "(`test_minimiser_on_a_heavy_tailed_patch_is_its_mean`: within 2%; `docs/fitting.md`, section 2).",
+        "The candidates of issue 11 on the same samples of every zoo case (error / oracle):",
+        "",
+        "| error | median | worst | within the bar |",
+        "|---|---|---|---|",
+    ]
+    for label, c in candidates.items():
+        lines.append(f"| {label} | {c['median_ratio']:.2f} | {c['worst_ratio']:.2f} | "
+                     f"{c['within_bar']} of {c['cases']} |")
+    return lines + [""]
 
 
 def reading(rates) -> list[str]:
@@ -59,7 +111,7 @@ def reading(rates) -> list[str]:
     return lines
 
 
-def render(records, rates, seeds: int, seconds: float) -> str:
+def render(records, rates, seeds: int, seconds: float, error: str) -> str:
     lines = [
         "# Stability of the fit",
         "",
@@ -68,7 +120,7 @@ def render(records, rates, seeds: int, seconds: float) -> str:
         f"{seeds} seeds (random starts and hold-out split) per configuration, K = 3, default options",
         "otherwise, 40 x 40 images at 32 x 32 px with 2% noise. *Recovered* means the gloss lobe's",
         "m came within 10% of the truth. Regenerate with `.venv/bin/python bench/stability.py`",
-        f"({seconds / 60:.0f} min on this 2-core machine).",
+        f"({seconds / 60:.0f} min on this 2-core machine). Fit error: `{error}`.",
         "",
         "## Gloss-lobe recovery, joint against staged",
         "",
@@ -97,6 +149,7 @@ def render(records, rates, seeds: int, seconds: float) -> str:
         "which is why the joint fits here fail less often than the paper reports.",
         "",
         STRESS_CASES,
+        *zoo_section(),
     ]
     return "\n".join(lines)
 
@@ -104,6 +157,7 @@ def render(records, rates, seeds: int, seconds: float) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--error", default=FitOptions.error, help="the fit error (carpaint.fit.objective.ERRORS)")
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--doc", default="docs/stability.md")
     parser.add_argument("--render-only", action="store_true",
@@ -113,7 +167,8 @@ def main() -> int:
         data = json.loads((Path(args.out) / "stability.json").read_text())
         records = {p: [RecoveryRecord(**r) for r in rs] for p, rs in data["records"].items()}
         rates = {p: recovery_rates(rs) for p, rs in records.items()}
-        Path(args.doc).write_text(render(records, rates, data["seeds"], data["seconds"]))
+        error = data.get("error", "paper (measured before issue 11)")
+        Path(args.doc).write_text(render(records, rates, data["seeds"], data["seconds"], error))
         print(f"wrote {args.doc}")
         return 0
     workdir = Path(tempfile.mkdtemp(prefix="paintlab-stability-"))
@@ -125,7 +180,7 @@ def main() -> int:
         synth.synthesize(paint, root, geometry=synth.dome(40), resolution=(32, 32), noise=0.02, seed=1)
         samples = extract.extract(bundle.open_bundle(root))
         records[paint_name] = gloss_recovery(samples, paint.base.lobes[-1][1], seeds=range(args.seeds),
-                                             methods=tuple(FIT_METHODS), options=FitOptions(lobes=3))
+                                             methods=tuple(FIT_METHODS), options=FitOptions(lobes=3, error=args.error))
         rates[paint_name] = recovery_rates(records[paint_name])
         for key, rate in rates[paint_name].items():
             print(f"{paint_name} {key[0]:7s} {key[1]:7s} recovered {rate:.0%}", flush=True)
@@ -133,11 +188,11 @@ def main() -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "stability.json").write_text(json.dumps({
-        "seeds": args.seeds, "seconds": seconds,
+        "seeds": args.seeds, "seconds": seconds, "error": args.error,
         "rates": {p: {f"{m}/{s}": v for (m, s), v in r.items()} for p, r in rates.items()},
         "records": {p: [asdict(r) for r in rs] for p, rs in records.items()},
     }, indent=1))
-    Path(args.doc).write_text(render(records, rates, args.seeds, seconds))
+    Path(args.doc).write_text(render(records, rates, args.seeds, seconds, args.error))
     print(f"wrote {out / 'stability.json'} and {args.doc}")
     return 0
 

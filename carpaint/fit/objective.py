@@ -26,6 +26,12 @@ and the residual r_i is one of the errors in ``ERRORS`` (``FitOptions.error``):
 * ``cell-variance``: r = (M - s) / sigma_i with sigma_i from the spatial statistics of
   the sample's direction cell, sigma_i = (mean_c + eps) sqrt(1 + var_c / CELL_VARIANCE_FLOOR),
   a per-sample variance that the data themselves give (sparkly cells weigh less).
+* ``data-reference``: r = (M - s) / R_i with R_i the mean of the sample's coarse
+  direction cell (``REFERENCE_CELL``) where it holds ``REFERENCE_MIN_COUNT`` samples, a
+  given model's value elsewhere. R is common to a cell's samples, so the minimiser over
+  a cell is its mean; across cells it weighs misfit relative to the data, as the
+  comparison with the truth does, where gamma's weights are relative to the model
+  (which lets an overestimate stand). The staged algorithm polishes with it.
 
 ``epsilon`` is relative to the data: ``EPSILON_RELATIVE`` times the median positive
 sample intensity; w_i is the number of pixels sample i averages (see ``SampleSet.weight``).
@@ -126,6 +132,7 @@ class ErrorForm:
     residual: Callable
     pooled: bool = False
     cell_reference: bool = False
+    data_reference: bool = False
 
 
 ERRORS: dict[str, ErrorForm] = {
@@ -135,7 +142,11 @@ ERRORS: dict[str, ErrorForm] = {
     "log": ErrorForm(log_residual),
     "log-mean": ErrorForm(log_residual, pooled=True),
     "cell-variance": ErrorForm(reference_residual, cell_reference=True),
+    "data-reference": ErrorForm(reference_residual, data_reference=True),
+    "pooled-reference": ErrorForm(reference_residual, pooled=True, data_reference=True),
 }
+REFERENCE_CELL = {"theta_h_cells": 24, "angle_cell_deg": 6.0}  # coarse cells of the data reference
+REFERENCE_MIN_COUNT = 8  # samples a coarse cell needs before its mean is the reference
 
 
 def error_form(name: str) -> ErrorForm:
@@ -201,18 +212,30 @@ class RelativeError:
 
     @classmethod
     def build(cls, samples, *, scale: float, template: np.ndarray,
-              free: np.ndarray | None = None, error: str = DEFAULT_ERROR) -> RelativeError:
-        """The error of ``samples`` (a SampleSet) for intensities divided by ``scale``."""
+              free: np.ndarray | None = None, error: str = DEFAULT_ERROR,
+              reference_x: np.ndarray | None = None) -> RelativeError:
+        """The error of ``samples`` (a SampleSet) for intensities divided by ``scale``.
+
+        ``reference_x`` (scaled parameters; default ``template``) is the model that stands
+        in for the data reference of ``data-reference`` where a coarse cell has too few samples.
+        """
         form = error_form(error)
         target = samples.intensity / scale
         free = np.arange(template.size) if free is None else np.asarray(free)
         epsilon = max(EPSILON_RELATIVE * typical_intensity(target) if target.size else EPSILON_RELATIVE, 1e-12)
         weight = np.asarray(samples.weight, float)
         pool = reference = None
+        if form.data_reference and target.size:
+            cell = direction_cells(samples.wi, samples.wo, **REFERENCE_CELL)
+            count = np.bincount(cell)[cell]
+            mean = (pooling_matrix(cell, weight) @ target)[cell]
+            model = brdf.evaluate(template if reference_x is None else reference_x, samples.wi, samples.wo)
+            reference = np.where(count >= REFERENCE_MIN_COUNT, mean, model) + epsilon
         if form.pooled and target.size:
             cell = direction_cells(samples.wi, samples.wo)
             pool = pooling_matrix(cell, weight)
             target = pool @ target
+            reference = None if reference is None else pool @ reference
             weight = np.bincount(cell, weight)
         elif form.cell_reference and target.size:
             stats = cell_statistics(samples.wi, samples.wo, target, weight)

@@ -66,10 +66,23 @@ WARN_EXCESS_ERROR = 0.3
 MAX_EXCESS_ERROR = 1.0
 NOISE_MAX_EXPLAINED = 0.5  # noise: the model explains less than this of the spread about a constant...
 NOISE_MIN_FLOOR = 0.05  # ...and samples at one direction spread by more than this
+# The data-reference polish (``_polish``) only where samples at one direction spread by
+# less than this: under heavy sparkle it made the fit worse against the truth (zoo:
+# z00, floor 0.10: 0.148 -> 0.136; z04, floor 1.05: 0.228 -> 0.35, z05: 0.162 -> 0.21).
+POLISH_MAX_FLOOR = 0.25
+POLISH_ERROR = "pooled-reference"
+POLISH_SAMPLES = 60_000  # training S_d samples the polish pools (the fit itself uses max_samples)
 CAMERA_OUTLIER_FACTOR = 3.0
 CAMERA_OUTLIER_MIN_ERROR = 0.05
 CAMERA_NEIGHBOURS = 6
 MAX_CLIPPED_FRACTION = 0.25
+# S_s's share of the joint error (stage 4, joint starts), by gloss source. Half, as the
+# paper's E_d + E_s, pulled the broad lobes towards the gloss region where the paint is
+# outside the family and highlight patches are many (zoo, error against the truth at
+# shares 0.5 / 0.25: z04 0.228 / 0.189, z07 0.118 / 0.107); where near-specular S_d
+# samples are all the gloss lobe has (sparse domes), a quarter left it under-determined
+# (z03 0.138 / 0.182, z00 0.136 / 0.137).
+GLOSS_SHARE = {"highlights": 0.25, "edge-highlights": 0.25, "near-specular": 0.5}
 STATISTICS_SAMPLES = 150_000  # S_d samples for the floor and the camera check (of ~700k on a full dome)
 MIN_LIT_FRACTION = 0.01  # black: fewer S_d samples than this above 1e-9 1/sr
 STRATEGIES = ("staged", "joint")
@@ -151,7 +164,8 @@ def _rms(objective: RelativeError, x_free: np.ndarray) -> float:
 
 
 def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitOptions,
-                  rng: np.random.Generator, *, warm: np.ndarray | None = None) -> IntensityFit:
+                  rng: np.random.Generator, *, warm: np.ndarray | None = None,
+                  gloss_share: float = GLOSS_SHARE["highlights"]) -> IntensityFit:
     """Fit f_CT with ``lobe_count`` lobes to the intensities of S_d and S_s.
 
     ``warm`` is an optional fit with one lobe fewer (physical parameters): one start
@@ -191,7 +205,7 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
         warm_start[gloss] = warm_scaled[-3:]
 
     iterations = 0
-    both = balanced(s_d, s_s)
+    both = balanced(s_d, s_s, gloss_share)
     if options.strategy == "joint":
         starts = [] if warm_start is None else [warm_start]
         while len(starts) < options.starts_diffuse * options.starts_gloss:
@@ -270,10 +284,10 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
     return IntensityFit(physical, errors, iterations, success, message)
 
 
-def balanced(s_d: SampleSet, s_s: SampleSet) -> SampleSet:
-    """S_d and S_s as one set whose weights give each set half the total: (E_d + E_s) / 2."""
-    parts = [SampleSet(s.wi, s.wo, s.rgb, s.camera, s.image, s.weight / s.weight.sum())
-             for s in (s_d, s_s) if s.size]
+def balanced(s_d: SampleSet, s_s: SampleSet, gloss_share: float = 0.5) -> SampleSet:
+    """S_d and S_s as one set whose weights give S_s ``gloss_share`` of the total: (1 - share) E_d + share E_s."""
+    parts = [SampleSet(s.wi, s.wo, s.rgb, s.camera, s.image, share * s.weight / s.weight.sum())
+             for s, share in ((s_d, 1.0 - gloss_share), (s_s, gloss_share)) if s.size]
     return SampleSet.concatenate(parts)
 
 
@@ -325,6 +339,31 @@ def _subsample(s: SampleSet, limit: int, rng) -> SampleSet:
     edges = np.linspace(0, s.size, limit + 1).astype(int)  # the strata of np.array_split
     picks = edges[:-1] + (rng.random(limit) * np.diff(edges)).astype(int)
     return s.subset(np.sort(order[picks]))
+
+
+def _polish(fit: IntensityFit, train_d: SampleSet, train_s: SampleSet, test_d: SampleSet, test_s: SampleSet,
+            options: FitOptions, share: float) -> tuple[IntensityFit, dict]:
+    """One joint refinement of the chosen fit with the ``data-reference`` error, kept if it is better held out.
+
+    The gamma fit's minimiser is the mean wherever the model can reach it; where it cannot
+    (a paint outside the family), its compromise weighs each direction by the model's own
+    value, which lets an overestimate stand. The polish weighs by the data (coarse cell
+    means, the gamma fit where a cell is thin), as the comparison with the truth does, and
+    is kept only if the held-out error in that same weighting, with the reference taken
+    from the held-out data and the gamma fit, falls.
+    """
+    scale = typical_intensity(train_d.intensity)
+    x0 = scale_vector(fit.x, scale)
+    both = balanced(train_d, train_s, share)
+    objective = RelativeError.build(both, scale=scale, template=x0, error=POLISH_ERROR)
+    result = optimiser(options.method)(objective, x0, max_iterations=options.max_iterations)
+    candidate = CookTorrance.from_vector(unscale(result.x, scale)).sorted().vector
+    judge = RelativeError.build(balanced(test_d, test_s, share), scale=scale, template=x0, error=POLISH_ERROR)
+    before, after = np.sqrt(judge.value(x0)), np.sqrt(judge.value(scale_vector(candidate, scale)))
+    report = {"held_out_before": float(before), "held_out_after": float(after), "kept": bool(after < before)}
+    if not after < before:
+        return fit, report
+    return replace(fit, x=candidate, iterations=fit.iterations + result.iterations), report
 
 
 def _failed(status: str, message: str, options: FitOptions, samples: Samples, warnings=(), **extra) -> FitResult:
@@ -501,8 +540,8 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
     for k in choices:
         if progress:
             progress(f"fitting K = {k}")
-        fits[k] = fit_intensity(train_d, train_s, k, options, rng,
-                                warm=fits[k - 1].x if k - 1 in fits else None)
+        fits[k] = fit_intensity(train_d, train_s, k, options, rng, warm=fits[k - 1].x if k - 1 in fits else None,
+                                gloss_share=GLOSS_SHARE[chosen_gloss.source])
         errors[k] = held_out_error(fits[k].x, test_d, test_s, error=options.error)
         log.info("K=%d held-out error %.4f", k, errors[k])
     # A lobe is judged by what it buys beyond the data's own floor: where sparkle spreads
@@ -531,6 +570,13 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                               excluded_cameras=tuple(samples.excluded_cameras) + tuple(c for c, _, _ in outliers),
                               details={**samples.details, "outliers_removed": True})
             return _fit_samples(cleaned, options, progress)
+    polish = None
+    data_spread = fit_quality(fit.x, train_d, test_d, s_d_all)["floor"]
+    if options.error == DEFAULT_ERROR and data_spread <= POLISH_MAX_FLOOR:
+        polish_d = _subsample(s_d_all.subset(~hold_d), POLISH_SAMPLES, rng)
+        fit, polish = _polish(fit, polish_d, train_s, test_d, test_s, options, GLOSS_SHARE[chosen_gloss.source])
+        if polish["kept"]:
+            errors[chosen] = held_out_error(fit.x, test_d, test_s, error=options.error)
     quality = fit_quality(fit.x, train_d, test_d, s_d_all)
     counts = {"S_d": s_d_all.size, "S_s": s_s_all.size}
     if quality["explained"] < NOISE_MAX_EXPLAINED and quality["floor"] > NOISE_MIN_FLOOR:
@@ -559,7 +605,7 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
         method=options.method, seed=options.seed,
         warnings=tuple(samples.warnings) + tuple(warnings),
         details={"strategy": options.strategy, "error": options.error, "colour_choice": colour.reason,
-                 "lobe_excess": excess, "error_floor": floor,
+                 "lobe_excess": excess, "error_floor": floor, "polish": polish,
                  "excluded_cameras": list(samples.excluded_cameras)},
         quality=quality, **gloss_fields,
     )
