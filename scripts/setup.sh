@@ -31,6 +31,11 @@ if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev
         && (apt-get install -y -qq docker-compose || (apt-get update -qq && apt-get install -y -qq docker-compose)); } \
         || true
 fi
+# Debian's libLLVM for Mitsuba 3's LLVM variant (the render cross-check; its test skips without it).
+if ! ls /usr/lib/x86_64-linux-gnu/libLLVM*.so* >/dev/null 2>&1; then
+    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing libllvm" >&2 \
+        && (apt-get install -y -qq libllvm15 || (apt-get update -qq && apt-get install -y -qq libllvm15)); } || true
+fi
 # The dashboard (web/): npm ci + npm run build into web/dist, which `paintlab serve` serves at /. Skipped at once
 # when the lockfile and the sources are those of the last build; without Node.js the server says how to build it.
 if command -v npm >/dev/null; then
