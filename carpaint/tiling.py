@@ -109,15 +109,16 @@ class RandomTiling:
         return (h % span).astype(np.int64), ((h >> np.uint64(32)) % span).astype(np.int64)
 
     def source(self, row: np.ndarray, col: np.ndarray, level: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """Source texel (row, col) at MIP ``level`` for surface texels (row, col) of that level."""
-        scale = 1 << level
+        """Source texel (row, col) at MIP ``level`` (an int or an array) for surface texels (row, col) of that level."""
+        level = np.asarray(level, np.int64)
+        scale = np.left_shift(np.int64(1), level)
         row0 = np.asarray(row, np.int64) * scale  # the first level-0 texel of the level-l texel
         col0 = np.asarray(col, np.int64) * scale
         tile_row, tile_col = np.floor_divide(row0, self.tile), np.floor_divide(col0, self.tile)
         off_row, off_col = self.offsets(tile_row, tile_col)
         src_row = off_row + (row0 - tile_row * self.tile)
         src_col = off_col + (col0 - tile_col * self.tile)
-        limit = max(self.side >> level, 1) - 1
+        limit = np.maximum(np.right_shift(self.side, level), 1) - 1
         return np.minimum(src_row >> level, limit), np.minimum(src_col >> level, limit)
 
     def tile_surface(self, texture: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -31,10 +31,11 @@ if ! docker compose version >/dev/null 2>&1 && ! command -v docker-compose >/dev
         && (apt-get install -y -qq docker-compose || (apt-get update -qq && apt-get install -y -qq docker-compose)); } \
         || true
 fi
-# Debian's libLLVM for Mitsuba 3's LLVM variant (the render cross-check; its test skips without it).
-if ! ls /usr/lib/x86_64-linux-gnu/libLLVM*.so* >/dev/null 2>&1; then
-    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing libllvm" >&2 \
-        && (apt-get install -y -qq libllvm15 || (apt-get update -qq && apt-get install -y -qq libllvm15)); } || true
+# Debian's libLLVM for Mitsuba 3's LLVM variant (the render cross-check; its test skips without it). Dr.Jit 1.x
+# needs LLVM >= 15, and its code generation needs a release that lowers fminimum/fmaximum on x86 (19 does, 15 not).
+if ! ls /usr/lib/x86_64-linux-gnu/libLLVM-19.so* >/dev/null 2>&1; then
+    { [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && echo "setup: installing libllvm19" >&2 \
+        && (apt-get install -y -qq libllvm19 || (apt-get update -qq && apt-get install -y -qq libllvm19)); } || true
 fi
 # The dashboard (web/): npm ci + npm run build into web/dist, which `paintlab serve` serves at /. Skipped at once
 # when the lockfile and the sources are those of the last build; without Node.js the server says how to build it.
