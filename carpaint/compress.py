@@ -415,7 +415,8 @@ def compress(btf: FlakeBTF, out: str | os.PathLike, *, budget: Budget, layout_na
                                {"spectra": t1 - t0, "factors": t2 - t1, "total": t2 - t0})
     store.attrs.update({"format": FORMAT, "version": VERSION, "shape": list(btf.shape),
                         "groups": [g.tolist() for g in groups], "source": str(btf.path),
-                        "report": report.to_json()})
+                        "view_dirs": btf.view_dirs.tolist(), "light_dirs": btf.light_dirs.tolist(),
+                        "texel_m": btf.patch.texel_m, "report": report.to_json()})
     log.info("compressed %s: %s, groups of %d, %d components, %.1f MB, rms %.4g (%.2f%%)", btf.path, lay.name,
              group_size, k.sum(), size / 1e6, rms, 100 * report.relative_rms)
     return report
@@ -443,6 +444,9 @@ class CompressedBTF:
     spatial: tuple[np.ndarray, ...]  # per group (H, W, 3 or 1, k)
     angular: tuple[np.ndarray, ...]  # per view (L, 1 or 3, k)
     report: dict
+    view_dirs: np.ndarray | None = None  # (views, 3), from the patch's centre
+    light_dirs: np.ndarray | None = None  # (lights, 3)
+    texel_m: float | None = None  # the patch's texel size
 
     @cached_property
     def group_of(self) -> np.ndarray:
@@ -498,4 +502,6 @@ def open_compressed(path: str | os.PathLike) -> CompressedBTF:
                     for g in range(len(groups)))
     angular = tuple(np.asarray(group[f"angular/{v:04d}"][...], np.float32).reshape(lights, angular_channels, -1)
                     for v in range(views))
-    return CompressedBTF(lay, shape, groups, spatial, angular, report)
+    dirs = {k: np.asarray(attrs[k], float) if k in attrs else None for k in ("view_dirs", "light_dirs")}
+    return CompressedBTF(lay, shape, groups, spatial, angular, report, dirs["view_dirs"], dirs["light_dirs"],
+                         attrs.get("texel_m"))
