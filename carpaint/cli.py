@@ -195,6 +195,9 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     from carpaint import process_commands  # imports OpenCV-heavy modules; they need this module's Progress
 
     process_commands.add_commands(sub, _resolution)
+    from carpaint import render_commands  # compress, render
+
+    render_commands.add_commands(sub, _resolution)
     for extend in extensions:
         extend(sub)
     return parser
