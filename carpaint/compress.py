@@ -70,6 +70,11 @@ FACTOR_BYTES = np.dtype(FACTOR_DTYPE).itemsize
 RSVD_OVERSAMPLING = 10
 RSVD_POWER_ITERATIONS = 2
 MIP_FACTOR = 4.0 / 3.0  # box MIP levels add a third to the spatial factors
+# The defaults are the scheme that won bench/compress.py's rate-distortion chart on a full-size
+# virtual difference BTF (151 x 151 x 128 x 128): at the paper's 500 MB, 3.1% relative RMS error
+# against 48% for the paper's 25 components per view in texel-rgb (docs/compression.md).
+DEFAULT_LAYOUT = "light-rgb"
+DEFAULT_GROUP_SIZE = 4
 
 Progress = Callable[[str, int, int], None]
 
@@ -365,17 +370,17 @@ def spectra_of(btf: FlakeBTF, lay: Layout, groups: list[np.ndarray], *, method: 
     return out
 
 
-def compress(btf: FlakeBTF, out: str | os.PathLike, *, budget: Budget, layout_name: str = "texel-rgb",
-             method: str = "gram", group_size: int = 1, seed: int = 0,
+def compress(btf: FlakeBTF, out: str | os.PathLike, *, budget: Budget, layout_name: str = DEFAULT_LAYOUT,
+             method: str = "gram", group_size: int = DEFAULT_GROUP_SIZE, seed: int = 0,
              progress: Progress | None = None) -> CompressionReport:
     """Compress a flake BTF store into a factor store at ``out``; see the module docstring.
 
     Parameters
     ----------
     budget : the error, size or fixed component count to meet.
-    layout_name : one of :data:`LAYOUTS`.
+    layout_name : one of :data:`LAYOUTS` (default: the rate-distortion winner, ``bench/compress.py``).
     method : one of :data:`METHODS`.
-    group_size : views sharing one spatial basis (1: per view, [Sattler2003]).
+    group_size : views sharing one spatial basis (1: per view, [Sattler2003]; default 4, the winner).
     progress : called as ``progress(stage, done, total)``.
     """
     lay = layout(layout_name)

@@ -33,7 +33,7 @@ def _rms(a, b) -> float:
 def test_fixed_components_reach_the_truncated_svd_error(btf, dense, tmp_path, layout_name):
     lay = compress.layout(layout_name)
     report = compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(components=4),
-                               layout_name=layout_name)
+                               layout_name=layout_name, group_size=1)
     # Eckart-Young: the best rank-4 approximation of each view, computed here independently.
     expected = 0.0
     for v in range(btf.shape[0]):
@@ -49,14 +49,15 @@ def test_fixed_components_reach_the_truncated_svd_error(btf, dense, tmp_path, la
 @pytest.mark.parametrize("method", list(compress.METHODS))
 def test_methods_agree_at_equal_k(btf, dense, tmp_path, method):
     compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(components=6), layout_name="light-rgb",
-                      method=method)
+                      method=method, group_size=1)
     reference = compress.compress(btf, tmp_path / "r.zarr", budget=compress.Budget(components=6),
-                                  layout_name="light-rgb", method="svd")
+                                  layout_name="light-rgb", method="svd", group_size=1)
     assert _rms(_decoded(tmp_path / "c.zarr"), dense) == pytest.approx(reference.rms, rel=2e-2)
 
 
 def test_full_rank_is_lossless_to_half_precision(btf, dense, tmp_path):
-    compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(rms=0.0), layout_name="texel-rgb")
+    compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(rms=0.0), layout_name="texel-rgb",
+                      group_size=1)
     assert _rms(_decoded(tmp_path / "c.zarr"), dense) < 1e-3 * np.sqrt(np.mean(dense**2))
 
 
@@ -65,7 +66,7 @@ def test_an_rms_budget_is_met_with_the_fewest_components(btf, dense, tmp_path):
     reports = {}
     for fraction in (0.6, 0.3):
         report = compress.compress(btf, tmp_path / f"c{fraction}.zarr", budget=compress.Budget(rms=fraction * signal),
-                                   layout_name="light-rgb")
+                                   layout_name="light-rgb", group_size=1)
         measured = _rms(_decoded(tmp_path / f"c{fraction}.zarr"), dense)
         assert measured <= fraction * signal * 1.01
         reports[fraction] = report
@@ -89,7 +90,8 @@ def test_glittery_views_get_more_components(tmp_path):
     writer.write_view(0, smooth)
     writer.write_view(1, 0.3 * rng.normal(size=(20, 6, 6, 3)))
     btf = writer.close()
-    report = compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(rms=0.05))
+    report = compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(rms=0.05), group_size=1,
+                               layout_name="texel-rgb")  # the smooth view is rank 1 in this layout
     assert report.components[0] == 1 and report.components[1] > 10
 
 
@@ -124,7 +126,8 @@ def test_rate_distortion_curve_matches_encodes(btf, tmp_path):
     size, rms = compress.rate_distortion([s.sigma2 for s in spectra], costs=costs,
                                          energy=sum(s.energy for s in spectra), values=values)
     assert (np.diff(size) > 0).all() and (np.diff(rms) <= 1e-12).all()
-    report = compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(size_bytes=float(size[40])))
+    report = compress.compress(btf, tmp_path / "c.zarr", budget=compress.Budget(size_bytes=float(size[40])),
+                               layout_name="texel-rgb", group_size=1)
     assert report.rms == pytest.approx(rms[40], rel=1e-6)
 
 
