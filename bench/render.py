@@ -143,11 +143,14 @@ def accuracy_study(workdir: Path, fits: dict, docs: Path) -> dict:
                                    processes=2)
             out[f"{name}/{env_name}"] = {
                 "close_up_whole_model": {"mean_relative_error": close.mean_relative_error,
-                                         "signed": close.signed_relative_error, "structure": close.structure},
+                                         "signed": close.signed_relative_error,
+                                         "error_of_mean": close.error_of_mean, "structure": close.structure},
                 "distant_f_hom_vs_exact_mean": {"mean_relative_error": far.mean_relative_error,
-                                                "signed": far.signed_relative_error, "structure": far.structure}}
+                                                "signed": far.signed_relative_error,
+                                                "error_of_mean": far.error_of_mean, "structure": far.structure}}
             print(f"  {name} {env_name}: close-up {close.mean_relative_error:.3f} (signed "
-                  f"{close.signed_relative_error:+.3f}, structure {close.structure:.2f}); distant f_hom "
+                  f"{close.signed_relative_error:+.3f}, of the mean {close.error_of_mean:+.3f}, structure "
+                  f"{close.structure:.2f}); distant f_hom "
                   f"{far.mean_relative_error:.3f} (structure {far.structure:.2f})", flush=True)
             if env_name == "overcast":
                 ex = tonemap.auto_exposure(close.truth)

@@ -10,7 +10,9 @@
 
 :func:`compare` renders both with the same seed and measures, over the pixels where the
 surface is seen from inside the dome's measured cap (the model is a measurement: beyond
-the cap it extrapolates), the mean relative error of the luminance, and the structure of
+the cap it extrapolates), the mean relative error of the luminance, the relative error of
+the mean (the per-pixel ratio is biased upwards where an unconverged truth sparkles: a
+pixel that missed its sparkles has a small denominator), and the structure of
 the difference image: the ratio of the RMS of its 5 x 5 box-blurred version to the RMS
 expected of white noise of the same per-pixel RMS (1 for noise; a smooth bias gives
 about 5).
@@ -37,8 +39,9 @@ BLUR = 5
 
 @dataclass(frozen=True)
 class Comparison:
-    mean_relative_error: float
-    signed_relative_error: float
+    mean_relative_error: float  # mean over pixels of |model - truth| / truth
+    signed_relative_error: float  # mean over pixels of (model - truth) / truth
+    error_of_mean: float  # (sum of model - sum of truth) / sum of truth: no ratio bias where the truth sparkles
     structure: float  # 1 for white noise; see the module docstring
     pixels: int
     model: np.ndarray
@@ -87,5 +90,5 @@ def compare(scene: Scene, model: CarPaintBSDF, truth: CarPaintBSDF, env: Environ
         structure = 0.0
     else:
         structure = float(np.sqrt(np.mean(blurred[inner] ** 2)) / (per_pixel / BLUR)) if inner.any() else float("nan")
-    return Comparison(float(np.abs(rel[mask]).mean()), float(rel[mask].mean()), structure, int(mask.sum()), a, b,
-                      rel, mask)
+    return Comparison(float(np.abs(rel[mask]).mean()), float(rel[mask].mean()),
+                      float(la[mask].sum() / lb[mask].sum() - 1.0), structure, int(mask.sum()), a, b, rel, mask)

@@ -43,7 +43,7 @@ from scipy.stats import qmc
 from carpaint.render.bsdf import BSDF
 from carpaint.render.envmap import EnvironmentMap
 from carpaint.render.flakes import FlakeQuery
-from carpaint.render.scene import Scene
+from carpaint.render.scene import Hit, Scene
 
 BAND_PIXELS = 4096  # pixels per band: one band's arrays stay near 50 MB
 
@@ -120,9 +120,7 @@ def _shade(job: _Job, u: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tupl
     return out, {"hits": int(idx.size)}
 
 
-def _subset(hit, idx):
-    from carpaint.render.scene import Hit
-
+def _subset(hit: Hit, idx: np.ndarray) -> Hit:
     return Hit(hit.hit[idx], hit.distance[idx], hit.point[idx], hit.normal[idx], hit.tangent[idx], hit.uv_m[idx])
 
 
