@@ -59,7 +59,7 @@ import zarr
 from scipy import cluster, linalg
 from zarr.codecs import BloscCodec
 
-from carpaint.flake_btf import COMPRESSOR, FlakeBTF
+from carpaint.flake_btf import COMPRESSOR, FlakeBTF, open_group
 
 log = logging.getLogger(__name__)
 
@@ -488,11 +488,7 @@ class CompressedBTF:
 def open_compressed(path: str | os.PathLike) -> CompressedBTF:
     """Load a factor store written by :func:`compress` into memory (float32)."""
     path = Path(path)
-    try:
-        group = zarr.open_group(str(path), mode="r", zarr_format=3)
-    except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as error:
-        raise ValueError(f"{path}: not a compressed flake BTF ({error})") from None
-    attrs = dict(group.attrs)
+    group, attrs = open_group(path, "a compressed flake BTF")
     if attrs.get("format") != FORMAT or attrs.get("version") != VERSION:
         raise ValueError(f"{path}: not a {FORMAT} v{VERSION} store (format {attrs.get('format')!r}, "
                          f"version {attrs.get('version')!r})")

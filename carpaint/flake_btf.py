@@ -230,14 +230,19 @@ class FlakeBTF:
         return written
 
 
-def open_flake_btf(path: str | os.PathLike) -> FlakeBTF:
-    """Open and validate a flake BTF store; a ValueError naming the path and field otherwise."""
-    path = Path(path)
+def open_group(path: Path, what: str) -> tuple[zarr.Group, dict]:
+    """A Zarr v3 group opened read-only and its attributes; a ValueError saying it is not ``what``."""
     try:
         group = zarr.open_group(str(path), mode="r", zarr_format=3)
     except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as error:
-        raise ValueError(f"{path}: not a flake BTF store ({error})") from None
-    attrs = dict(group.attrs)
+        raise ValueError(f"{path}: not {what} ({error})") from None
+    return group, dict(group.attrs)
+
+
+def open_flake_btf(path: str | os.PathLike) -> FlakeBTF:
+    """Open and validate a flake BTF store; a ValueError naming the path and field otherwise."""
+    path = Path(path)
+    group, attrs = open_group(path, "a flake BTF store")
     if attrs.get("format") != FORMAT:
         raise ValueError(f"{path}: field 'format' is {attrs.get('format')!r}, expected {FORMAT!r}")
     if attrs.get("version") != VERSION:

@@ -13,19 +13,9 @@ import time
 
 from carpaint import compress, flake_btf, radiometric
 from carpaint.fit import FitResult
+from carpaint.process_commands import _progress  # one progress-bar factory for the science commands
 from carpaint.render import envmap, material
 from carpaint.render.scene import SCENES
-
-
-def _progress(label: str):
-    from carpaint.cli import Progress
-
-    bars: dict = {}
-
-    def report(stage: str, done: int, total: int) -> None:
-        bars.setdefault(stage, Progress(f"{label} {stage}"))(done, total)
-
-    return report
 
 
 def cmd_compress(args) -> int:

@@ -68,20 +68,10 @@ class EnvironmentMap:
     def shape(self) -> tuple[int, int]:
         return self.radiance.shape[:2]
 
-    def _grid(self, w: np.ndarray):
-        height, width = self.shape
-        theta = np.arccos(np.clip(w[..., 2], -1.0, 1.0))
-        phi = np.mod(np.arctan2(w[..., 1], w[..., 0]), 2 * np.pi)
-        fy = theta / np.pi * (height - 1)
-        y0 = np.clip(np.floor(fy).astype(int), 0, height - 2)
-        fx = phi / (2 * np.pi) * width - 0.5
-        x0f = np.floor(fx)
-        return y0, fy - y0, np.mod(x0f.astype(int), width), fx - x0f
-
     def __call__(self, w: np.ndarray) -> np.ndarray:
         """Radiance (..., 3) arriving from directions w (..., 3), bilinear between nodes."""
         width = self.shape[1]
-        y0, ty, x0, tx = self._grid(np.asarray(w, float))
+        y0, x0, tx, ty, _ = self._cell_coordinates(np.asarray(w, float))
         x1 = np.mod(x0 + 1, width)
         r = self.radiance
         ty, tx = ty[..., None], tx[..., None]
@@ -108,6 +98,7 @@ class EnvironmentMap:
         return cdf, corners.reshape(-1, 4), uv_norm
 
     def _cell_coordinates(self, w: np.ndarray):
+        """(row, col) of the cell between nodes that holds w, its position (s, t) in it, and theta."""
         height, width = self.shape
         theta = np.arccos(np.clip(w[..., 2], -1.0, 1.0))
         phi = np.mod(np.arctan2(w[..., 1], w[..., 0]), 2 * np.pi)
