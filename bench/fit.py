@@ -201,8 +201,8 @@ def main() -> int:
             fit_s = time.perf_counter() - start
             per_preset[name] = {"fit_s": fit_s, "extract_s": extraction_s[name], "K": result.lobe_count,
                                 "error": held_out_error(result, preset(name), wi, wo),
-                                "gloss_m": result.brdf.lobes[-1][1] if result.brdf else None,
-                                "true_gloss_m": preset(name).base.lobes[-1][1]}
+                                "gloss_m": result.brdf.gloss_lobe[1] if result.brdf else None,
+                                "true_gloss_m": preset(name).base.gloss_lobe[1]}
         total = float(np.mean([p["fit_s"] + p["extract_s"] for p in per_preset.values()]))
         error = float(np.mean([p["error"] for p in per_preset.values()]))
         is_default = (options.method, options.starts_diffuse, options.lobes) == (

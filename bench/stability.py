@@ -179,7 +179,7 @@ def main() -> int:
         root = workdir / paint_name
         synth.synthesize(paint, root, geometry=synth.dome(40), resolution=(32, 32), noise=0.02, seed=1)
         samples = extract.extract(bundle.open_bundle(root))
-        records[paint_name] = gloss_recovery(samples, paint.base.lobes[-1][1], seeds=range(args.seeds),
+        records[paint_name] = gloss_recovery(samples, paint.base.gloss_lobe[1], seeds=range(args.seeds),
                                              methods=tuple(FIT_METHODS), options=FitOptions(lobes=3, error=args.error))
         rates[paint_name] = recovery_rates(records[paint_name])
         for key, rate in rates[paint_name].items():

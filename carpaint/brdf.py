@@ -51,6 +51,15 @@ class CookTorrance:
         kd, lobes = unpack(x)
         return cls(float(kd), tuple(tuple(float(v) for v in lobe) for lobe in lobes))
 
+    @property
+    def gloss_lobe(self) -> tuple[float, float, float]:
+        """The lobe that makes the highlight: the highest peak ks F0 / m^2 (D(0) F(0) up to constants).
+
+        Usually the last (the sharpest), but a weak lobe can end sharper than it (a sliver
+        at grazing F0 = 1); such a lobe is not the gloss.
+        """
+        return max(self.lobes, key=lambda lobe: lobe[0] * lobe[2] / lobe[1] ** 2)
+
     def sorted(self) -> CookTorrance:
         """The same BRDF with lobes in order of decreasing m (gloss last)."""
         return CookTorrance(self.kd, tuple(sorted(self.lobes, key=lambda lobe: -lobe[1])))

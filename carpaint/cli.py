@@ -91,8 +91,8 @@ def _truth_report(bundle: bundle_io.Bundle, result: FitResult) -> list[str]:
     error = np.sqrt(np.mean(((result.f_hom(wi, wo) - truth) / truth) ** 2))
     lines = [f"against the virtual paint's truth ({paint.name}, 20000 held-out direction pairs): "
              f"relative RMS error of f_hom {error:.2%}"]
-    true_gloss = paint.base.lobes[-1][1]
-    fit_gloss = result.brdf.lobes[-1][1]
+    true_gloss = paint.base.gloss_lobe[1]
+    fit_gloss = result.brdf.gloss_lobe[1]
     lines.append(f"gloss lobe m: fitted {fit_gloss:.4f}, true {true_gloss:.4f} "
                  f"({(fit_gloss - true_gloss) / true_gloss:+.1%})")
     return lines

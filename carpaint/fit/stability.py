@@ -3,9 +3,10 @@
 The seed paper reports that fitting all lobes at once is numerically unstable and
 fits in stages instead. :func:`gloss_recovery` measures it: for every optimiser and
 strategy it fits the same samples from many seeds (different random starts and
-hold-out splits) and records whether the gloss lobe came back (its m within
-``tolerance`` of the truth). ``bench/stability.py`` runs the full study and writes
-``docs/stability.md``; a lighter run is a test.
+hold-out splits) and records whether the gloss lobe came back (the lobe of the
+highest peak, ``CookTorrance.gloss_lobe``; its m within ``tolerance`` of the truth).
+``bench/stability.py`` runs the full study and writes ``docs/stability.md``; a lighter
+run is a test.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def gloss_recovery(samples: Samples, true_gloss_m: float, *, seeds: range, metho
                 start = time.perf_counter()
                 result = fit_samples(samples, replace(options, method=method, strategy=strategy, seed=seed))
                 seconds = time.perf_counter() - start
-                m = result.brdf.lobes[-1][1] if result.brdf is not None else None
+                m = result.brdf.gloss_lobe[1] if result.brdf is not None else None
                 recovered = bool(result.success and m is not None and abs(m - true_gloss_m) <= tolerance * true_gloss_m)
                 error = result.lobe_errors.get(result.lobe_count) if result.brdf is not None else None
                 records.append(RecoveryRecord(method, strategy, seed, result.success, m, recovered, error, seconds))

@@ -274,6 +274,22 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
             iterations += res.iterations
             if obj.value(res.x) < obj.value(x):
                 x, success, message = res.x, res.success, res.message
+        # A weak lobe sharper than the gloss lobe (the lobe of the highest peak, ks F0 / m^2)
+        # is a sliver on the peak: a local minimum of the free stages (5 of 20 seeds of the
+        # stability test). The gloss lobe goes back to the gloss slot, each sliver starts again
+        # in its diffuse stratum, and the joint refinement is kept only if its error falls.
+        lobes = x[1:].reshape(lobe_count, 3).copy()
+        peak = int(np.argmax(lobes[:, 0] * lobes[:, 2] / lobes[:, 1] ** 2))
+        lobes[[peak, -1]] = lobes[[-1, peak]]
+        slivers = [k for k in range(lobe_count - 1) if lobes[k, 1] < lobes[-1, 1]]
+        if slivers:
+            for k in slivers:
+                lobes[k] = _random_lobe(rng, peak=p95 / (lobe_count - 1), m_range=(strata[k], strata[k + 1]))
+            restart = np.concatenate([x[:1], lobes.ravel()])
+            res = optimiser(options.method)(obj, obj.solve_linear(restart), max_iterations=options.max_iterations)
+            iterations += res.iterations
+            if obj.value(res.x) < obj.value(x):
+                x, success, message = res.x, res.success, res.message
     physical = CookTorrance.from_vector(unscale(x, scale)).sorted().vector
     scaled = scale_vector(physical, scale)
     errors = {}

@@ -96,7 +96,7 @@ class TestEndToEnd:
         error = float(re.search(r"relative RMS error of f_hom ([0-9.]+)%", truth).group(1)) / 100
         assert error < TRUTH_TOLERANCE
         (gloss,) = [line for line in lines if line.startswith("gloss lobe m:")]
-        assert f"true {PRESETS['solid-1-lobe'].base.lobes[-1][1]:.4f}" in gloss
+        assert f"true {PRESETS['solid-1-lobe'].base.gloss_lobe[1]:.4f}" in gloss
         assert lines[-1] == f"wrote {pipeline['fit']}"
 
     def test_eval_writes_f_hom(self, pipeline, tmp_path, capsys):

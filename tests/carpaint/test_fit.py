@@ -160,8 +160,8 @@ def test_presets_with_flakes_and_noise(make_samples, name):
         floor = relative_rms(model_floor(paint).f_hom(wi, wo), truth)
         assert floor >= 0.06 * 0.8, f"floor {floor:.3f} is low, yet the fit's error is {error:.3f}"
         assert error <= 1.25 * floor, f"error {error:.3f} against a floor of {floor:.3f}"
-    true_m = paint.base.lobes[-1][1]
-    assert result.brdf.lobes[-1][1] == pytest.approx(true_m, rel=0.10)
+    true_m = paint.base.gloss_lobe[1]
+    assert result.brdf.gloss_lobe[1] == pytest.approx(true_m, rel=0.10)
 
 
 def test_floor_of_an_in_family_paint_is_near_zero():

@@ -46,7 +46,7 @@ def _check(result, paint, *, cause: str, tolerance: float = TOLERANCE):
     wi, wo = held_out_pairs(5000)
     error = relative_rms(result.f_hom(wi, wo), paint.mean_brdf(wi, wo))
     assert error < tolerance, f"confident but wrong: error {error:.3f} ({result.message})"
-    assert result.brdf.lobes[-1][1] == pytest.approx(paint.base.lobes[-1][1], rel=GLOSS_M_TOLERANCE)
+    assert result.brdf.gloss_lobe[1] == pytest.approx(paint.base.gloss_lobe[1], rel=GLOSS_M_TOLERANCE)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_staged_fit_recovers_the_gloss_lobe_over_20_seeds(make_samples):
     SR1 does so more often in stages than fitting all lobes jointly (the paper's claim).
     """
     b, samples = make_samples("dark-blue-metallic", noise=0.02)
-    true_m = preset("dark-blue-metallic").base.lobes[-1][1]
+    true_m = preset("dark-blue-metallic").base.gloss_lobe[1]
     options = FitOptions(lobes=3, max_samples=2000, starts_diffuse=2, starts_gloss=2)
     rates = recovery_rates(
         gloss_recovery(samples, true_m, seeds=range(20), methods=(FitOptions.method,), strategies=("staged",),
