@@ -18,6 +18,7 @@ from __future__ import annotations
 import anyio
 
 from server.db import POOL_SIZE
+from server.errors import CODES, error_json
 
 # Connections kept out of the requests' reach, for the rest of the process: the event hub's poller and
 # the rig monitor (its lock holds one for good, on PostgreSQL), with room to spare.
@@ -62,3 +63,101 @@ class ConcurrencyLimit:
             await self.app(scope, receive, send_through)
         finally:
             release()
+
+
+# Request bodies. The JSON routes' bodies are read here, before the concurrency limit and
+# before the app, so that a client that sends a few bytes and then nothing holds no place
+# inside (16 such connections without a credential used to stop the whole API), and a body
+# over its limit is refused with 413 while it streams, not after it was read into memory.
+# The upload routes (artifacts, calibrations) stream their bodies themselves, after their
+# credential was checked, and enforce their own limits.
+BODY_LIMIT_BYTES = 1 * 2**20  # a JSON request with a credential; the fitted model's route has its own
+MODEL_BODY_LIMIT_BYTES = 16 * 2**20  # POST /materials/{id}/models: a fitted model (FIT.json and its colour table)
+ANONYMOUS_BODY_LIMIT_BYTES = 16 * 2**10  # without any credential only POST /login has a use for a body
+
+
+def _has_credential(headers: dict[bytes, bytes]) -> bool:
+    return (b"authorization" in headers or b"x-api-key" in headers
+            or b"paintlab_session=" in headers.get(b"cookie", b""))
+
+
+class BodyGuard:
+    """Pure ASGI middleware: reads (and limits, and times out) the body of every JSON request before the app.
+
+    ``streamed`` are path patterns (compiled regular expressions) whose bodies the route streams
+    itself; they pass through untouched.
+    """
+
+    def __init__(self, app, *, streamed: tuple = (), large: tuple = (), timeout_s: float):
+        self.app = app
+        self.streamed = streamed
+        self.large = large
+        self.timeout_s = timeout_s
+
+    def limit(self, scope, headers) -> int:
+        if not _has_credential(headers):
+            return ANONYMOUS_BODY_LIMIT_BYTES
+        if any(p.fullmatch(scope["path"]) for p in self.large):
+            return MODEL_BODY_LIMIT_BYTES
+        return BODY_LIMIT_BYTES
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS") \
+                or any(p.fullmatch(scope["path"]) for p in self.streamed):
+            await self.app(scope, receive, send)
+            return
+        headers = dict(scope["headers"])
+        limit = self.limit(scope, headers)
+        try:
+            declared = int(headers[b"content-length"]) if b"content-length" in headers else None
+        except ValueError:
+            await _refuse(scope, send, 400, "the Content-Length header is not a number")
+            return
+        if declared is not None and declared > limit:
+            await _refuse(scope, send, 413, _too_large(limit, headers))
+            return
+        chunks, size, more = [], 0, True
+        try:
+            with anyio.fail_after(self.timeout_s):
+                while more:
+                    message = await receive()
+                    if message["type"] == "http.disconnect":
+                        return  # the client left: nothing to answer, nothing to log
+                    chunk = message.get("body", b"")
+                    size += len(chunk)
+                    if size > limit:
+                        await _refuse(scope, send, 413, _too_large(limit, headers))
+                        return
+                    chunks.append(chunk)
+                    more = message.get("more_body", False)
+        except TimeoutError:
+            await _refuse(scope, send, 408, f"the request body did not arrive within {self.timeout_s:g} s")
+            return
+        body = b"".join(chunks)
+        delivered = False
+
+        async def replay():
+            nonlocal delivered
+            if not delivered:
+                delivered = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()  # after the body: the disconnect, when it comes
+
+        await self.app(scope, replay, send)
+
+
+def _too_large(limit: int, headers) -> str:
+    if not _has_credential(headers):
+        return (f"a request without a credential may carry at most {limit} bytes; send an API key or log in "
+                f"first")
+    return f"the request body is over this route's limit of {limit} bytes"
+
+
+async def _refuse(scope, send, status: int, message: str) -> None:
+    """The API's error shape, with Connection: close (the rest of the body is never read)."""
+    response = error_json(status, CODES[status], message, headers={"Connection": "close"})
+
+    async def nothing():
+        return {"type": "http.disconnect"}
+
+    await response(scope, nothing, send)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import datetime as dt
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import ROLE_SCOPES
@@ -15,6 +15,7 @@ from server.db import utcnow
 from server.deps import SessionDep, SettingsDep
 from server.errors import ApiError, error_responses
 from server.sessions import COOKIE_NAME, CSRF_HEADER, SESSION_MAX_AGE_S, check_login, sign_session
+from server.throttle import retry_after
 
 router = APIRouter(tags=["service"])
 
@@ -44,11 +45,20 @@ class LoginReply(BaseModel):
              description=f"Sets `{COOKIE_NAME}` (HttpOnly, SameSite=Strict, Secure in production, 12 h). Requests "
                          f"that change something with the cookie must send `{CSRF_HEADER}`. Users get passwords "
                          f"with `paintlab user create NAME --role ROLE`.",
-             responses=error_responses(401, 422), openapi_extra={"x-public": True})
-def login(data: LoginRequest, session: SessionDep, settings: SettingsDep, response: Response) -> LoginReply:
+             responses=error_responses(401, 422, 429), openapi_extra={"x-public": True})
+def login(data: LoginRequest, request: Request, session: SessionDep, settings: SettingsDep,
+          response: Response) -> LoginReply:
+    throttle = request.app.state.login_throttle
+    client = request.client.host if request.client else "unknown"
+    wait = throttle.wait_s(data.name, client)
+    if wait > 0:
+        raise ApiError(429, f"too many failed logins: try again in {retry_after(wait)} s",
+                       headers={"Retry-After": retry_after(wait)})
     user = check_login(session, name=data.name, password=data.password)
     if user is None:
+        throttle.failed(data.name, client)
         raise ApiError(401, "wrong user name or password", code="unauthenticated")
+    throttle.succeeded(data.name, client)
     now = utcnow()
     response.set_cookie(COOKIE_NAME, sign_session(settings.secret_key.get_secret_value(), user=user, now=now),
                         max_age=SESSION_MAX_AGE_S, httponly=True, samesite="strict",

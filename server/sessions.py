@@ -72,6 +72,8 @@ def sign_session(secret: str, *, user: User, now: dt.datetime | None = None,
 def read_session(session: Session, secret: str, token: str, *, now: dt.datetime | None = None) -> Principal | None:
     """The principal of a valid, unexpired session cookie whose user is enabled and has the same password; else None."""
     payload, _, signature = token.partition(".")
+    if not token.isascii():  # a signed token is base64url; compare_digest refuses other text
+        return None
     if not payload or not signature or not hmac.compare_digest(signature, _signature(secret, payload)):
         return None
     try:

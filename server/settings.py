@@ -47,6 +47,8 @@ class Settings(BaseSettings):
     processes: int = Field(default=1, ge=1, le=64, description="server processes sharing the port (`paintlab "
                            "serve`); about one per core")
     max_upload_bytes: int = Field(default=64 * 2**30, gt=0, description="largest artifact upload accepted")
+    body_timeout_s: float = Field(default=15.0, gt=0, le=600, description="how long a client has to send a "
+                                  "JSON request's whole body (408 after; uploads stream under their own limit)")
     db_connect_timeout_s: float = Field(default=5.0, gt=0)
     check_schema: bool = Field(default=True, description="refuse to start on a schema behind the migrations")
     rig_monitor: bool = Field(default=False, description="watch every rig daemon: events, measurement state")

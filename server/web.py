@@ -80,6 +80,8 @@ def mount_dashboard(app: FastAPI, *, dist: Path | None = None) -> None:
         if not index.is_file():
             return HTMLResponse(NOT_BUILT.format(dist=root), status_code=503, headers={"Cache-Control": "no-store"})
         path = request.path_params["path"]
+        if "\x00" in path:
+            raise ApiError(400, "the path contains a NUL character (%00)")
         found = _file_in(root, path)
         if found is None:
             if path.startswith("assets/"):

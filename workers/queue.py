@@ -20,7 +20,7 @@ import hashlib
 import json
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -99,18 +99,28 @@ def submit(session: Session, kind: str, payload: dict, *, measurement_id: int | 
 
 
 def retry(session: Session, job_id: int) -> Job:
-    """Run a failed (or cancelled) job again, in its same row; its measurement goes back to processing."""
+    """Run a failed (or cancelled) job again, in its same row; its measurement goes back to processing.
+
+    One conditional UPDATE makes the transition: of ten simultaneous retries exactly one
+    succeeds, and the others are refused naming the state they found.
+    """
     job = get_job(session, job_id)
-    if job.state not in ("failed", "cancelled"):
-        raise JobError(f"job {job_id} is {job.state}; only a failed or cancelled job can be retried")
-    previous = job.error
-    job.state, job.error, job.result, job.progress = "queued", None, None, 0.0
-    job.attempts, job.worker, job.finished_at, job.heartbeat_at = 0, None, None, utcnow()
-    job.log = (job.log or "") + f"[{utcnow():%Y-%m-%d %H:%M:%S}] retried (was: {previous})\n"
+    now = utcnow()
+    retried = session.execute(
+        update(Job).where(Job.id == job_id, Job.state.in_(("failed", "cancelled")))
+        .values(state="queued", error=None, result=None, progress=0.0, attempts=0, worker=None, finished_at=None,
+                heartbeat_at=now, log=func.coalesce(Job.log, "") + f"[{now:%Y-%m-%d %H:%M:%S}] retried (was: "
+                + func.coalesce(Job.error, "") + ")\n")
+        .execution_options(synchronize_session=False))
+    if retried.rowcount != 1:
+        session.rollback()
+        raise JobError(f"job {job_id} is {get_job(session, job_id).state}; only a failed or cancelled job can be "
+                       f"retried")
+    session.refresh(job)
     if job.measurement_id is not None:
-        measurement = session.get(Measurement, job.measurement_id)
-        if measurement is not None and measurement.state == "failed":
-            measurement.state, measurement.error, measurement.finished_at = "processing", None, None
+        session.execute(update(Measurement).where(Measurement.id == job.measurement_id, Measurement.state == "failed")
+                        .values(state="processing", error=None, finished_at=None)
+                        .execution_options(synchronize_session=False))
     job_event(session, job, message="retried")
     session.commit()
     _enqueue(job)
@@ -118,11 +128,20 @@ def retry(session: Session, job_id: int) -> Job:
 
 
 def cancel(session: Session, job_id: int) -> Job:
-    """Cancel a queued or running job (a running one stops at its next progress report or heartbeat)."""
+    """Cancel a queued or running job (a running one stops at its next progress report or heartbeat).
+
+    One conditional UPDATE: a job that has finished, even a moment before, is never changed
+    (its result stays), and the cancel is refused naming its state.
+    """
     job = get_job(session, job_id)
-    if job.state in FINAL_STATES:
-        raise JobError(f"job {job_id} has already {job.state}")
-    job.state, job.finished_at, job.error = "cancelled", utcnow(), "cancelled on request"
+    cancelled = session.execute(
+        update(Job).where(Job.id == job_id, Job.state.not_in(FINAL_STATES))
+        .values(state="cancelled", finished_at=utcnow(), error="cancelled on request")
+        .execution_options(synchronize_session=False))
+    if cancelled.rowcount != 1:
+        session.rollback()
+        raise JobError(f"job {job_id} has already {get_job(session, job_id).state}")
+    session.refresh(job)
     job_event(session, job, message="cancelled")
     session.commit()
     return job

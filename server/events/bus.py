@@ -27,6 +27,10 @@ from server.models import Event
 
 CHANNEL_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}(:[A-Za-z0-9_.-]{1,31})?$")
 PATTERN_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}(:[A-Za-z0-9_.-]{1,31}|:\*)?$")
+# The channels a client may subscribe to, and whether they take an id: a stream of anything
+# else would stay open and never deliver.
+STREAMS = {"rig": True, "measurement": True, "jobs": False, "schedules": False}
+_STREAMS_TEXT = "rig:<id>, measurement:<id> (or rig:*, measurement:*), jobs, schedules"
 TYPE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]{0,31}$")
 MAX_CHANNELS = 20
 
@@ -89,9 +93,13 @@ def parse_channels(text: str | Iterable[str]) -> tuple[str, ...]:
     if len(channels) > MAX_CHANNELS:
         raise EventError(f"at most {MAX_CHANNELS} channels per stream, got {len(channels)}")
     for channel in channels:
-        if not PATTERN_RE.match(channel):
-            raise EventError(f"bad channel {channel!r}: a lower-case name, optionally ':' and a key or '*' "
-                             f"(e.g. rig:1, measurement:*, jobs)")
+        kind, colon, key = channel.partition(":")
+        if not PATTERN_RE.match(channel) or kind not in STREAMS:
+            raise EventError(f"bad channel {channel!r}: one of {_STREAMS_TEXT}")
+        if STREAMS[kind] and not (key == "*" or (key.isdigit() and key.isascii())):
+            raise EventError(f"bad channel {channel!r}: {kind}:<id> takes a number or '*'")
+        if not STREAMS[kind] and colon:
+            raise EventError(f"bad channel {channel!r}: {kind} has no key")
     return channels
 
 

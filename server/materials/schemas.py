@@ -12,9 +12,20 @@ from server.artifacts.schemas import ArtifactPublic
 from server.models import FittedModel, Material
 
 
-def _no_nul(value: str) -> str:
+def _text_problem(value: str) -> str | None:
+    """Why ``value`` cannot be stored as text (NUL, or a lone UTF-16 surrogate such as ``"\\ud800"``), or None."""
     if "\x00" in value:
-        raise ValueError("text must not contain NUL characters")
+        return "NUL character"
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return "lone surrogate (not a character: \\ud800-\\udfff unpaired)"
+    return None
+
+
+def _no_nul(value: str) -> str:
+    if problem := _text_problem(value):
+        raise ValueError(f"text must not contain a {problem}")
     return value
 
 
@@ -30,13 +41,15 @@ Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
 
 
 def _finite(value: JsonValue, where: str = "") -> JsonValue:
-    """Reject NaN and infinities (JSON has no such numbers) and NUL characters anywhere in a JSON document."""
+    """Reject NaN and infinities (JSON has no such numbers), NULs and lone surrogates anywhere in a JSON document."""
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"non-finite number {value!r} at {where or 'top level'}; JSON numbers must be finite")
-    if isinstance(value, str) and "\x00" in value:
-        raise ValueError(f"NUL character in the text at {where or 'top level'}")
+    if isinstance(value, str) and (problem := _text_problem(value)):
+        raise ValueError(f"{problem} in the text at {where or 'top level'}")
     if isinstance(value, dict):
         for key, item in value.items():
+            if problem := _text_problem(key):
+                raise ValueError(f"{problem} in a key at {where or 'top level'}")
             _finite(item, f"{where}.{key}" if where else str(key))
     elif isinstance(value, list):
         for index, item in enumerate(value):

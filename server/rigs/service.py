@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import exists, select
+from sqlalchemy import delete, exists, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -48,7 +48,12 @@ def delete_rig(session: Session, *, rig: Rig) -> None:
     if has_history:
         raise ApiError(409, f"rig {rig.id} has calibrations or measurements, which are kept; it cannot be deleted "
                             f"(change its daemon address instead)")
-    session.delete(rig)
+    # One DELETE that says whether it deleted: of ten simultaneous deletes one is 204, the rest 404.
+    rig_id = rig.id
+    deleted = session.execute(delete(Rig).where(Rig.id == rig_id).execution_options(synchronize_session=False))
+    if deleted.rowcount != 1:
+        session.rollback()
+        raise ApiError(404, f"no rig with id {rig_id}")
     session.commit()
 
 

@@ -330,6 +330,10 @@ def test_the_scope_materials_read_is_required(live):
 
 @pytest.mark.parametrize(("params", "headers", "needle"), [
     ({"channels": "Rig:1"}, {}, "bad channel"),
+    ({"channels": "bogus"}, {}, "bad channel 'bogus': one of rig:<id>"),  # a stream that would never deliver
+    ({"channels": "materials:1"}, {}, "bad channel 'materials:1'"),
+    ({"channels": "rig:abc"}, {}, "takes a number"),
+    ({"channels": "rig:1,jobs:3"}, {}, "jobs has no key"),
     ({"channels": ",,"}, {}, "at least one channel"),
     ({"channels": ",".join(f"rig:{i}" for i in range(21))}, {}, "at most 20"),
     ({"channels": "rig:1"}, {"Last-Event-ID": "abc"}, "Last-Event-ID"),

@@ -8,11 +8,14 @@ import datetime as dt
 import io
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from paintlab.cli import main
 from server import auth, db, sessions
+from server import throttle as throttle_module
 from server.models import User
+from server.throttle import LoginThrottle
 
 PASSWORD = "correct horse battery"
 
@@ -145,3 +148,40 @@ def test_the_cookie_is_secure_in_production(settings, engine, alice):
     with TestClient(create_app(production, engine=engine)) as client:
         response = client.post("/api/v1/login", json={"name": "alice", "password": PASSWORD})
     assert response.status_code == 200 and "Secure" in response.headers["set-cookie"]
+
+
+def test_failed_logins_back_off_and_the_right_password_waits_too(api, alice):
+    for _ in range(6):  # 5 are free; the 6th failure starts a 2 s wait
+        assert login(api, password="wrong").status_code == 401
+    refused = login(api)  # the right password, during the wait: not even checked
+    assert refused.status_code == 429, refused.text
+    assert refused.json()["error"]["code"] == "too_many_requests"
+    assert 1 <= int(refused.headers["Retry-After"]) <= 2
+    assert "set-cookie" not in refused.headers
+    other = TestClient(api.client.app, client=("10.0.0.7", 40000))  # another client is not locked out by this one
+    assert other.post("/api/v1/login", json={"name": "alice", "password": PASSWORD}).status_code == 200
+
+
+def test_the_backoff_doubles_per_failure_is_capped_and_forgets():
+    now = [0.0]
+    throttle = LoginThrottle(clock=lambda: now[0])
+    waits = []
+    for _ in range(16):
+        throttle.failed("alice", "1.2.3.4")
+        waits.append(throttle.wait_s("alice", "1.2.3.4"))
+    assert waits[:5] == [0.0] * 5 and waits[5:9] == [2.0, 4.0, 8.0, 16.0]
+    assert max(waits) == throttle_module.PAIR.ceiling_s
+    assert throttle.wait_s("alice", "5.6.7.8") == 0.0  # the account alone is far from its threshold
+    throttle.succeeded("alice", "1.2.3.4")
+    assert throttle.wait_s("alice", "1.2.3.4") == 0.0
+    # one client guessing many accounts
+    for n in range(21):
+        throttle.failed(f"user{n}", "9.9.9.9")
+    assert throttle.wait_s("someone-else", "9.9.9.9") > 0
+    # an account guessed from everywhere: slowed, at most a minute
+    for n in range(60):
+        throttle.failed("bob", f"10.0.{n}.1")
+    assert 0 < throttle.wait_s("bob", "10.9.9.9") <= throttle_module.ACCOUNT.ceiling_s
+    now[0] += throttle_module.WINDOW_S + throttle_module.CLIENT.ceiling_s + 1
+    throttle.failed("carol", "9.9.9.9")
+    assert throttle.wait_s("someone-else", "9.9.9.9") == 0.0  # old failures left the window
