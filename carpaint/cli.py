@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None, *, extensions=(), errors: tuple[type[Exc
     """Run a command; ``extensions`` add subcommands, ``errors`` are more user-facing exceptions."""
     parser = build_parser(extensions)
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,  # warnings always reach the log
                         format="%(levelname)s %(name)s: %(message)s")
     if not getattr(args, "run", None):
         parser.print_help()

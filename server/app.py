@@ -25,10 +25,11 @@ from server.errors import install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
 from server.jobs.routes import router as jobs_router
-from server.limits import BodyGuard, ConcurrencyLimit
+from server.limits import BodyGuard, ConcurrencyLimit, SecurityHeaders
 from server.login import router as login_router
 from server.materials.routes import router as materials_router
 from server.measurements.routes import router as measurements_router
+from server.methods import MethodHandling
 from server.rigs.routes import router as rigs_router
 from server.schedules.routes import router as schedules_router
 from server.settings import Settings, get_settings
@@ -85,12 +86,14 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.state.key_cache = KeyCache(settings.auth_cache_s)
     app.state.login_throttle = LoginThrottle()
     install_handlers(app)
+    app.add_middleware(MethodHandling, api=app)
     app.add_middleware(ConcurrencyLimit, release_on_start=(f"{API_PREFIX}/events",))
     # Added last, so outermost: bodies are read before a request takes a place inside the limit.
     app.add_middleware(BodyGuard,
                        streamed=(re.compile(f"{API_PREFIX}/materials/[^/]+/artifacts"),
                                  re.compile(f"{API_PREFIX}/rigs/[^/]+/calibrations")),
                        large=(re.compile(f"{API_PREFIX}/materials/[^/]+/models"),), timeout_s=settings.body_timeout_s)
+    app.add_middleware(SecurityHeaders, production=settings.environment == "production")
 
     for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
                    calibrations_router, measurements_router, jobs_router, schedules_router, variants_router):

@@ -6,6 +6,7 @@ Heavy imports (FastAPI, SQLAlchemy, Alembic) happen inside the commands, so the 
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 
@@ -117,7 +118,7 @@ def _apikey_create(args) -> int:
             user = get_or_create_user(session, name=args.name, role=args.role)
             if user.role != args.role:
                 raise AuthError(f"user {args.name!r} exists with role {user.role!r}, not {args.role!r}")
-            expires = utcnow() + dt.timedelta(days=args.expires_days) if args.expires_days else None
+            expires = utcnow() + dt.timedelta(days=args.expires_days) if args.expires_days is not None else None
             row, key = create_api_key(session, owner=user, name=args.label, scopes=args.scope or None,
                                       expires_at=expires)
             summary = f"API key {row.prefix} ({args.label}) for {user.name}, role {user.role}: {', '.join(row.scopes)}"
@@ -208,6 +209,13 @@ def _user_create(args) -> int:
 ROLES = ("viewer", "designer", "technician", "admin")  # server.auth.ROLES, repeated to keep imports light
 
 
+def _positive_days(text: str) -> float:
+    days = float(text)
+    if not days > 0 or days == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a number of days above 0, got {text}")
+    return days
+
+
 def add_commands(sub) -> None:
     p = sub.add_parser("serve", help="run the REST API server (settings from PAINTLAB_* environment variables)")
     p.add_argument("--host", help="address to listen on (default PAINTLAB_HOST or 127.0.0.1)")
@@ -231,7 +239,8 @@ def add_commands(sub) -> None:
     p.add_argument("--role", required=True, choices=ROLES)
     p.add_argument("--label", default="cli", help="what the key is for, e.g. worker-3")
     p.add_argument("--scope", action="append", help="restrict the key to this scope (repeat); default: the role's")
-    p.add_argument("--expires-days", type=float, help="the key expires after this many days")
+    p.add_argument("--expires-days", type=_positive_days, help="the key expires after this many days (> 0; "
+                   "without it the key does not expire)")
     p.set_defaults(run=_apikey_create)
     p = keys.add_parser("list", help="list keys (prefixes, owners, scopes; never the secrets)")
     p.set_defaults(run=_apikey_list)

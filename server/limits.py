@@ -161,3 +161,42 @@ async def _refuse(scope, send, status: int, message: str) -> None:
         return {"type": "http.disconnect"}
 
     await response(scope, nothing, send)
+
+
+# Security headers on every response. The dashboard's policy allows only its own origin
+# (inline style attributes are set by the pages' code); /docs, FastAPI's Swagger UI, loads
+# its script and style from a CDN and starts with an inline script.
+DASHBOARD_CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+                 "img-src 'self' data: blob:; connect-src 'self'; object-src 'none'; base-uri 'self'; "
+                 "form-action 'self'; frame-ancestors 'none'")
+DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+            "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+            "img-src 'self' data: https://fastapi.tiangolo.com; connect-src 'self'; object-src 'none'; "
+            "frame-ancestors 'none'")
+HSTS = "max-age=31536000; includeSubDomains"
+
+
+class SecurityHeaders:
+    """Pure ASGI middleware: nosniff, no framing, no referrer, a Content-Security-Policy; HSTS in production."""
+
+    def __init__(self, app, *, production: bool):
+        self.app = app
+        self.production = production
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        policy = DOCS_CSP if scope["path"] == "/docs" else DASHBOARD_CSP
+        extra = [(b"x-content-type-options", b"nosniff"), (b"x-frame-options", b"DENY"),
+                 (b"referrer-policy", b"no-referrer"), (b"content-security-policy", policy.encode())]
+        if self.production:
+            extra.append((b"strict-transport-security", HSTS.encode()))
+
+        async def send_with_headers(message) -> None:
+            if message["type"] == "http.response.start":
+                present = {name.lower() for name, _ in message.get("headers", [])}
+                message["headers"] = list(message.get("headers", [])) + [h for h in extra if h[0] not in present]
+            await send(message)
+
+        await self.app(scope, receive, send_with_headers)

@@ -8,8 +8,10 @@ database URL with a well-known password.
 
 from __future__ import annotations
 
+import math
 import os
 import secrets
+from collections import Counter
 from pathlib import Path
 from typing import Literal
 
@@ -30,6 +32,19 @@ def default_data_dir() -> Path:
     """``$XDG_DATA_HOME/paintlab``, else ``~/.local/share/paintlab``."""
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(base) / "paintlab"
+
+
+MIN_SECRET_BITS = 100  # by _entropy_bits: 32 random hex digits give ~115, 32 x 'a' 0, 'abcd' repeated 64
+
+
+def _entropy_bits(secret: str) -> float:
+    """An upper estimate of a secret's entropy from its own character frequencies (32 x 'a' has 0 bits).
+
+    A random 32-character token_urlsafe has about 150 bits by this measure; a repeated or
+    dictionary-like string of that length far fewer.
+    """
+    counts = Counter(secret)
+    return -sum(n * math.log2(n / len(secret)) for n in counts.values())
 
 
 class Settings(BaseSettings):
@@ -75,7 +90,7 @@ class Settings(BaseSettings):
             object.__setattr__(self, "blob_dir", self.data_dir / "blobs")
         if self.environment == "production":
             secret = self.secret_key.get_secret_value()
-            if secret.lower() in WEAK_SECRETS or len(secret) < 32:
+            if secret.lower() in WEAK_SECRETS or len(secret) < 32 or _entropy_bits(secret) < MIN_SECRET_BITS:
                 raise SettingsError("PAINTLAB_SECRET_KEY must be set to a random string of at least 32 characters "
                                     "in production (e.g. python -c 'import secrets; print(secrets.token_urlsafe(48))')")
             password = make_url(self.database_url).password

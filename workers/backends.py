@@ -14,12 +14,13 @@ from workers.config import worker_settings
 log = logging.getLogger("paintlab.workers")
 
 
-def enqueue(job: Job) -> None:
-    """Hand a queued job to the backend. If Redis is unreachable the row stays queued; a worker's
-    reaper re-sends it once Redis is back (:func:`workers.rq_backend.resend_orphans`)."""
+def enqueue(job: Job) -> str | None:
+    """Hand a queued job to the backend; None, or why it could not be sent now. If Redis is unreachable
+    the row stays queued; a worker's reaper re-sends it once Redis is back
+    (:func:`workers.rq_backend.resend_orphans`)."""
     settings = worker_settings()
     if settings.backend != "rq":
-        return
+        return None
     from redis.exceptions import RedisError
 
     from workers import rq_backend
@@ -28,3 +29,5 @@ def enqueue(job: Job) -> None:
         rq_backend.enqueue(job, settings)
     except RedisError as error:
         log.warning("job %s stays queued until Redis answers again: %s", job.id, error)
+        return f"Redis is unreachable ({error}): the job stays queued and is sent when Redis answers again"
+    return None

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -26,8 +27,11 @@ from sqlalchemy.orm import Session
 
 from server.db import utcnow
 from server.models import Job, Measurement
+from workers.config import worker_settings
 from workers.events import job_event
 from workers.registry import get_kind
+
+log = logging.getLogger("paintlab.workers")
 
 FINAL_STATES = ("succeeded", "failed", "cancelled")
 
@@ -123,7 +127,11 @@ def retry(session: Session, job_id: int) -> Job:
                         .execution_options(synchronize_session=False))
     job_event(session, job, message="retried")
     session.commit()
-    _enqueue(job)
+    problem = _enqueue(job)
+    if problem:  # said in the job's log and its events, not only in the server's log
+        job.log = (job.log or "") + f"[{utcnow():%Y-%m-%d %H:%M:%S}] {problem}\n"
+        job_event(session, job, message=problem)
+        session.commit()
     return job
 
 
@@ -154,7 +162,29 @@ def _kind(kind: str):
         raise JobError(str(error.args[0])) from None
 
 
-def _enqueue(job: Job) -> None:
+def _enqueue(job: Job) -> str | None:
     from workers.backends import enqueue
 
-    enqueue(job)
+    return enqueue(job)
+
+
+def queue_health() -> dict[str, Any]:
+    """The backend and whether it can take jobs now: ``{"backend", "reachable", "message"}``.
+
+    The embedded backend is the jobs table itself (reachable with the database); RQ needs
+    Redis, asked with one PING (at most 3 s to connect).
+    """
+    settings = worker_settings()
+    if settings.backend != "rq":
+        return {"backend": "embedded", "reachable": True, "message": None}
+    from redis.exceptions import RedisError  # the RQ backend is optional: its modules load only when it is used
+
+    from workers.rq_backend import connection
+
+    try:
+        connection(settings.redis_url).ping()
+    except RedisError as error:
+        log.warning("the job queue's Redis is unreachable: %s", error)
+        return {"backend": "rq", "reachable": False,
+                "message": "Redis is unreachable: jobs stay queued in the database until it answers"}
+    return {"backend": "rq", "reachable": True, "message": None}

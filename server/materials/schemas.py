@@ -9,6 +9,7 @@ from typing import Annotated
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, JsonValue, StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
+from server.deps import MAX_ID
 from server.models import FittedModel, Material
 
 
@@ -106,7 +107,8 @@ class InputRef(BaseModel):
 
     role: Text = Field(min_length=1, max_length=64, description="what the input is to the fit, e.g. bundle")
     sha256: Sha256
-    artifact_id: int | None = Field(default=None, description="the artifact holding it, when it is stored here")
+    artifact_id: int | None = Field(default=None, ge=1, le=MAX_ID,
+                                    description="the artifact holding it, when it is stored here")
 
 
 class ProvenanceCreate(BaseModel):

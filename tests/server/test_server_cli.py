@@ -49,6 +49,10 @@ def test_apikey_errors_are_one_line(env, capsys):
     assert "exists with role 'viewer'" in capsys.readouterr().err
     assert main(["apikey", "create", "--name", "dan", "--role", "viewer", "--scope", "admin"]) == 2
     assert "does not have scope(s) admin" in capsys.readouterr().err
+    for days in ("0", "-1", "nan"):  # 0 used to make a key that never expires
+        with pytest.raises(SystemExit):
+            main(["apikey", "create", "--name", "erin", "--role", "viewer", "--expires-days", days])
+        assert "must be a number of days above 0" in capsys.readouterr().err
     assert main(["apikey", "revoke", "ffffffff"]) == 2
     assert "no API key with prefix" in capsys.readouterr().err
 

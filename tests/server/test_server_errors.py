@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import logging
+
 import pytest
 from fastapi.testclient import TestClient
 
 from server import db
+from server.models import Job
+from workers.config import worker_settings
 
 
 def assert_error(response, status: int, code: str) -> dict:
@@ -71,12 +75,38 @@ def test_unreachable_database_is_503_with_a_clear_message(unreachable, sample_ma
         assert response.headers["Retry-After"] == "5"
 
 
-def test_health_reports_an_unreachable_database(unreachable):
-    response = unreachable.client.get("/api/v1/health")
+def test_health_reports_an_unreachable_database_and_logs_why(unreachable, caplog):
+    with caplog.at_level(logging.WARNING, logger="paintlab.server"):
+        response = unreachable.client.get("/api/v1/health")
     assert response.status_code == 503
     body = response.json()
     assert body["status"] == "unavailable" and body["database"]["reachable"] is False
-    assert body["database"]["message"]
+    assert "server log" in body["database"]["message"]
+    assert "127.0.0.1" not in response.text and "no-such-dir" not in response.text  # where it is: admins' business
+    assert any("health: the database is unreachable" in r.getMessage() for r in caplog.records)
+
+
+def test_health_is_degraded_and_a_retry_says_so_while_redis_is_unreachable(api, engine, monkeypatch):
+    monkeypatch.setenv("PAINTLAB_REDIS_URL", "redis://127.0.0.1:1/0")
+    worker_settings.cache_clear()
+    try:
+        body = api.client.get("/api/v1/health").json()
+        assert body["status"] == "degraded" and body["database"]["reachable"] is True
+        assert body["queue"] == {"backend": "rq", "reachable": False,
+                                 "message": "Redis is unreachable: jobs stay queued in the database until it answers"}
+        with db.session_scope(engine) as session:
+            job = Job(key="9" * 64, kind="fit", state="failed", error="boom", payload={})
+            session.add(job)
+            session.flush()
+            job_id = job.id
+        retried = api.client.post(f"/api/v1/jobs/{job_id}/retry", headers=api.headers("technician"))
+        assert retried.status_code == 200 and retried.json()["state"] == "queued"
+        assert "Redis is unreachable" in retried.json()["log"]
+    finally:
+        monkeypatch.delenv("PAINTLAB_REDIS_URL")
+        worker_settings.cache_clear()
+    assert api.client.get("/api/v1/health").json()["queue"] == {"backend": "embedded", "reachable": True,
+                                                                 "message": None}
 
 
 def test_nothing_is_lost_when_the_database_comes_back(api, backend, tmp_path, sample_materials):

@@ -154,6 +154,11 @@ def test_provenance_must_name_this_materials_artifacts_truthfully(api, three, fi
     assert response.status_code == 422 and "has sha256" in response.json()["error"]["message"]
     response = api.client.post(f"{URL}/{three['pearl']}/models", json=good, headers=headers)
     assert response.status_code == 422 and "has no artifact" in response.json()["error"]["message"]
+    huge = fit_body()
+    huge["provenance"]["inputs"][0]["artifact_id"] = 2**31  # over the ids' 32 bits: our 422, not the database's
+    response = api.client.post(f"{URL}/{three['silver']}/models", json=huge, headers=headers)
+    assert response.status_code == 422
+    assert response.json()["error"]["details"][0]["field"] == "body.provenance.inputs.0.artifact_id"
 
 
 def test_unknown_material_or_version_is_a_json_404(api, three):

@@ -36,7 +36,7 @@ def test_development_gets_a_random_secret_never_a_fixed_one():
     assert a.secret_key.get_secret_value() != b.secret_key.get_secret_value()
 
 
-@pytest.mark.parametrize("secret", ["", "changethis", "short"])
+@pytest.mark.parametrize("secret", ["", "changethis", "short", "a" * 32, "abcd" * 12])
 def test_production_refuses_a_missing_or_weak_secret(secret):
     with pytest.raises(SettingsError, match="PAINTLAB_SECRET_KEY"):
         get_settings(environment="production", secret_key=secret)

@@ -42,12 +42,15 @@ def browser() -> Iterator[object]:
 
 @pytest.fixture
 def page(browser) -> Iterator[object]:
-    """A fresh browser context per test (no cookies, no sessionStorage), console errors collected."""
+    """A fresh browser context per test (no cookies, no sessionStorage); page errors and CSP violations fail it."""
     context = browser.new_context(viewport={"width": 1280, "height": 900})
     context.set_default_timeout(15_000)
     tab = context.new_page()
     errors: list[str] = []
     tab.on("pageerror", lambda error: errors.append(str(error)))
+    # The server's Content-Security-Policy (server/limits.py): anything of the dashboard it blocks fails the test.
+    tab.on("console", lambda message: errors.append(message.text)
+           if message.type == "error" and "Content Security Policy" in message.text else None)
     yield tab
     context.close()
     if errors:

@@ -77,7 +77,7 @@ def test_key_sign_in_lists_and_searches_materials(page, server: Server, keys, ca
     page.fill("#search-tag", "pearl")
     page.click("#material-search button")
     page.wait_for_url(re.compile(r"/materials\?tag=pearl$"))
-    page.wait_for_function("document.querySelector('#material-count')?.textContent.startsWith('2 materials')")
+    page.wait_for_function("() => document.querySelector('#material-count')?.textContent.startsWith('2 materials')")
     assert sorted(page.locator("#material-table tbody tr td:first-child").all_inner_texts()) == [
         "Failed pearl", "Green-blue pearl, panel 1"]
 
@@ -226,7 +226,7 @@ def test_an_interlock_suspends_the_measurement_on_the_page(page, server: Server,
         page.wait_for_selector("#measurement-interlock .notice.error", timeout=30_000)
         assert "Suspended: DOOR_OPEN" in page.inner_text("#measurement-interlock")
         rig_daemon.call(rig_daemon.controller.clear, Interlock.DOOR_OPEN)
-        page.wait_for_function("!document.querySelector('#measurement-interlock .notice')", timeout=30_000)
+        page.wait_for_function("() => !document.querySelector('#measurement-interlock .notice')", timeout=30_000)
         page.wait_for_selector("#progress-grid td.done", timeout=60_000)  # and the capture goes on
         assert page.inner_text("#measurement-state").startswith(("capturing", "processing", "failed"))
     finally:
@@ -251,13 +251,13 @@ def test_jobs_page_shows_a_failure_its_log_and_retries_it(page, server: Server, 
     assert page.inner_text("#job-status").startswith("failed")
     assert "RuntimeError: the bundle has no valid pixels" in page.inner_text("#job-log")
     page.click("button.job-retry")
-    page.wait_for_function("document.querySelector('#job-status')?.textContent.startsWith('queued')")
+    page.wait_for_function("() => document.querySelector('#job-status')?.textContent.startsWith('queued')")
     status, job = server.api("GET", f"/jobs/{job_id}")
     assert status == 200 and job["state"] == "queued"
     assert page.locator("button.job-retry").count() == 0 and page.locator("button.job-cancel").count() == 1
 
     page.click("button.job-cancel")
-    page.wait_for_function("document.querySelector('#job-status')?.textContent.startsWith('cancelled')")
+    page.wait_for_function("() => document.querySelector('#job-status')?.textContent.startsWith('cancelled')")
     assert server.api("GET", f"/jobs/{job_id}")[1]["state"] == "cancelled"
 
     viewer = page.context.browser.new_page()  # a context of its own: no key of the technician's

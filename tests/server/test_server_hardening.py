@@ -1,0 +1,73 @@
+"""Odd bytes that used to be 500s (each now a 4xx that names what is wrong), and the security headers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+
+
+def test_a_nul_in_a_dashboard_path_is_a_400(api):
+    response = api.client.get("/index.html%00.txt")
+    assert response.status_code == 400, response.text
+    assert "NUL" in response.json()["error"]["message"]
+
+
+def test_a_non_ascii_session_cookie_is_a_401(api):
+    response = api.client.get("/api/v1/me", headers={"Cookie": "paintlab_session=a.\u00e9".encode("latin-1")})
+    assert response.status_code == 401, response.text
+
+
+@pytest.mark.parametrize(("where", "field"), [
+    (lambda body: body["parameters"].update(name="\ud800"), "parameters"),
+    (lambda body: body["parameters"].update({"\udfff": 1}), "parameters"),
+    (lambda body: body["diagnostics"].update(note=["ok", "x\ud800y"]), "diagnostics"),
+    (lambda body: body["provenance"].update(producer="fit \ud800"), "provenance.producer"),
+    (lambda body: body["provenance"]["options"].update(method="\ud800"), "provenance.options"),
+    (lambda body: body.update(pipeline_version="0.\ud800"), "pipeline_version"),
+])
+def test_a_lone_surrogate_in_a_fitted_model_is_a_422_naming_the_field(api, sample_materials, fit_body, where,
+                                                                       field):
+    created = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=api.as_admin()).json()
+    body = fit_body()
+    where(body)
+    response = api.client.post(f"/api/v1/materials/{created['id']}/models", content=json.dumps(body),  # as \\ud800
+                               headers={**api.as_admin(), "Content-Type": "application/json"})
+    assert response.status_code == 422, response.text
+    error = response.json()["error"]
+    assert "surrogate" in error["message"] or "unicode" in error["message"]
+    assert any(d["field"].startswith(f"body.{field}") for d in error["details"]), error
+
+
+def test_every_response_has_the_security_headers(api):
+    for path in ("/", "/api/v1/health", "/api/v1/materials", "/docs", "/no/such/page"):
+        headers = api.client.get(path).headers
+        assert headers["x-content-type-options"] == "nosniff", path
+        assert headers["x-frame-options"] == "DENY", path
+        assert "frame-ancestors 'none'" in headers["content-security-policy"], path
+        assert "strict-transport-security" not in headers  # development: plain HTTP on loopback
+    assert "script-src 'self';" in api.client.get("/").headers["content-security-policy"]
+
+
+def test_production_adds_hsts(settings, engine):
+    production = settings.model_copy(update={"environment": "production"})
+    with TestClient(create_app(production, engine=engine)) as client:
+        assert client.get("/api/v1/health").headers["strict-transport-security"].startswith("max-age=31536000")
+
+
+def test_options_lists_every_method_of_the_path_and_head_works_like_get(api, sample_materials):
+    options = api.client.options("/api/v1/materials")
+    assert options.status_code == 204
+    assert options.headers["allow"] == "GET, HEAD, OPTIONS, POST"
+    wrong = api.client.put("/api/v1/materials", headers=api.as_admin())
+    assert wrong.status_code == 405 and wrong.headers["allow"] == "GET, HEAD, OPTIONS, POST"
+    created = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=api.as_admin()).json()
+    artifact = api.client.post(f"/api/v1/materials/{created['id']}/artifacts?kind=other", content=b"12345",
+                               headers=api.as_admin()).json()
+    head = api.client.head(f"/api/v1/artifacts/{artifact['id']}/content", headers=api.headers("viewer"))
+    assert head.status_code == 200 and head.content == b""
+    assert head.headers["content-length"] == "5" and head.headers["etag"] == f'"{artifact["sha256"]}"'
+    assert api.client.options("/api/v1/no/such/route").status_code in (404, 405)
