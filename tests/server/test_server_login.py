@@ -145,7 +145,8 @@ def test_the_cookie_is_secure_in_production(settings, engine, alice):
     from server.app import create_app
     from server.settings import get_settings
 
-    production = get_settings(**{**settings.model_dump(), "environment": "production", "secret_key": secrets.token_urlsafe(48)})
+    production = get_settings(**{**settings.model_dump(), "environment": "production",
+                                 "secret_key": secrets.token_urlsafe(48)})
     with TestClient(create_app(production, engine=engine)) as client:
         response = client.post("/api/v1/login", json={"name": "alice", "password": PASSWORD})
     assert response.status_code == 200 and "Secure" in response.headers["set-cookie"]
