@@ -18,6 +18,7 @@ COPY paintlab/ paintlab/
 COPY carpaint/ carpaint/
 COPY rig_driver/ rig_driver/
 COPY workers/ workers/
+COPY store/ store/
 COPY server/ server/
 COPY migrations/ migrations/
 # Editable, so that the code finds migrations/ and web/dist/ beside it, as in a checkout.

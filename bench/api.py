@@ -108,8 +108,8 @@ async def sse_client(base: str, key: str, stop: asyncio.Event, counts: list[int]
 
 
 async def publisher(engine_url: str, stop: asyncio.Event, rate: float) -> None:
-    from server.db import make_engine, session_scope
-    from server.events.bus import publish
+    from store.db import make_engine, session_scope
+    from store.events import publish
 
     engine = make_engine(engine_url)
     n = 0
@@ -213,7 +213,7 @@ def bench_latency(args) -> dict:
         if args.database_url:
             from sqlalchemy import text
 
-            from server.db import make_engine
+            from store.db import make_engine
 
             engine = make_engine(database_url)  # a clean schema: the bench owns this database
             with engine.begin() as c:
@@ -265,8 +265,8 @@ def bench_demo(args) -> dict:
     """``paintlab demo`` once; the stage times from the database it leaves."""
     from sqlalchemy import select
 
-    from server.db import make_engine, session_scope
-    from server.models import Job, Measurement
+    from store.db import make_engine, session_scope
+    from store.models import Job, Measurement
 
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "demo"

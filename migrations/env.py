@@ -1,4 +1,4 @@
-"""Alembic environment: the server's models' metadata, the URL from the caller or from server.settings."""
+"""Alembic environment: the server's models' metadata, the URL from the caller or from store.settings."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import logging.config
 
 from alembic import context
 
-import server.models  # noqa: F401  (registers the tables on Base.metadata)
-from server.db import Base, make_engine
+import store.models  # noqa: F401  (registers the tables on Base.metadata)
+from store.db import Base, make_engine
 
 config = context.config
 if config.config_file_name is not None and config.get_section("loggers"):
@@ -20,7 +20,7 @@ def _url() -> str:
     url = config.get_main_option("sqlalchemy.url")
     if url:
         return url
-    from server.settings import get_settings
+    from store.settings import get_settings
 
     return get_settings().database_url
 

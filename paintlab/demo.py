@@ -156,7 +156,7 @@ def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Childre
 def create_demo_login(engine) -> tuple[str, str]:
     """The demo's login (an admin, so every page works) and an API key for the demo's own driver."""
     from server.auth import create_api_key, get_or_create_user, hash_password
-    from server.db import session_scope
+    from store.db import session_scope
 
     password = secrets.token_urlsafe(9)
     with session_scope(engine) as session:
@@ -277,10 +277,10 @@ class Driver(threading.Thread):
 
 
 def run_demo(options: DemoOptions, say=print) -> int:
-    from server import db
     from server.app import create_app
     from server.serving import serve
-    from server.settings import default_data_dir, get_settings
+    from store import db
+    from store.settings import default_data_dir, get_settings
 
     with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
         raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")

@@ -1,4 +1,4 @@
-"""The paintlab lab service: REST API, database, blob store, authentication (see server/README.md)."""
+"""The paintlab lab service: REST API, authentication, rig monitor (see server/README.md); persistence: store/."""
 
 from __future__ import annotations
 

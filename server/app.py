@@ -1,7 +1,7 @@
 """``create_app(settings)``: the FastAPI application, its routes under ``/api/v1``, OpenAPI at ``/openapi.json``.
 
 The app checks the database schema when it is created and refuses to run on one that
-is behind the migrations (:class:`server.db.SchemaError`, saying to run
+is behind the migrations (:class:`store.db.SchemaError`, saying to run
 ``paintlab db upgrade``), or on a database it cannot reach (:class:`DatabaseUnreachable`).
 """
 
@@ -17,9 +17,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from server import __version__, rig_monitor
 from server.artifacts.routes import router as artifacts_router
 from server.auth import SCOPES, KeyCache
-from server.blobs import BlobStore
 from server.calibrations.routes import router as calibrations_router
-from server.db import check_schema, make_engine, session_factory
 from server.errors import install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
@@ -30,9 +28,11 @@ from server.materials.routes import router as materials_router
 from server.measurements.routes import router as measurements_router
 from server.rigs.routes import router as rigs_router
 from server.schedules.routes import router as schedules_router
-from server.settings import Settings, get_settings
 from server.variants.routes import router as variants_router
 from server.web import mount_dashboard
+from store.blobs import BlobStore
+from store.db import check_schema, make_engine, session_factory
+from store.settings import Settings, get_settings
 
 API_PREFIX = "/api/v1"
 

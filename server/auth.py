@@ -23,8 +23,8 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.db import utcnow
-from server.models import ApiKey, User
+from store.db import utcnow
+from store.models import ApiKey, User
 
 SCOPES: dict[str, str] = {
     "materials:read": "read materials, fitted models and artifacts",

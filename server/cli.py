@@ -17,7 +17,7 @@ USER_ERRORS = (ServerCommandError,)
 
 
 def _settings(**overrides):
-    from server.settings import SettingsError, get_settings
+    from store.settings import SettingsError, get_settings
 
     try:
         return get_settings(**overrides)
@@ -27,7 +27,7 @@ def _settings(**overrides):
 
 def _engine_checked(settings):
     from server.app import DatabaseUnreachable, check_database
-    from server.db import SchemaError, make_engine
+    from store.db import SchemaError, make_engine
 
     engine = make_engine(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s)
     try:
@@ -68,7 +68,7 @@ def _serve(args) -> int:
 def _db_upgrade(args) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.db import head_revision, upgrade
+    from store.db import head_revision, upgrade
 
     settings = _settings()
     try:
@@ -83,7 +83,7 @@ def _db_upgrade(args) -> int:
 def _db_current(args) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.db import current_revision, head_revision, make_engine, sqlite_file_missing
+    from store.db import current_revision, head_revision, make_engine, sqlite_file_missing
 
     settings = _settings()
     missing = sqlite_file_missing(settings.database_url)
@@ -109,7 +109,7 @@ def _apikey_create(args) -> int:
     import datetime as dt
 
     from server.auth import AuthError, create_api_key, get_or_create_user
-    from server.db import session_scope, utcnow
+    from store.db import session_scope, utcnow
 
     engine = _engine_checked(_settings())
     try:
@@ -134,8 +134,8 @@ def _apikey_create(args) -> int:
 def _apikey_list(args) -> int:
     from sqlalchemy import select
 
-    from server.db import session_scope
-    from server.models import ApiKey
+    from store.db import session_scope
+    from store.models import ApiKey
 
     engine = _engine_checked(_settings())
     try:
@@ -151,7 +151,7 @@ def _apikey_list(args) -> int:
 
 def _apikey_revoke(args) -> int:
     from server.auth import AuthError, revoke_api_key
-    from server.db import session_scope
+    from store.db import session_scope
 
     engine = _engine_checked(_settings())
     try:
@@ -186,8 +186,8 @@ def _user_create(args) -> int:
     from sqlalchemy import select
 
     from server.auth import AuthError, get_or_create_user, hash_password
-    from server.db import session_scope
-    from server.models import User
+    from store.db import session_scope
+    from store.models import User
 
     password = _read_password(args)
     engine = _engine_checked(_settings())

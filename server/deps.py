@@ -18,10 +18,10 @@ from sqlalchemy.orm import Session
 
 from server import sessions
 from server.auth import SCOPES, Principal, authenticate_key
-from server.blobs import BlobStore
 from server.errors import ApiError
-from server.models import Material
-from server.settings import Settings
+from store.blobs import BlobStore
+from store.models import Material
+from store.settings import Settings
 
 
 def get_session(request: Request) -> Iterator[Session]:

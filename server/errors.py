@@ -19,7 +19,7 @@ from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalErr
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from server.blobs import BlobError, BlobHashMismatch, BlobStoreFull, BlobTooLarge
+from store.blobs import BlobError, BlobHashMismatch, BlobStoreFull, BlobTooLarge
 
 log = logging.getLogger("paintlab.server")
 

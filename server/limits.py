@@ -7,7 +7,7 @@ threads can sit waiting for a connection while every connection belongs to a req
 waits for a thread: a deadlock until the pool's 30 s timeout (``bench/api.py`` ran into it at
 200 requests/s; ``tests/server/test_server_limits.py`` reproduces it with a burst of 150
 requests). With fewer requests inside than connections in the pool
-(:data:`server.db.POOL_SIZE`), every request that asks for a connection gets one.
+(:data:`store.db.POOL_SIZE`), every request that asks for a connection gets one.
 
 A Server-Sent Events stream gives its place back when its response starts: by then it
 has released its session, and it may stay open for hours.
@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import anyio
 
-from server.db import POOL_SIZE
+from store.db import POOL_SIZE
 
 # Connections kept out of the requests' reach, for the rest of the process: the event hub's poller and
 # the rig monitor (its lock holds one for good, on PostgreSQL), with room to spare.

@@ -11,10 +11,10 @@ from fastapi import APIRouter, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.auth import ROLE_SCOPES
-from server.db import utcnow
 from server.deps import SessionDep, SettingsDep
 from server.errors import ApiError, error_responses
 from server.sessions import COOKIE_NAME, CSRF_HEADER, SESSION_MAX_AGE_S, check_login, sign_session
+from store.db import utcnow
 
 router = APIRouter(tags=["service"])
 

@@ -29,8 +29,8 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from server.measurements.service import apply_rig_event
-from server.models import Rig
 from server.rig_client import MAX_LINE_BYTES, decode, encode
+from store.models import Rig
 
 if TYPE_CHECKING:
     from fastapi import FastAPI

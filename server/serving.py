@@ -23,7 +23,7 @@ import uvicorn
 from fastapi import FastAPI
 
 if TYPE_CHECKING:
-    from server.settings import Settings
+    from store.settings import Settings
 
 log = logging.getLogger("paintlab.server")
 

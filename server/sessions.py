@@ -30,8 +30,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.auth import ROLE_SCOPES, Principal, hash_password, verify_password
-from server.db import utcnow
-from server.models import User
+from store.db import utcnow
+from store.models import User
 
 COOKIE_NAME = "paintlab_session"
 SESSION_MAX_AGE_S = 12 * 3600

@@ -26,7 +26,7 @@ from collections.abc import AsyncIterable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-log = logging.getLogger("paintlab.server.blobs")
+log = logging.getLogger("paintlab.store.blobs")
 
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 CHUNK_BYTES = 1 << 20

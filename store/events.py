@@ -22,8 +22,8 @@ from typing import Any
 from sqlalchemy import delete, func, or_, select
 from sqlalchemy.orm import Session
 
-from server.db import utcnow
-from server.models import Event
+from store.db import utcnow
+from store.models import Event
 
 CHANNEL_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}(:[A-Za-z0-9_.-]{1,31})?$")
 PATTERN_RE = re.compile(r"^[a-z][a-z0-9_-]{0,31}(:[A-Za-z0-9_.-]{1,31}|:\*)?$")

@@ -2,7 +2,7 @@
 rigs, calibrations, measurements, jobs, live events, schedules and variants.
 
 A re-fit is a new :class:`FittedModel` row with the next version number; rows are never
-updated in place. Artifacts point at immutable blobs by content hash (:mod:`server.blobs`).
+updated in place. Artifacts point at immutable blobs by content hash (:mod:`store.blobs`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from sqlalchemy import JSON, BigInteger, ForeignKey, Index, String, Text, Unique
 from sqlalchemy import Integer as sa_Integer
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
-from server.db import Base, UTCDateTime, utcnow
+from store.db import Base, UTCDateTime, utcnow
 
 JsonObject = dict[str, Any]
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import logging
 
-from server.models import Job
+from store.models import Job
 from workers.config import worker_settings
 
 log = logging.getLogger("paintlab.workers")

@@ -13,8 +13,8 @@ USER_ERRORS = (WorkerCommandError,)
 def _worker(args) -> int:
     from sqlalchemy.exc import SQLAlchemyError
 
-    from server.db import SchemaError, check_schema, make_engine
-    from server.settings import SettingsError, get_settings
+    from store.db import SchemaError, check_schema, make_engine
+    from store.settings import SettingsError, get_settings
     from workers.config import worker_settings
     from workers.worker import supervise
 

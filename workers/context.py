@@ -16,8 +16,8 @@ from pathlib import Path
 from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.db import utcnow
-from server.models import Job
+from store.db import utcnow
+from store.models import Job
 from workers.events import job_event
 
 

@@ -1,4 +1,4 @@
-"""Job events for the live stream: one :class:`server.models.Event` row per change, on the
+"""Job events for the live stream: one :class:`store.models.Event` row per change, on the
 ``jobs`` channel and, for a job of a measurement, on ``measurement:<id>``.
 
 The rows are added to the caller's session; they are committed with the change they report.
@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from server.models import Event, Job
+from store.models import Event, Job
 
 
 def job_event(session: Session, job: Job, *, message: str | None = None, state: str | None = None,

@@ -19,8 +19,8 @@ from contextlib import contextmanager
 from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.db import utcnow
-from server.models import Job
+from store.db import utcnow
+from store.models import Job
 from workers.config import worker_settings
 from workers.context import Heartbeat, JobContext, JobLost
 from workers.events import job_event

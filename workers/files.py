@@ -2,7 +2,7 @@
 
 A stage's output lives in its job's output directory (derived from the job's key); what
 later stages, other machines or the API need is put into the content-addressed blob
-store (:class:`server.blobs.BlobStore`) and named by its SHA-256. The same directory
+store (:class:`store.blobs.BlobStore`) and named by its SHA-256. The same directory
 always makes the same tar (sorted names, no times or owners), so the same bundle has
 the same hash however often it is made.
 """
@@ -15,11 +15,11 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-from server.blobs import CHUNK_BYTES, BlobStore, StoredBlob
+from store.blobs import CHUNK_BYTES, BlobStore, StoredBlob
 
 
 def blob_store() -> BlobStore:
-    from server.settings import get_settings
+    from store.settings import get_settings
 
     return BlobStore(get_settings().blob_path)
 

@@ -24,8 +24,8 @@ import math
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from server.db import utcnow
-from server.models import Artifact, Event, FittedModel, Job, Material, Measurement
+from store.db import utcnow
+from store.models import Artifact, Event, FittedModel, Job, Material, Measurement
 from workers import queue
 
 log = logging.getLogger("paintlab.workers")
@@ -158,7 +158,7 @@ def after_calibrate(session: Session, job: Job) -> None:
 
 def output_dir(job: Job):
     """A finished job's output directory (``JobContext.output_dir``)."""
-    from server.settings import get_settings
+    from store.settings import get_settings
 
     return get_settings().data_dir / "jobs" / job.key[:2] / job.key
 

@@ -24,8 +24,8 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from server.db import utcnow
-from server.models import Job, Measurement
+from store.db import utcnow
+from store.models import Job, Measurement
 from workers.events import job_event
 from workers.registry import get_kind
 

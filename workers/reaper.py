@@ -12,8 +12,8 @@ import logging
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.db import utcnow
-from server.models import Job
+from store.db import utcnow
+from store.models import Job
 from workers.config import worker_settings
 from workers.events import job_event
 from workers.registry import get_kind

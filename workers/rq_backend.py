@@ -26,8 +26,8 @@ from functools import cache
 
 from sqlalchemy import select, update
 
-from server.db import utcnow
-from server.models import Job
+from store.db import utcnow
+from store.models import Job
 from workers.config import WorkerSettings, worker_settings
 
 log = logging.getLogger("paintlab.workers")

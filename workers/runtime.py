@@ -14,8 +14,8 @@ def runtime() -> tuple[sessionmaker[Session], Path]:
     """This process's session factory and data directory, from the server's settings."""
     pid = os.getpid()
     if pid not in _RUNTIME:
-        from server.db import make_engine, session_factory
-        from server.settings import get_settings
+        from store.db import make_engine, session_factory
+        from store.settings import get_settings
 
         settings = get_settings()
         engine = make_engine(settings.database_url, connect_timeout_s=settings.db_connect_timeout_s)

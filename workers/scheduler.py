@@ -29,13 +29,13 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.db import utcnow
-from server.events.bus import prune_events, publish
 from server.events.settings import EventSettings
-from server.models import FittedModel, Job, Schedule, ScheduleRun
 from server.schedules.cron import next_time
 from server.schedules.schemas import STAGE_NAMES, MaterialFilter
 from server.schedules.service import CHANNEL, fit_error, latest_model, select_materials
+from store.db import utcnow
+from store.events import prune_events, publish
+from store.models import FittedModel, Job, Schedule, ScheduleRun
 
 log = logging.getLogger("paintlab.scheduler")
 

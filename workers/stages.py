@@ -60,8 +60,8 @@ def calibrate(context) -> dict:
     from carpaint.raw_capture import RawCapture
     from server.calibrations.schemas import CalibrationKind
     from server.calibrations.service import add_calibration, in_force
-    from server.db import utcnow
-    from server.models import Measurement, Rig
+    from store.db import utcnow
+    from store.models import Measurement, Rig
     from workers.files import blob_store
 
     blobs = blob_store()
@@ -126,7 +126,7 @@ def _existing_calibration(session, rig_id: int, kind: str, content: bytes):
 
     from sqlalchemy import select
 
-    from server.models import Calibration
+    from store.models import Calibration
 
     sha = hashlib.sha256(content).hexdigest()
     return session.scalar(select(Calibration).where(Calibration.rig_id == rig_id, Calibration.kind == kind,

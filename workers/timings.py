@@ -28,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="paintlab-timings-"))
     os.environ.update(PAINTLAB_DATA_DIR=str(tmp / "data"), PAINTLAB_DATABASE_URL=f"sqlite:///{tmp}/paintlab.db",
                       PAINTLAB_ENVIRONMENT="test", PAINTLAB_REDIS_URL="")
-    from server import db
-    from server.models import Material, Measurement, Rig
+    from store import db
+    from store.models import Material, Measurement, Rig
     from workers import pipeline
 
     db.upgrade(os.environ["PAINTLAB_DATABASE_URL"])

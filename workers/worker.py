@@ -40,7 +40,7 @@ def _stop_handler(signum, frame) -> None:
 
 def embedded_process(burst: bool) -> None:
     """One embedded worker: claim the oldest queued job, run it, repeat."""
-    from server.models import Job
+    from store.models import Job
     from workers.execute import WorkerStopping, run_job, worker_name
     from workers.registry import load_kinds
     from workers.runtime import runtime

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-import server.db
+import store.db
 
 revision: str = "0002"
 down_revision: str | None = "0001"
@@ -28,7 +28,7 @@ def upgrade() -> None:
         sa.Column("channel", sa.String(length=64), nullable=False),
         sa.Column("type", sa.String(length=32), nullable=False),
         sa.Column("data", sa.JSON(), nullable=False),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_events")),
     )
     with op.batch_alter_table("events", schema=None) as batch_op:
@@ -42,7 +42,7 @@ def upgrade() -> None:
         sa.Column("daemon_port", sa.Integer(), nullable=False),
         sa.Column("simulated", sa.Boolean(), nullable=False),
         sa.Column("notes", sa.Text(), nullable=False),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_rigs")),
         sa.UniqueConstraint("name", name=op.f("uq_rigs_name")),
     )
@@ -54,9 +54,9 @@ def upgrade() -> None:
         sa.Column("stage", sa.String(length=32), nullable=False),
         sa.Column("filter", sa.JSON(), nullable=False),
         sa.Column("enabled", sa.Boolean(), nullable=False),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("last_run_at", server.db.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("next_run_at", server.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("last_run_at", store.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("next_run_at", store.db.UTCDateTime(timezone=True), nullable=True),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_schedules")),
         sa.UniqueConstraint("name", name=op.f("uq_schedules_name")),
     )
@@ -68,8 +68,8 @@ def upgrade() -> None:
         sa.Column("filter", sa.JSON(), nullable=False),
         sa.Column("state", sa.String(length=16), nullable=False),
         sa.Column("report", sa.JSON(), nullable=False),
-        sa.Column("started_at", server.db.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("finished_at", server.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("started_at", store.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("finished_at", store.db.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["schedule_id"], ["schedules.id"], name=op.f("fk_schedule_runs_schedule_id_schedules"), ondelete="SET NULL"
         ),
@@ -91,10 +91,10 @@ def upgrade() -> None:
         sa.Column("manifest", sa.JSON(), nullable=False),
         sa.Column("error", sa.Text(), nullable=True),
         sa.Column("fitted_model_id", sa.Integer(), nullable=True),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("started_at", server.db.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("captured_at", server.db.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("finished_at", server.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("started_at", store.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("captured_at", store.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("finished_at", store.db.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["fitted_model_id"],
             ["fitted_models.id"],
@@ -124,7 +124,7 @@ def upgrade() -> None:
         sa.Column("flakes_from_id", sa.Integer(), nullable=True),
         sa.Column("name", sa.String(length=200), nullable=False),
         sa.Column("edit", sa.JSON(), nullable=False),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
         sa.Column("created_by", sa.Integer(), nullable=True),
         sa.ForeignKeyConstraint(
             ["created_by"], ["users.id"], name=op.f("fk_variants_created_by_users"), ondelete="SET NULL"
@@ -167,10 +167,10 @@ def upgrade() -> None:
         sa.Column("parent_id", sa.Integer(), nullable=True),
         sa.Column("measurement_id", sa.Integer(), nullable=True),
         sa.Column("material_id", sa.Integer(), nullable=True),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
-        sa.Column("started_at", server.db.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("heartbeat_at", server.db.UTCDateTime(timezone=True), nullable=True),
-        sa.Column("finished_at", server.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("started_at", store.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("heartbeat_at", store.db.UTCDateTime(timezone=True), nullable=True),
+        sa.Column("finished_at", store.db.UTCDateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(
             ["material_id"], ["materials.id"], name=op.f("fk_jobs_material_id_materials"), ondelete="CASCADE"
         ),
@@ -198,11 +198,11 @@ def upgrade() -> None:
         sa.Column("rig_id", sa.Integer(), nullable=False),
         sa.Column("kind", sa.String(length=16), nullable=False),
         sa.Column("version", sa.Integer(), nullable=False),
-        sa.Column("valid_from", server.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("valid_from", store.db.UTCDateTime(timezone=True), nullable=False),
         sa.Column("sha256", sa.String(length=64), nullable=False),
         sa.Column("summary", sa.JSON(), nullable=False),
         sa.Column("job_id", sa.Integer(), nullable=True),
-        sa.Column("created_at", server.db.UTCDateTime(timezone=True), nullable=False),
+        sa.Column("created_at", store.db.UTCDateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(["job_id"], ["jobs.id"], name=op.f("fk_calibrations_job_id_jobs"), ondelete="SET NULL"),
         sa.ForeignKeyConstraint(["rig_id"], ["rigs.id"], name=op.f("fk_calibrations_rig_id_rigs"), ondelete="CASCADE"),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_calibrations")),

@@ -7,7 +7,7 @@ from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.models import Artifact
+from store.models import Artifact
 
 
 class ArtifactKind(StrEnum):

@@ -6,9 +6,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from server.artifacts.schemas import ArtifactKind
-from server.blobs import StoredBlob
 from server.errors import ApiError
-from server.models import Artifact, FittedModel, Material
+from store.blobs import StoredBlob
+from store.models import Artifact, FittedModel, Material
 
 
 def resolve_model(session: Session, *, material: Material, model_version: int | None) -> FittedModel | None:

@@ -11,10 +11,10 @@ from starlette.concurrency import run_in_threadpool
 
 from server.calibrations import service
 from server.calibrations.schemas import CalibrationKind, CalibrationPublic
-from server.db import utcnow
 from server.deps import MAX_ID, BlobsDep, SessionDep, requires, utc_query
 from server.errors import ApiError, error_responses
 from server.rigs.routes import RigDep
+from store.db import utcnow
 
 router = APIRouter(tags=["calibrations"])
 

@@ -8,7 +8,7 @@ import statistics
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
-from server.models import Calibration
+from store.models import Calibration
 
 EXAMPLE_SHA = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"
 

@@ -9,11 +9,11 @@ import math
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from server.blobs import BlobStore
 from server.calibrations.schemas import CalibrationFileError, CalibrationKind, summarise
-from server.db import NoFreeVersion, insert_next_version
 from server.errors import ApiError
-from server.models import Calibration, Rig
+from store.blobs import BlobStore
+from store.db import NoFreeVersion, insert_next_version
+from store.models import Calibration, Rig
 
 
 def _no_constant(name: str) -> float:

@@ -29,9 +29,9 @@ from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.events.bus import EventRecord, events_after, last_event_id, matcher
 from server.events.settings import EventSettings
-from server.models import Event
+from store.events import EventRecord, events_after, last_event_id, matcher
+from store.models import Event
 
 log = logging.getLogger("paintlab.server.events")
 

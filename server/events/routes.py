@@ -22,9 +22,9 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from server.deps import SessionDep, guard
 from server.errors import ApiError, error_responses
-from server.events.bus import EventError, EventRecord, events_after, parse_channels
 from server.events.hub import EventHub, HubClosed
 from server.events.settings import EventSettings
+from store.events import EventError, EventRecord, events_after, parse_channels
 
 REPLAY_CHUNK = 500
 RETRY_MS = 2000  # how long a browser waits before it reconnects

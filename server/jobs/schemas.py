@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
-from server.models import Job
+from store.models import Job
 
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 

@@ -6,7 +6,7 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server.errors import ApiError
-from server.models import Job
+from store.models import Job
 
 
 def _filtered(query: Select, *, state: str | None, kind: str | None, measurement_id: int | None,

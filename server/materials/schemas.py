@@ -9,7 +9,7 @@ from typing import Annotated
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, JsonValue, StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
-from server.models import FittedModel, Material
+from store.models import FittedModel, Material
 
 
 def _no_nul(value: str) -> str:

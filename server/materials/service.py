@@ -10,10 +10,10 @@ from collections.abc import Sequence
 from sqlalchemy import Select, exists, func, or_, select
 from sqlalchemy.orm import Session
 
-from server.db import NoFreeVersion, insert_next_version
 from server.errors import ApiError
 from server.materials.schemas import FittedModelCreate, FittedModelSummary, MaterialCreate
-from server.models import Artifact, FittedModel, Material, MaterialTag
+from store.db import NoFreeVersion, insert_next_version
+from store.models import Artifact, FittedModel, Material, MaterialTag
 
 
 def canonical_sha256(value: object) -> str:

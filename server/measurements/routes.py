@@ -19,7 +19,7 @@ from server.measurements.schemas import (
     MeasurementPublic,
     MeasurementState,
 )
-from server.models import Measurement
+from store.models import Measurement
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
 

@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
 from server.jobs.schemas import JobPublic
-from server.models import Measurement
+from store.models import Measurement
 
 MeasurementState = Literal["pending", "capturing", "paused", "processing", "completed", "failed", "aborted"]
 PlanName = Literal["measurement", "led-board", "exposure-series"]  # rig_driver.plan.PLANS

@@ -22,11 +22,11 @@ from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 
 from server import rig_client
-from server.db import utcnow
 from server.errors import ApiError
-from server.events.bus import publish
 from server.measurements.schemas import MeasurementCreate
-from server.models import Job, Material, Measurement, Rig, User
+from store.db import utcnow
+from store.events import publish
+from store.models import Job, Material, Measurement, Rig, User
 
 log = logging.getLogger("paintlab.server.measurements")
 
@@ -206,7 +206,7 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
                     now: dt.datetime | None = None) -> Measurement | None:
     """Record one event of rig ``rig_id``'s daemon and apply it to the rig's active measurement.
 
-    Publishes an event (:func:`server.events.bus.publish`) on ``rig:<id>`` (type ``rig``) and, when a measurement is
+    Publishes an event (:func:`store.events.publish`) on ``rig:<id>`` (type ``rig``) and, when a measurement is
     active, on ``measurement:<id>`` (type ``measurement``, with ``measurement_id``).
     ``running`` / ``suspended`` / progress: capturing (``started_at`` set once); ``paused``:
     paused; ``complete``: processing (``captured_at``, the manifest) and the processing

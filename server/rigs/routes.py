@@ -8,9 +8,9 @@ from fastapi import APIRouter, Depends, Path, Response
 
 from server.deps import MAX_ID, SessionDep, SettingsDep, requires
 from server.errors import ApiError, error_responses
-from server.models import Rig
 from server.rigs import service
 from server.rigs.schemas import RigCreate, RigPublic, RigStatus, RigUpdate
+from store.models import Rig
 
 router = APIRouter(prefix="/rigs", tags=["rigs"])
 

@@ -7,7 +7,7 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
 from server.materials.schemas import Text
-from server.models import Rig
+from store.models import Rig
 
 HOST_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9.\-:]*$"  # a host name, IPv4 or IPv6 address; no scheme, no port
 

@@ -8,8 +8,8 @@ from sqlalchemy.orm import Session
 
 from server import rig_client
 from server.errors import ApiError
-from server.models import Calibration, Measurement, Rig
 from server.rigs.schemas import RigCreate, RigStatus, RigUpdate
+from store.models import Calibration, Measurement, Rig
 
 
 def _commit_unique_name(session: Session, name: str) -> None:

@@ -17,7 +17,7 @@ USER_ERRORS = (ScheduleCommandError,)
 
 def _sessions():
     from server.cli import _engine_checked, _settings
-    from server.db import session_factory
+    from store.db import session_factory
 
     engine = _engine_checked(_settings())
     return engine, session_factory(engine)

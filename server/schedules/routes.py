@@ -13,7 +13,6 @@ from fastapi import APIRouter, Depends, Path, Query, Response
 
 from server.deps import MAX_ID, SessionDep, requires
 from server.errors import error_responses
-from server.models import Schedule
 from server.schedules import service
 from server.schedules.schemas import (
     ScheduleCreate,
@@ -23,6 +22,7 @@ from server.schedules.schemas import (
     ScheduleRunSummary,
     ScheduleUpdate,
 )
+from store.models import Schedule
 
 router = APIRouter(tags=["schedules"])
 

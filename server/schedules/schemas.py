@@ -9,8 +9,8 @@ from packaging.version import InvalidVersion, Version
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, WithJsonSchema
 
 from server.materials.schemas import Tag, Text
-from server.models import Schedule, ScheduleRun
 from server.schedules.cron import CronError, validate_cron
+from store.models import Schedule, ScheduleRun
 
 # The stages a schedule can re-run; workers/scheduler.py has one entry per name (STAGES).
 STAGE_NAMES = ("fit",)

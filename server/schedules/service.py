@@ -17,12 +17,12 @@ from sqlalchemy import exists, func, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from server.db import utcnow
 from server.errors import ApiError
-from server.events.bus import publish
-from server.models import FittedModel, Material, MaterialTag, Schedule, ScheduleRun
 from server.schedules.cron import next_time
 from server.schedules.schemas import MaterialFilter, ScheduleCreate, ScheduleUpdate
+from store.db import utcnow
+from store.events import publish
+from store.models import FittedModel, Material, MaterialTag, Schedule, ScheduleRun
 
 CHANNEL = "schedules"
 

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from carpaint import colour_table
 from server.materials.schemas import Text
-from server.models import Variant
+from store.models import Variant
 
 HALF_PI = math.pi / 2
 MAX_NODES = 256  # half-diff grid nodes per axis

@@ -9,8 +9,8 @@ from sqlalchemy.orm import Session, aliased
 from server.auth import Principal
 from server.errors import ApiError
 from server.materials.service import get_fitted_model, latest_version
-from server.models import FittedModel, Material, User, Variant
 from server.variants.schemas import ModelRef, VariantCreate
+from store.models import FittedModel, Material, User, Variant
 
 # A variant with what its responses show: its model's version, the flakes' model, the creator's name.
 VariantRow = tuple[Variant, int, ModelRef | None, str | None]

@@ -23,10 +23,11 @@ from fastapi.testclient import TestClient  # noqa: E402
 from sqlalchemy import Engine, create_engine, text  # noqa: E402
 from sqlalchemy.exc import OperationalError  # noqa: E402
 
-from server import auth, db  # noqa: E402
+from server import auth  # noqa: E402
 from server.app import create_app  # noqa: E402
-from server.models import Base  # noqa: E402
-from server.settings import Settings, get_settings  # noqa: E402
+from store import db  # noqa: E402
+from store.models import Base  # noqa: E402
+from store.settings import Settings, get_settings  # noqa: E402
 
 BACKENDS = ("sqlite", "postgresql")
 ROLES = auth.ROLES

@@ -19,7 +19,7 @@ from schema_fuzzing import app_schema
 from schemathesis.checks import positive_data_acceptance
 
 from server.app import create_app
-from server.settings import get_settings
+from store.settings import get_settings
 
 EXAMPLES = int(os.environ.get("PAINTLAB_SCHEMATHESIS_EXAMPLES", "12"))  # more for a deeper run by hand
 # Operations whose inputs are checked beyond what JSON Schema can say (a cron expression's ranges, and

@@ -10,8 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from server.blobs import BlobWriter
-from server.models import Artifact
+from store.blobs import BlobWriter
+from store.models import Artifact
 
 CONTENT = os.urandom(200_000)
 SHA = hashlib.sha256(CONTENT).hexdigest()

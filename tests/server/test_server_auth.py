@@ -10,8 +10,9 @@ import time
 import pytest
 from sqlalchemy import select
 
-from server import auth, db
-from server.models import ApiKey, Job, Measurement, User
+from server import auth
+from store import db
+from store.models import ApiKey, Job, Measurement, User
 
 PUBLIC = {("get", "/api/v1/health"), ("post", "/api/v1/login"), ("post", "/api/v1/logout")}
 RESPONSE_JSON = json.dumps({"format": "paintlab-response", "version": 1, "method": "debevec", "cameras": {

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from server.blobs import BlobError, BlobHashMismatch, BlobStore, BlobStoreFull, BlobTooLarge
+from store.blobs import BlobError, BlobHashMismatch, BlobStore, BlobStoreFull, BlobTooLarge
 
 DATA = os.urandom(300_000)
 SHA = hashlib.sha256(DATA).hexdigest()
@@ -130,7 +130,7 @@ def test_a_killed_writer_leaves_no_blob_and_its_staging_file_is_cleaned(tmp_path
     """SIGKILL a process half-way through a blob: nothing committed; the next store removes the leftover."""
     script = textwrap.dedent(f"""
         import sys, time
-        from server.blobs import BlobStore
+        from store.blobs import BlobStore
         store = BlobStore({str(tmp_path)!r})
         writer = store.writer()
         writer.write(b"x" * 100_000)

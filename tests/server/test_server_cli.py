@@ -16,7 +16,7 @@ from polling import wait_until
 
 from paintlab.cli import main
 from paintlab.net import free_port
-from server import db
+from store import db
 
 REPO = Path(__file__).resolve().parents[2]
 

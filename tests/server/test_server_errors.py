@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from server import db
+from store import db
 
 
 def assert_error(response, status: int, code: str) -> dict:

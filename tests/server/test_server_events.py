@@ -22,11 +22,12 @@ import pytest
 from sqlalchemy import func, select, update
 
 from paintlab.net import free_port
-from server import auth, db
+from server import auth
 from server.app import create_app
-from server.events.bus import EventError, parse_channels, prune_events, publish
 from server.events.settings import EventSettings
-from server.models import Event
+from store import db
+from store.events import EventError, parse_channels, prune_events, publish
+from store.models import Event
 
 REPO = Path(__file__).resolve().parents[2]
 URL = "/api/v1/events"

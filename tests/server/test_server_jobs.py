@@ -6,8 +6,8 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import select
 
-from server import db
-from server.models import Event, Job, Material, Measurement
+from store import db
+from store.models import Event, Job, Material, Measurement
 
 
 @pytest.fixture

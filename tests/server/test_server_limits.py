@@ -15,8 +15,8 @@ import live_server as live_servers
 import pytest
 
 from server.app import create_app
-from server.db import POOL_OVERFLOW, POOL_SIZE
 from server.limits import MAX_CONCURRENT_REQUESTS
+from store.db import POOL_OVERFLOW, POOL_SIZE
 
 
 @pytest.fixture

@@ -11,8 +11,9 @@ import pytest
 from sqlalchemy import select
 
 from paintlab.cli import main
-from server import auth, db, sessions
-from server.models import User
+from server import auth, sessions
+from store import db
+from store.models import User
 
 PASSWORD = "correct horse battery"
 
@@ -139,7 +140,7 @@ def test_the_cookie_is_secure_in_production(settings, engine, alice):
     from fastapi.testclient import TestClient
 
     from server.app import create_app
-    from server.settings import get_settings
+    from store.settings import get_settings
 
     production = get_settings(**{**settings.model_dump(), "environment": "production", "secret_key": "s" * 48})
     with TestClient(create_app(production, engine=engine)) as client:

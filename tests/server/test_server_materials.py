@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import update
 
 from server.materials.service import canonical_sha256
-from server.models import Material
+from store.models import Material
 
 URL = "/api/v1/materials"
 

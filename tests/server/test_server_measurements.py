@@ -13,10 +13,10 @@ from rig_processes import RigProcesses, start_rig
 from sqlalchemy import select
 
 from paintlab.net import free_port
-from server import db
 from server.app import create_app
-from server.models import Event, Measurement
-from server.settings import get_settings
+from store import db
+from store.models import Event, Measurement
+from store.settings import get_settings
 
 
 @pytest.fixture

@@ -8,10 +8,10 @@ from alembic.runtime.migration import MigrationContext
 from sqlalchemy import inspect, text
 
 from paintlab.cli import main
-from server import db
 from server.app import create_app
-from server.models import Base
-from server.settings import get_settings
+from store import db
+from store.models import Base
+from store.settings import get_settings
 
 TABLES = {"materials", "material_tags", "fitted_models", "artifacts", "users", "api_keys"}
 

@@ -20,9 +20,9 @@ from packaging.version import Version
 from sqlalchemy import func, select, update
 
 from paintlab.cli import main
-from server import db
-from server.models import Event, Schedule, ScheduleRun
 from server.schedules.service import select_materials
+from store import db
+from store.models import Event, Schedule, ScheduleRun
 from workers import scheduler
 
 REPO = Path(__file__).resolve().parents[2]
@@ -424,8 +424,8 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
 
 
 def test_the_scheduler_prunes_old_events(api, engine):
-    from server.events.bus import publish
     from server.events.settings import EventSettings
+    from store.events import publish
 
     with db.session_scope(engine) as session:
         old, new = (publish(session, "jobs", "job", {"n": n}).id for n in range(2))

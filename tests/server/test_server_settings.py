@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from server.settings import SettingsError, get_settings
+from store.settings import SettingsError, get_settings
 
 STRONG = "k" * 12 + "Q7x-9vLm2PzR4tYw8sNc3bHd"
 

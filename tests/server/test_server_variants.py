@@ -11,7 +11,8 @@ from schema_fuzzing import app_schema
 from schemathesis.checks import positive_data_acceptance
 
 from carpaint import colour_table
-from server import auth, db
+from server import auth
+from store import db
 
 MATERIALS = "/api/v1/materials"
 ADJUST = {"hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 0.9}

@@ -212,8 +212,8 @@ def fit_bundle(bundle, preset: str) -> Fitted:
 
 SUBMIT_FAILING_JOB = """
 import sys
-from server.db import make_engine, session_factory
-from server.settings import get_settings
+from store.db import make_engine, session_factory
+from store.settings import get_settings
 from workers import queue
 engine = make_engine(get_settings().database_url)
 with session_factory(engine)() as session:

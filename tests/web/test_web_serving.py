@@ -6,9 +6,9 @@ import warnings
 
 import pytest
 
-from server import db
 from server.app import create_app
-from server.settings import get_settings
+from store import db
+from store.settings import get_settings
 
 warnings.filterwarnings("ignore", message="Using `httpx` with `starlette.testclient` is deprecated")
 from fastapi.testclient import TestClient  # noqa: E402

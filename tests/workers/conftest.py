@@ -22,8 +22,8 @@ from polling import wait_until
 from sqlalchemy import create_engine, text
 from sqlalchemy.exc import OperationalError
 
-from server import db
-from server.models import Base
+from store import db
+from store.models import Base
 from workers.config import worker_settings
 
 PG_ADMIN_URL = os.environ.get("PAINTLAB_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
-from server.models import Job
+from store.models import Job
 from workers import queue
 
 

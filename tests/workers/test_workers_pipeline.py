@@ -22,8 +22,8 @@ from sqlalchemy import func, select
 from carpaint import bundle, geometric, process, radiometric
 from carpaint.raw_capture import RawCapture
 from rig_driver.sim.session import simulate_session
-from server.blobs import BlobStore
-from server.models import Artifact, Calibration, Event, FittedModel, Job, Material, Measurement, Rig
+from store.blobs import BlobStore
+from store.models import Artifact, Calibration, Event, FittedModel, Job, Material, Measurement, Rig
 from workers import pipeline, queue
 from workers.files import get_directory
 
@@ -166,7 +166,7 @@ def test_a_failing_view_fails_the_measurement_and_is_retried_alone(rq_env, sessi
     with sessions() as session:
         from server.calibrations.schemas import CalibrationKind
         from server.calibrations.service import add_calibration
-        from server.db import utcnow
+        from store.db import utcnow
 
         rig = session.get(Rig, rig_id)
         for kind, path in ((CalibrationKind.geometric, geometry_path), (CalibrationKind.radiometric, response_path)):

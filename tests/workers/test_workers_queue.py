@@ -8,7 +8,7 @@ import threading
 import pytest
 from sqlalchemy import func, select
 
-from server.models import Event, Job
+from store.models import Event, Job
 from workers import queue
 
 
@@ -99,7 +99,7 @@ def test_embedded_workers_run_fail_and_time_out_jobs(sessions, start_worker):
 
 
 def test_a_job_of_a_kind_no_worker_knows_fails_saying_so(sessions, start_worker):
-    from server.models import Job as JobRow
+    from store.models import Job as JobRow
 
     with sessions() as session:  # as a newer version of paintlab might leave it in the table
         row = JobRow(key="f" * 64, kind="pipeline.future", state="queued", payload={}, log="")

@@ -11,7 +11,7 @@ import signal
 
 from sqlalchemy import func, select
 
-from server.models import Event, Job
+from store.models import Event, Job
 from workers import queue
 
 

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from paintlab.net import free_port
-from server.models import Job
+from store.models import Job
 from workers import queue
 from workers.config import worker_settings
 

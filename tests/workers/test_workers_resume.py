@@ -7,8 +7,8 @@ import datetime as dt
 
 from sqlalchemy import select
 
-from server.db import utcnow
-from server.models import Job, Material, Measurement
+from store.db import utcnow
+from store.models import Job, Material, Measurement
 from workers import pipeline, queue
 
 
