@@ -8,6 +8,8 @@ from hypothesis import settings
 from carpaint import bundle, extract, synth
 from carpaint.virtual_paint import preset
 
+pytest_plugins = ["plugins.database"]  # the test database of every suite (tests/plugins/database.py)
+
 settings.register_profile("paintlab", derandomize=True, max_examples=50, deadline=None, database=None)
 settings.load_profile("paintlab")
 

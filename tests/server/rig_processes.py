@@ -122,7 +122,6 @@ class InProcessRig:
         import asyncio
         import threading
 
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "rig_driver"))
         from simdome import running_dome
 
         from rig_driver.daemon import RigDaemon

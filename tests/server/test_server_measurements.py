@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable, Iterator
 
 import pytest
-from conftest import Api, make_keys
+from api_client import Api, make_keys
 from fastapi.testclient import TestClient
 from rig_processes import RigProcesses, start_rig
 from sqlalchemy import select

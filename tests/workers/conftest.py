@@ -1,8 +1,7 @@
-"""Worker fixtures: a migrated database on SQLite and on the real PostgreSQL, the real Redis,
-and real ``paintlab worker`` processes.
+"""Worker fixtures: the real Redis and real ``paintlab worker`` processes, on the database plugin's
+SQLite and PostgreSQL (tests/plugins/database.py).
 
-PostgreSQL is the server at 127.0.0.1:5432 (``PAINTLAB_TEST_POSTGRES_URL`` overrides);
-Redis at 127.0.0.1:6379 (``PAINTLAB_TEST_REDIS_URL``). Without them their variants skip,
+Redis is at 127.0.0.1:6379 (``PAINTLAB_TEST_REDIS_URL``). Without it the RQ variants skip,
 except under CI (``CI`` set), where they fail. Each test gets empty tables, its own data
 directory and, on RQ, its own queue name.
 """
@@ -18,67 +17,16 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from plugins.database import unavailable
 from polling import wait_until
-from sqlalchemy import create_engine, text
-from sqlalchemy.exc import OperationalError
 
 from store import db
-from store.models import Base
 from workers.config import worker_settings
 
-PG_ADMIN_URL = os.environ.get("PAINTLAB_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("PAINTLAB_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 PAINTLAB = str(Path(sys.executable).with_name("paintlab"))
 FAST = {"PAINTLAB_JOB_HEARTBEAT_S": "0.3", "PAINTLAB_JOB_STALE_S": "2.5", "PAINTLAB_JOB_POLL_S": "0.1",
         "PAINTLAB_PROGRESS_INTERVAL_S": "0.1"}
-
-
-def _unavailable(what: str, error: Exception):
-    if os.environ.get("CI"):
-        pytest.fail(f"{what} is required under CI: {error}")
-    pytest.skip(f"{what} is not reachable: {error}")
-
-
-@pytest.fixture(scope="session")
-def pg_admin():
-    engine = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-    try:
-        with engine.connect() as connection:
-            connection.execute(text("SELECT 1"))
-    except OperationalError as error:
-        engine.dispose()
-        yield error
-        return
-    created: list[str] = []
-    yield (engine, created)
-    with engine.connect() as connection:
-        for name in created:
-            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    engine.dispose()
-
-
-@pytest.fixture(scope="session", params=("sqlite", "postgresql"))
-def migrated_url(request, pg_admin, tmp_path_factory) -> str:
-    if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path_factory.mktemp('db') / 'paintlab.db'}"
-    else:
-        if isinstance(pg_admin, Exception):
-            _unavailable(f"PostgreSQL at {PG_ADMIN_URL}", pg_admin)
-        engine, created = pg_admin
-        name = f"paintlab_workers_{os.getpid()}_{secrets.token_hex(3)}"
-        with engine.connect() as connection:
-            connection.execute(text(f'CREATE DATABASE "{name}"'))
-        created.append(name)
-        url = engine.url.set(database=name).render_as_string(hide_password=False)
-    db.upgrade(url)
-    return url
-
-
-@pytest.fixture(scope="session")
-def shared_engine(migrated_url):
-    engine = db.make_engine(migrated_url)
-    yield engine
-    engine.dispose()
 
 
 @pytest.fixture
@@ -94,11 +42,9 @@ def env(migrated_url, tmp_path, monkeypatch) -> dict[str, str]:
 
 
 @pytest.fixture
-def engine(shared_engine, env):
-    with shared_engine.begin() as connection:
-        for table in reversed(Base.metadata.sorted_tables):
-            connection.execute(table.delete())
-    return shared_engine
+def engine(engine, env):
+    """The database plugin's engine (tables emptied), with this test's environment set."""
+    return engine
 
 
 @pytest.fixture
@@ -116,7 +62,7 @@ def rq_env(env, monkeypatch) -> Iterator[dict[str, str]]:
     try:
         redis.ping()
     except RedisError as error:
-        _unavailable(f"Redis at {REDIS_URL}", error)
+        unavailable(f"Redis at {REDIS_URL}", error)
     queue = f"paintlab-test-{secrets.token_hex(4)}"
     monkeypatch.setenv("PAINTLAB_REDIS_URL", REDIS_URL)
     monkeypatch.setenv("PAINTLAB_QUEUE_NAME", queue)
