@@ -10,7 +10,7 @@ from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Fie
 
 from server.artifacts.schemas import ArtifactPublic
 from server.deps import MAX_ID
-from server.models import FittedModel, Material
+from store.models import FittedModel, Material
 
 
 def _text_problem(value: str) -> str | None:

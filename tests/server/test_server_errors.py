@@ -7,8 +7,8 @@ import logging
 import pytest
 from fastapi.testclient import TestClient
 
-from server import db
-from server.models import Job
+from store import db
+from store.models import Job
 from workers.config import worker_settings
 
 

@@ -13,10 +13,11 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from paintlab.cli import main
-from server import auth, db, sessions
+from server import auth, sessions
 from server import throttle as throttle_module
-from server.models import User
 from server.throttle import LoginThrottle
+from store import db
+from store.models import User
 
 PASSWORD = "correct horse battery"
 
@@ -143,7 +144,7 @@ def test_the_cookie_is_secure_in_production(settings, engine, alice):
     from fastapi.testclient import TestClient
 
     from server.app import create_app
-    from server.settings import get_settings
+    from store.settings import get_settings
 
     production = get_settings(**{**settings.model_dump(), "environment": "production",
                                  "secret_key": secrets.token_urlsafe(48)})

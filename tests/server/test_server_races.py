@@ -15,9 +15,9 @@ import live_server as live_servers
 import pytest
 from sqlalchemy import update
 
-from server import db
 from server.app import create_app
-from server.models import Job, Material
+from store import db
+from store.models import Job, Material
 
 ROUNDS = 15
 
