@@ -14,9 +14,9 @@ from rig_driver.cameras import SpoolCameraArray
 from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerClient, ControllerError
 from rig_driver.daemon import RigDaemon
-from rig_driver.engine import Engine
+from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import LinkError, ModbusLink
-from rig_driver.sim.cameras import VirtualCameraArray
+from rig_driver.sim.cameras import RenderPool, VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
 
@@ -39,8 +39,14 @@ def _frame_size(text: str) -> tuple[int, int]:
 
 
 async def _sim(args) -> int:
-    cameras = VirtualCameraArray(cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
-                                 seed=args.seed, spool=args.spool)
+    array_kwargs = dict(cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint, seed=args.seed,
+                        spool=args.spool)
+    cameras = VirtualCameraArray(**array_kwargs)
+    pool = None
+    if args.render_workers > 0:
+        pool = RenderPool(array_kwargs, workers=args.render_workers, niceness=args.render_nice)
+        await asyncio.to_thread(pool.start)  # the workers build their arrays before the controller serves
+        cameras.attach(pool)
     controller = SimulatedController(light_count=args.cameras, timing=TimingModel(scale=args.timing_scale),
                                      on_trigger=cameras.on_trigger)
     if args.rtu:
@@ -63,6 +69,8 @@ async def _sim(args) -> int:
         (Path(args.truth) / "simulator-truth.json").write_text(json.dumps(cameras.truth(), indent=1))
     await server.shutdown()
     task.cancel()
+    if pool is not None:
+        pool.close()
     return 0
 
 
@@ -81,9 +89,20 @@ def _cameras(args) -> SpoolCameraArray:
     return SpoolCameraArray(args.spool, tuple(f"c{n:03d}" for n in range(args.cameras)))
 
 
+def _options(args) -> EngineOptions:
+    return EngineOptions(link_lost_timeout_s=args.link_lost_timeout)
+
+
+def _log_levels(args) -> None:
+    """The host's own log (faults, retries, suspensions) at INFO; pymodbus's frame dumps only when asked."""
+    logging.getLogger("rig_driver").setLevel(logging.INFO)
+    logging.getLogger("pymodbus").setLevel(logging.DEBUG if args.trace_modbus else logging.CRITICAL)
+
+
 async def _run(args) -> int:
+    _log_levels(args)
     engine = Engine(_controller(args), _cameras(args), CaptureStore(args.capture), _plan(args),
-                    rig={"controller": args.controller},
+                    rig={"controller": args.controller}, options=_options(args),
                     emit=lambda event: print(json.dumps(event), file=sys.stderr, flush=True) if args.events else None)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -98,7 +117,9 @@ async def _run(args) -> int:
 
 
 async def _daemon(args) -> int:
-    daemon = RigDaemon(_controller(args), _cameras(args), Path(args.captures), rig={"controller": args.controller})
+    _log_levels(args)
+    daemon = RigDaemon(_controller(args), _cameras(args), Path(args.captures), rig={"controller": args.controller},
+                       options=_options(args))
     host, port = _host_port(args.listen)
     server = await daemon.serve(host, port)
     stop = asyncio.Event()
@@ -139,7 +160,11 @@ def add_commands(sub) -> None:
         p.add_argument("--controller", required=True, help="tcp://host:port or rtu:///dev/ttyX?baudrate=115200")
         p.add_argument("--spool", required=True, help="where the cameras deliver frames")
         p.add_argument("--cameras", type=int, default=151)
-        p.add_argument("--timeout", type=float, default=0.5, help="Modbus reply timeout [s]")
+        p.add_argument("--timeout", type=float, default=0.5, help="Modbus reply timeout [s] (default 0.5)")
+        p.add_argument("--link-lost-timeout", type=float, default=60.0,
+                       help="how long a capture waits, suspended, for a controller that stopped answering before "
+                            "it fails (resumable from its journal) [s] (default 60)")
+        p.add_argument("--trace-modbus", action="store_true", help="log pymodbus's frame dumps and errors")
 
     p = rig.add_parser("sim", help="the simulated dome: controller over Modbus, virtual camera array")
     where = p.add_mutually_exclusive_group(required=True)
@@ -152,6 +177,11 @@ def add_commands(sub) -> None:
     p.add_argument("--paint", default="silver-metallic")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--timing-scale", type=float, default=1.0, help="0 for no hardware delays")
+    p.add_argument("--render-workers", type=int, default=2,
+                   help="processes that render the frames, away from the controller's Modbus loop (default 2; "
+                        "0: a thread of the controller's process)")
+    p.add_argument("--render-nice", type=int, default=10,
+                   help="OS niceness added to the render processes, so the controller wins the CPU (default 10)")
     p.add_argument("--truth", help="directory to write the simulator's ground truth into on exit")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
 

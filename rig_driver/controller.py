@@ -15,7 +15,7 @@ import logging
 import time
 from dataclasses import dataclass
 
-from rig_driver.modbus import LinkError, LinkTimeout, ModbusLink, Rejected
+from rig_driver.modbus import LinkError, ModbusLink, Rejected
 from rig_driver.registers import (
     INPUT_COUNT,
     Command,
@@ -34,6 +34,11 @@ BUSY = 6
 
 class ControllerError(Exception):
     """The controller refused a command or stopped answering; the message says which and why."""
+
+
+class LinkLost(ControllerError):
+    """The controller did not answer (or answered garbage) through every retry: the link, not
+    the controller's state, is at fault. The engine suspends the run until it answers again."""
 
 
 @dataclass(frozen=True)
@@ -65,11 +70,14 @@ class ControllerClient:
         for _ in range(self.retry.attempts):
             try:
                 return Status.from_registers(await self.link.read_input(0, INPUT_COUNT))
-            except (LinkTimeout, LinkError) as error:  # reads are safe to repeat
+            except LinkError as error:  # reads are safe to repeat
                 last = error
+            except ValueError as error:  # registers that decode to no state: a garbled reply
+                last = LinkError(f"read input registers: undecodable reply: {error}")
             except Rejected as error:
                 raise ControllerError(f"controller refused a status read: {error}") from None
-        raise ControllerError(f"controller not answering: {last}")
+            await asyncio.sleep(self.retry.busy_backoff_s)
+        raise LinkLost(f"controller not answering: {last}")
 
     async def heartbeat(self) -> None:
         self._watchdog = (self._watchdog + 1) & 0xFFFF
@@ -87,11 +95,11 @@ class ControllerClient:
             try:
                 await self.link.write(Holding.COMMAND, registers)
                 return request.sequence
-            except LinkTimeout as error:
+            except LinkError as error:  # a timeout, or a reply lost on the way: did the write arrive?
                 log.warning("%s #%d: %s; checking whether it arrived", command.name, request.sequence, error)
                 try:
                     status = await self.status()
-                except ControllerError:
+                except LinkLost:
                     continue
                 if status.accepted_sequence == request.sequence:
                     return request.sequence
@@ -103,11 +111,8 @@ class ControllerClient:
                 raise ControllerError(f"{command.name} #{request.sequence} refused: {error} "
                                       f"(state {status.state.name}, fault {status.fault.name}, "
                                       f"interlocks {status.to_json()['interlocks']})") from None
-            except LinkError as error:
-                log.warning("%s #%d: %s", command.name, request.sequence, error)
-                await asyncio.sleep(self.retry.busy_backoff_s * attempt)
-        raise ControllerError(f"{command.name} #{request.sequence}: no confirmed delivery after "
-                              f"{self.retry.attempts} attempts")
+        raise LinkLost(f"{command.name} #{request.sequence}: no confirmed delivery after "
+                       f"{self.retry.attempts} attempts")
 
     async def wait_until(self, predicate, *, timeout_s: float, what: str) -> Status:
         deadline = time.monotonic() + timeout_s

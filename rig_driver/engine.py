@@ -13,6 +13,12 @@ every camera's frame; check the frames (present, not dark from a misfire, not a
 duplicate of the camera's previous frame, not truncated); write them and journal the
 step. A step that fails its checks is retried with a new trigger.
 
+A link that stops answering (every retry of a read or command timed out or came back
+garbled: :class:`rig_driver.controller.LinkLost`) suspends the run like an open
+interlock: it waits for the controller to answer again, for at most
+``link_lost_timeout_s``, brings it back to IDLE and repeats the step it was on. A link
+silent for longer fails the run; its journal continues it later (start it again).
+
 Frames are written by one writer thread while the next step is captured (at most
 ``MAX_PENDING_WRITES`` steps in flight, so memory stays bounded): a step counts as done,
 and its progress event goes out, when its journal record is durable.
@@ -34,7 +40,7 @@ import numpy as np
 
 from rig_driver.cameras import CameraArray
 from rig_driver.capture import CaptureStore, Frame
-from rig_driver.controller import ControllerClient, ControllerError
+from rig_driver.controller import ControllerClient, ControllerError, LinkLost
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, Interlock, State
@@ -64,6 +70,7 @@ class EngineOptions:
     heartbeat_s: float = 0.5
     suspend_poll_s: float = 0.05
     suspend_timeout_s: float = 3600.0
+    link_lost_timeout_s: float = 60.0  # a link that stays silent this long fails the run (resumable from its journal)
 
 
 @dataclass
@@ -232,6 +239,36 @@ class Engine:
         self.store.log("resumed", reason=reason)
         self._set_state("running")
 
+    async def _wait_for_link(self, report: RunReport, error: LinkLost) -> None:
+        """The controller stopped answering: wait (bounded) until it answers again, then bring it
+        back to IDLE (abort a half-done trigger; wait out an interlock or reset a watchdog fault)."""
+        report.suspensions += 1
+        reason = f"link lost: {error}"
+        log.warning("suspended: %s", reason)
+        self._set_state("suspended", reason=reason)
+        self.store.log("suspended", reason=reason)
+        timeout_s = self.options.link_lost_timeout_s
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._abort:
+                raise RunAborted("aborted while the link was lost")
+            try:
+                status = await self.controller.status()
+                break
+            except LinkLost as again:
+                if time.monotonic() > deadline:
+                    raise LinkLost(f"the controller did not answer for {timeout_s:.0f} s ({again}); the capture "
+                                   f"can be resumed from its journal once it answers") from None
+            await asyncio.sleep(self.options.suspend_poll_s)
+        log.info("the controller answers again (state %s)", status.state.name)
+        self.store.log("resumed", reason="link")
+        if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
+            await self.controller.abort()
+        if status.state == State.FAULT or status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+            await self._suspend(report, status)
+        await self.controller.heartbeat()
+        self._set_state("running")
+
     async def _run_step(self, step: Step, report: RunReport) -> None:
         attempt = 0
         while True:
@@ -240,8 +277,17 @@ class Engine:
             try:
                 frames, hardware_s, controller = await self._trigger(step)
                 self._check(step, frames)
+            except LinkLost as error:
+                await self._wait_for_link(report, error)
+                attempt -= 1  # the link is not the step's fault
+                continue
             except ControllerError as error:
-                status = await self.controller.status()
+                try:
+                    status = await self.controller.status()
+                except LinkLost as lost:
+                    await self._wait_for_link(report, lost)
+                    attempt -= 1
+                    continue
                 if status.state == State.FAULT and status.fault in SUSPENDING_FAULTS:
                     await self._suspend(report, status)
                     attempt -= 1  # an interlock is not the step's fault

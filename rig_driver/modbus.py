@@ -5,6 +5,12 @@ Callers get lists of ints, or one of the exceptions below. The link itself never
 retries a request (``retries=0``): whether a request may be repeated is decided one
 layer up (:mod:`rig_driver.controller`), where command sequence numbers make that safe.
 
+Every fault of the link is a :class:`LinkError`: no reply (:class:`LinkTimeout`), a
+reply that does not parse, a short one (fewer registers than asked for), a dropped
+connection. After any of them the connection is dropped and the next request opens a
+fresh one (pymodbus's own reconnect is off), so a late reply to an earlier request
+(a stale transaction id) can never be taken for the answer to a later one.
+
 URLs: ``tcp://host:port`` and ``rtu:///dev/ttyUSB0?baudrate=115200&parity=N&stopbits=1``.
 """
 
@@ -12,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import struct
 from dataclasses import dataclass
 from urllib.parse import parse_qs, urlparse
 
@@ -79,15 +86,23 @@ class ModbusLink:
         self.endpoint = endpoint
         self.timeout_s = timeout_s
         self.unit = unit
+        self.reconnects = 0  # fresh connections opened after a fault
         self._lock = asyncio.Lock()
-        if endpoint.kind == "tcp":
-            self._client = AsyncModbusTcpClient(endpoint.host, port=endpoint.port, timeout=timeout_s, retries=0,
-                                                reconnect_delay=0.05, reconnect_delay_max=1.0)
-        else:
-            self._client = AsyncModbusSerialClient(endpoint.device, framer=FramerType.RTU,
-                                                   baudrate=endpoint.baudrate, parity=endpoint.parity,
-                                                   stopbits=endpoint.stopbits, bytesize=8, timeout=timeout_s,
-                                                   retries=0, reconnect_delay=0.05, reconnect_delay_max=1.0)
+        self._client = self._new_client()
+
+    def _new_client(self):
+        e, timeout_s = self.endpoint, self.timeout_s
+        if e.kind == "tcp":  # reconnect_delay=0: pymodbus never reconnects by itself; _call does
+            return AsyncModbusTcpClient(e.host, port=e.port, timeout=timeout_s, retries=0, reconnect_delay=0)
+        return AsyncModbusSerialClient(e.device, framer=FramerType.RTU, baudrate=e.baudrate, parity=e.parity,
+                                       stopbits=e.stopbits, bytesize=8, timeout=timeout_s, retries=0,
+                                       reconnect_delay=0)
+
+    def _drop_connection(self) -> None:
+        """Forget the connection (and any reply still in flight on it): the next request opens a new one."""
+        self._client.close()
+        self._client = self._new_client()
+        self.reconnects += 1
 
     @classmethod
     def from_url(cls, url: str, **kwargs) -> ModbusLink:
@@ -104,36 +119,56 @@ class ModbusLink:
         e = self.endpoint
         return f"tcp://{e.host}:{e.port}" if e.kind == "tcp" else f"rtu://{e.device}?baudrate={e.baudrate}"
 
-    async def _call(self, what: str, coro_factory):
+    async def _call(self, what: str, request, registers: int | None = None):
+        """One request; ``registers``: how many registers the reply must carry."""
         async with self._lock:
             if not self._client.connected:
-                await self.connect()
+                try:
+                    await self.connect()
+                except (OSError, ModbusException) as error:
+                    self._drop_connection()
+                    raise LinkError(f"{what}: cannot connect to {self.describe()}: {error}") from None
+                except LinkError:
+                    self._drop_connection()
+                    raise
             try:
-                response = await asyncio.wait_for(coro_factory(), timeout=self.timeout_s * 2 + 0.5)
+                response = await asyncio.wait_for(request(self._client), timeout=self.timeout_s * 2 + 0.5)
             except TimeoutError:
+                self._drop_connection()
                 raise LinkTimeout(f"{what}: no reply from {self.describe()} within {self.timeout_s} s") from None
             except ModbusException as error:
+                self._drop_connection()
                 message = str(error)
                 if "timeout" in message.lower() or "no response" in message.lower():
                     raise LinkTimeout(f"{what}: no reply from {self.describe()} ({message})") from None
                 raise LinkError(f"{what}: {message}") from None
+            except (OSError, ValueError, struct.error, AttributeError, IndexError) as error:  # a garbled reply
+                self._drop_connection()
+                raise LinkError(f"{what}: bad reply from {self.describe()}: {type(error).__name__}: {error}") from None
+            if response is None:
+                self._drop_connection()
+                raise LinkError(f"{what}: empty reply from {self.describe()}")
             if response.isError():
                 code = getattr(response, "exception_code", 0)
                 raise Rejected(int(code))
+            if registers is not None and len(getattr(response, "registers", None) or []) != registers:
+                got = len(getattr(response, "registers", None) or [])
+                self._drop_connection()
+                raise LinkError(f"{what}: short reply from {self.describe()}: {got} of {registers} registers")
             return response
 
     async def read_input(self, address: int, count: int) -> list[int]:
         response = await self._call(f"read input registers {address}+{count}",
-                                    lambda: self._client.read_input_registers(address, count=count,
-                                                                              device_id=self.unit))
+                                    lambda client: client.read_input_registers(address, count=count,
+                                                                               device_id=self.unit), count)
         return list(response.registers)
 
     async def read_holding(self, address: int, count: int) -> list[int]:
         response = await self._call(f"read holding registers {address}+{count}",
-                                    lambda: self._client.read_holding_registers(address, count=count,
-                                                                                device_id=self.unit))
+                                    lambda client: client.read_holding_registers(address, count=count,
+                                                                                 device_id=self.unit), count)
         return list(response.registers)
 
     async def write(self, address: int, values: list[int]) -> None:
         await self._call(f"write registers {address}+{len(values)}",
-                         lambda: self._client.write_registers(address, values, device_id=self.unit))
+                         lambda client: client.write_registers(address, values, device_id=self.unit))

@@ -13,8 +13,11 @@ paint) is written next to the capture for tests (:meth:`VirtualCameraArray.truth
 
 from __future__ import annotations
 
+import asyncio
 import json
+import multiprocessing
 import os
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -124,7 +127,9 @@ class VirtualCameraArray:
                  pose_sigma_m: float = 0.002, angle_sigma_deg: float = 0.2, noise: bool = True,
                  board: list[tuple[np.ndarray, np.ndarray]] | None = None):
         rng = np.random.default_rng(seed)
+        self.seed = seed
         self.rng = np.random.default_rng(seed + 1)
+        self.pool: RenderPool | None = None
         self.paint = preset(paint) if isinstance(paint, str) else paint
         self.texture = self.paint.texture((texture_resolution, texture_resolution), seed)
         self.texture_resolution = texture_resolution
@@ -248,26 +253,30 @@ class VirtualCameraArray:
 
     def render_all(self, event: FireEvent, energy: float) -> list[np.ndarray]:
         """Every camera's 12-bit frame of one event, in dome order."""
+        return [frame for chunk in self._chunks for frame in self._render_chunk(chunk, event, energy)]
+
+    def _render_chunk(self, chunk: dict, event: FireEvent, energy: float,
+                      rng: np.random.Generator | None = None) -> list[np.ndarray]:
+        exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * self.exposure_scale * chunk["sensitivity"]
+        dn = self._develop(self._scene_radiance(chunk, event, energy) * exposure[:, None], chunk["gamma"], rng)
+        offsets = chunk["offsets"]
         frames = []
-        for chunk in self._chunks:
-            exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * self.exposure_scale * chunk["sensitivity"]
-            dn = self._develop(self._scene_radiance(chunk, event, energy) * exposure[:, None], chunk["gamma"])
-            offsets = chunk["offsets"]
-            for k, n in enumerate(chunk["cameras"]):
-                cam = self.cameras[n]
-                frames.append(dn[offsets[k]: offsets[k + 1]].reshape(cam.height, cam.width, 3))
+        for k, n in enumerate(chunk["cameras"]):
+            cam = self.cameras[n]
+            frames.append(dn[offsets[k]: offsets[k + 1]].reshape(cam.height, cam.width, 3))
         return frames
 
-    def _develop(self, signal: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+    def _develop(self, signal: np.ndarray, gamma: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """Sensor: shot and read noise, the response curve, 12-bit quantisation and saturation."""
+        rng = self.rng if rng is None else rng
         signal = np.clip(signal, 0.0, None)  # fraction of full well before the response
         if self.noise:
             electrons = signal * 20000.0  # full well, e-
-            electrons = electrons + self.rng.normal(0, 1, electrons.shape) * np.sqrt(electrons + 9.0)
+            electrons = electrons + rng.normal(0, 1, electrons.shape) * np.sqrt(electrons + 9.0)
             signal = np.clip(electrons / 20000.0, 0.0, None)
         dn = FULL_WELL_DN * np.clip(signal, 0.0, 1.0) ** gamma
         if self.noise:
-            dn = dn + self.rng.normal(0, 1.5, dn.shape)
+            dn = dn + rng.normal(0, 1.5, dn.shape)
         return np.clip(np.round(dn), 0, FULL_WELL_DN).astype(np.uint16)
 
     def _scene_radiance(self, view: dict, event: FireEvent, energy: float) -> np.ndarray:
@@ -307,31 +316,61 @@ class VirtualCameraArray:
         return self._develop(radiance * exposure, cam.response_gamma).reshape(cam.height, cam.width, 3)
 
     # ----------------------------------------------------------------- delivery
-    async def on_trigger(self, event: FireEvent) -> None:
-        """Called by the simulated controller at each trigger: render and spool every frame."""
+    def flash_energy(self, event: FireEvent) -> float:
+        """The flash energy of one trigger (drawn once, in the controller's process)."""
         energy = 0.0 if event.misfire else FLASH_ENERGY[int(event.flash_quantity)] * float(
             self.rng.normal(1.0, 0.02))
         self.flash_energies[event.sequence] = energy
-        if self.spool is None:
-            return
+        return energy
+
+    def spool_frames(self, event: FireEvent, energy: float, chunks: list[int], faults: dict[str, set]) -> dict:
+        """Render the cameras of ``chunks`` (indices into the render chunks) for one trigger and
+        write each frame into the spool; returns their complete.json records. The noise comes
+        from (seed, sequence, first chunk), so it does not depend on which process renders."""
         directory = self.spool / str(event.sequence)
         directory.mkdir(parents=True, exist_ok=True)
+        rng = np.random.default_rng([self.seed, event.sequence, chunks[0] if chunks else 0])
         meta = {}
-        for cam, frame in zip(self.cameras, self.render_all(event, energy), strict=True):
-            if (event.sequence, cam.id) in self.faults["missing"]:
-                continue
-            path = directory / f"{cam.id}.npy"
-            tmp = directory / f".{cam.id}.tmp.npy"
-            np.save(tmp, frame)
-            if (event.sequence, cam.id) in self.faults["truncated"]:
-                with open(tmp, "r+b") as f:
-                    f.truncate(os.path.getsize(tmp) // 2)
-            os.replace(tmp, path)
-            meta[cam.id] = {"exposure_us": event.exposure_us, "iso": event.iso, "timestamp": event.time_s,
-                            "flash_quantity": int(event.flash_quantity), "light": event.light, "flash": event.flash,
-                            "shape": list(frame.shape)}
-        (directory / "complete.json.tmp").write_text(json.dumps({"frames": meta}))
+        for index in chunks:
+            chunk = self._chunks[index]
+            for n, frame in zip(chunk["cameras"], self._render_chunk(chunk, event, energy, rng), strict=True):
+                cam = self.cameras[n]
+                if (event.sequence, cam.id) in faults["missing"]:
+                    continue
+                path = directory / f"{cam.id}.npy"
+                tmp = directory / f".{cam.id}.tmp.npy"
+                np.save(tmp, frame)
+                if (event.sequence, cam.id) in faults["truncated"]:
+                    with open(tmp, "r+b") as f:
+                        f.truncate(os.path.getsize(tmp) // 2)
+                os.replace(tmp, path)
+                meta[cam.id] = {"exposure_us": event.exposure_us, "iso": event.iso, "timestamp": event.time_s,
+                                "flash_quantity": int(event.flash_quantity), "light": event.light,
+                                "flash": event.flash, "shape": list(frame.shape)}
+        return meta
+
+    async def on_trigger(self, event: FireEvent) -> None:
+        """Called by the simulated controller at each trigger: render and spool every frame, then
+        write the spool entry's complete.json (before the controller reports COMPLETED).
+
+        With a :class:`RenderPool` (``attach``) the frames render in its worker processes and
+        this coroutine only waits for them; without one, in a thread. Either way the
+        controller's event loop keeps answering Modbus while the frames render."""
+        energy = self.flash_energy(event)
+        if self.spool is None:
+            return
+        faults = {kind: {f for f in found if f[0] == event.sequence} for kind, found in self.faults.items()}
+        if self.pool is not None:
+            meta = await self.pool.render(event, energy, self.board_pose, len(self._chunks), faults)
+        else:
+            meta = await asyncio.to_thread(self.spool_frames, event, energy, list(range(len(self._chunks))), faults)
+        directory = self.spool / str(event.sequence)
+        ordered = {cam.id: meta[cam.id] for cam in self.cameras if cam.id in meta}
+        (directory / "complete.json.tmp").write_text(json.dumps({"frames": ordered}))
         os.replace(directory / "complete.json.tmp", directory / "complete.json")
+
+    def attach(self, pool: RenderPool) -> None:
+        self.pool = pool
 
     def truth(self) -> dict:
         """The simulator's ground truth, for tests of calibration and processing."""
@@ -350,3 +389,58 @@ class VirtualCameraArray:
                          "sensitivity": c.sensitivity} for c in self.cameras],
             "flash_energies_by_sequence": {str(k): v for k, v in self.flash_energies.items()},
         }
+
+
+# ----------------------------------------------------------------- the render pool
+_worker_array: VirtualCameraArray | None = None
+
+
+def _start_worker(kwargs: dict, niceness: int) -> None:
+    global _worker_array
+    if niceness:
+        os.nice(niceness)  # the controller's event loop wins the CPU over the renderers
+    _worker_array = VirtualCameraArray(**kwargs)
+
+
+def _worker_ready() -> int:
+    return os.getpid()
+
+
+def _worker_render(event: FireEvent, energy: float, board_pose: int, chunks: list[int],
+                   faults: dict[str, set]) -> dict:
+    _worker_array.board_pose = board_pose
+    return _worker_array.spool_frames(event, energy, chunks, faults)
+
+
+class RenderPool:
+    """Worker processes that render and spool the virtual cameras' frames, so that the
+    simulated controller's event loop (which serves Modbus) only schedules work and never
+    misses a reply. Each worker builds the same camera array (same arguments, same seed);
+    a trigger's render chunks are split among the workers. Workers run at a lower OS
+    priority (``niceness``) than the controller."""
+
+    def __init__(self, array_kwargs: dict, *, workers: int = 2, niceness: int = 10):
+        self.workers = max(1, workers)
+        self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("forkserver"),
+                                             initializer=_start_worker, initargs=(array_kwargs, niceness))
+
+    def start(self) -> list[int]:
+        """Start every worker and build its camera array now (before the controller serves);
+        returns the workers' process ids."""
+        import time
+
+        futures = [self._executor.submit(time.sleep, 0.2) for _ in range(self.workers)]
+        for future in futures:
+            future.result()
+        return sorted({self._executor.submit(_worker_ready).result() for _ in range(self.workers)})
+
+    async def render(self, event: FireEvent, energy: float, board_pose: int, chunk_count: int,
+                     faults: dict[str, set]) -> dict:
+        loop = asyncio.get_running_loop()
+        groups = [list(range(n, chunk_count, self.workers)) for n in range(min(self.workers, chunk_count))]
+        parts = await asyncio.gather(*(loop.run_in_executor(self._executor, _worker_render, event, energy,
+                                                            board_pose, group, faults) for group in groups))
+        return {camera: record for part in parts for camera, record in part.items()}
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 
 import numpy as np
@@ -17,7 +18,8 @@ from rig_driver.registers import FlashQuantity, Interlock, State
 from rig_driver.sim.controller import FaultPlan
 
 CAMERAS = 6
-FAST = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05, suspend_poll_s=0.01)
+FAST = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05, suspend_poll_s=0.01,
+                     link_lost_timeout_s=2.0)
 
 
 def fire_sequence(step_index: int) -> int:
@@ -189,12 +191,35 @@ def test_a_controller_that_stops_answering_fails_the_run_clearly(tmp_path):
 
     report = run(scenario())
     assert report.status == "failed"
-    assert "not answering" in report.message or "no confirmed delivery" in report.message
+    assert "did not answer for 2 s" in report.message and "resumed from its journal" in report.message
     records = CaptureStore(tmp_path / "cap").records()
+    assert any(r["type"] == "suspended" and r["reason"].startswith("link lost") for r in records)
     completed = [r for r in records if r["type"] == "step"]
     assert 0 < len(completed) < len(plan.steps)
     assert records[-1]["type"] == "end" and records[-1]["status"] == "failed"
     assert np.all([len(r["frames"]) == CAMERAS for r in completed])  # what was journalled is whole
+
+
+def test_a_link_that_goes_silent_for_a_while_suspends_the_run_which_then_completes(tmp_path):
+    """Replies 30..80 never come (each a timeout of its own); the run suspends for the lost link,
+    resumes by itself when the controller answers again, and completes every step."""
+    plan = plans.measurement(range(CAMERAS))
+    events = []
+
+    async def scenario():
+        async with running_dome(tmp_path, timeout_s=0.1) as dome:
+            dome.controller.faults.drop_replies = set(range(30, 80))
+            engine = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan,
+                            options=dataclasses.replace(FAST, link_lost_timeout_s=30.0), emit=events.append)
+            return await engine.run(), dome.client.link.reconnects
+
+    report, reconnects = run(scenario())
+    assert report.status == "complete", report.message
+    assert report.steps_done == len(plan.steps) and report.suspensions >= 1
+    assert reconnects >= 1  # a fresh connection after the silence: no stale reply can be read
+    assert any(e.get("state") == "suspended" and e["reason"].startswith("link lost") for e in events)
+    records = CaptureStore(tmp_path / "cap").records()
+    assert any(r["type"] == "resumed" and r["reason"] == "link" for r in records)
 
 
 def test_a_torn_journal_line_is_cut_and_the_run_resumes(tmp_path):
