@@ -11,9 +11,18 @@
    stream to disk.
 3. What the real dome would take per material, from the simulator's timing model
    (recharge by flash quantity, exposure, readout), and the overhead as a fraction of it.
+4. ``reply-time``: the simulated controller's reply time while its cameras render, with
+   both cores busy. ``paintlab rig sim`` (the demo's 160x120 frames and timing scale 0.25)
+   runs a capture of ``--reply-steps`` steps driven by an engine in this process, while an
+   independent client in a process of its own polls the input registers and times every
+   reply, and two CPU burners (``python -c 'while True: pass'``) occupy the cores. At 40 and
+   151 cameras, rendering in the RenderPool (the default, 2 niced processes) against the
+   baseline of rendering in a thread of the controller's process (``--render-workers 0``).
 
 Targets (issue 3): overhead median under 5 ms on both transports; the 604-event plan
-under 60 s.
+under 60 s. Issue 10: reply time p99 under 20 ms at 40 and 151 cameras with both cores busy.
+
+    .venv/bin/python bench/rig.py --only reply-time
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import logging
 import os
 import re
 import resource
@@ -122,6 +132,79 @@ async def full_plan(workdir: Path, frame: str) -> dict:
             "engine_rss_before_mb": rss_before / 1024, "capture_mb": size / 2**20}
 
 
+def _poll(url: str, seconds_path: str, stop_path: str) -> None:
+    """The independent client: read the input registers back to back until ``stop_path`` exists; each
+    reply's time (or the timeout, for none) goes to ``seconds_path`` as one float per line."""
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+    async def poll():
+        link = ModbusLink.from_url(url, timeout_s=2.0)
+        times = []
+        while not os.path.exists(stop_path):
+            t = time.perf_counter()
+            try:
+                await link.read_input(0, 14)
+            except Exception:  # no reply or a bad one: counted at what it cost
+                pass
+            times.append(time.perf_counter() - t)
+            await asyncio.sleep(0.005)
+        link.close()
+        Path(seconds_path).write_text("\n".join(f"{x:.6f}" for x in times))
+
+    asyncio.run(poll())
+
+
+def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nice: int = 2) -> dict:
+    """The controller's reply times during a capture of ``steps`` steps, both cores busy."""
+    import multiprocessing
+
+    port = free_port()
+    url = f"tcp://127.0.0.1:{port}"
+    tag = f"{cameras}-{render_workers}"
+    spool = workdir / f"spool-reply-{tag}"
+    sim = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "rig", "sim", "--tcp", f"127.0.0.1:{port}",
+                            "--spool", str(spool), "--cameras", str(cameras), "--frame", "160x120",
+                            "--timing-scale", "0.25", "--render-workers", str(render_workers),
+                            "--render-nice", str(nice)],
+                           stdout=subprocess.PIPE, text=True)
+    sim.stdout.readline()  # serving
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    seconds_path, stop_path = workdir / f"reply-{tag}.txt", workdir / f"stop-{tag}"
+    poller = multiprocessing.get_context("spawn").Process(target=_poll, args=(url, str(seconds_path),
+                                                                              str(stop_path)))
+    try:
+        poller.start()
+        lights = list(range(0, cameras, max(1, cameras // steps)))[:steps]
+        plan = plans.measurement(lights, loops=plans.EXPOSURE_LOOPS[:1])
+
+        async def capture():
+            client = ControllerClient(ModbusLink.from_url(url, timeout_s=0.5))
+            engine = Engine(client, SpoolCameraArray(spool, tuple(f"c{n:03d}" for n in range(cameras))),
+                            CaptureStore(workdir / f"cap-reply-{tag}"), plan, options=OPTIONS)
+            try:
+                return await engine.run()
+            finally:
+                client.close()
+
+        report = asyncio.run(capture())
+    finally:
+        stop_path.write_text("")
+        poller.join(timeout=60)
+        if poller.is_alive():
+            poller.kill()
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+        sim.send_signal(signal.SIGINT)
+        sim.wait(timeout=60)
+    times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
+    return {"cameras": cameras, "frame_size": "160x120", "render": f"{render_workers} processes (nice {nice})"
+            if render_workers else "a thread of the controller's process", "burners": 2, "steps": len(plan.steps),
+            "status": report.status, "capture_seconds": report.seconds, "replies": len(times),
+            "reply_ms_p50": float(np.percentile(times, 50)), "reply_ms_p99": float(np.percentile(times, 99)),
+            "reply_ms_max": float(times.max()), "replies_over_500ms": int((times > 500).sum())}
+
+
 def real_dome_time() -> dict:
     timing = TimingModel()
     plan = plans.measurement(range(CAMERAS))
@@ -137,8 +220,31 @@ def main() -> int:
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--lights", type=int, default=60, help="events for the overhead runs")
     parser.add_argument("--frame", default="16x12", help="sensor size for the full plan")
+    parser.add_argument("--reply-steps", type=int, default=10,
+                        help="capture steps per reply-time run at 40 cameras (half that at 151)")
+    parser.add_argument("--render-nice", type=int, default=2, help="the render processes' niceness (reply-time)")
+    parser.add_argument("--cameras", type=int, nargs="+", default=[40, 151], help="camera counts (reply-time)")
+    parser.add_argument("--only", choices=["reply-time"], help="run only this section (merged into rig.json)")
     args = parser.parse_args()
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # its errors are ours, as LinkErrors
     workdir = Path(tempfile.mkdtemp(prefix="paintlab-rig-bench-"))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.only == "reply-time":
+        results = json.loads((out / "rig.json").read_text()) if (out / "rig.json").exists() else {}
+        results["reply_time"] = []
+        for cameras in args.cameras:
+            for workers in (2, 0):
+                r = reply_time(workdir, cameras, workers, args.reply_steps if cameras <= 40 else args.reply_steps // 2,
+                               args.render_nice)
+                results["reply_time"].append(r)
+                print(f"reply time, {cameras} cameras rendering in {r['render']}, 2 burners: p50 "
+                      f"{r['reply_ms_p50']:.1f} ms, p99 {r['reply_ms_p99']:.1f} ms, max {r['reply_ms_max']:.1f} ms "
+                      f"({r['replies']} replies, {r['replies_over_500ms']} over 500 ms; capture {r['status']} in "
+                      f"{r['capture_seconds']:.1f} s)", flush=True)
+        (out / "rig.json").write_text(json.dumps(results, indent=1))
+        print(f"wrote {out / 'rig.json'}")
+        return 0
     results = {"machine": {"cpus": os.cpu_count()}, "cameras": CAMERAS}
     results["overhead"] = [asyncio.run(overhead(t, workdir, args.lights)) for t in ("tcp", "rtu")]
     for r in results["overhead"]:
@@ -156,8 +262,6 @@ def main() -> int:
     results["overhead_fraction_of_real_event"] = worst / (d["measurement_seconds"] / f["events"])
     print(f"real dome (timing model): {d['measurement_minutes']:.1f} min per material; sequencing overhead is "
           f"{100 * results['overhead_fraction_of_real_event']:.2f}% of a real flash event")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     (out / "rig.json").write_text(json.dumps(results, indent=1))
     print(f"wrote {out / 'rig.json'}")
     return 0

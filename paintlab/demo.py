@@ -12,7 +12,17 @@ What runs (each a real process, as in production, on loopback):
 Then, as a technician would, it calibrates the dome (the LED board in eight poses and an
 exposure series, rendered by the same simulator, calibrated and uploaded as the rig's
 calibration in force) and starts one measurement through the API; progress is printed
-here and shown live on the dashboard. Ctrl-C stops everything.
+here and shown live on the dashboard. At the end it prints the material's URL, the fit's
+error and where the logs are; a failure prints its cause, the log to read and what to do
+next. Ctrl-C stops everything; ``--exit-after`` stops once the measurement has ended
+(exit status 0 with a fitted material, 1 without).
+
+The simulated dome renders its frames in worker processes (``--render-workers``, niced),
+so its controller answers Modbus within milliseconds even while both cores are busy; the
+daemon's Modbus reply timeout (``--reply-timeout``) still allows for a loaded machine, and
+a link that stops answering suspends the capture for up to ``--link-lost-timeout``
+before it fails (a failed capture resumes from its journal: the Resume button, or
+``POST /api/v1/measurements/{id}/resume``).
 
 Everything lives under one data directory (``--data-dir``; by default ``demo/`` in the
 paintlab data directory), which is emptied at the start of each run.
@@ -44,16 +54,36 @@ class DemoError(RuntimeError):
     """The demo could not start or run; the message says why."""
 
 
+MIN_CAMERAS, MAX_CAMERAS = 1, 151  # see check_cameras
+
+
 @dataclass
 class DemoOptions:
     host: str = "127.0.0.1"
     port: int = 8000
     data_dir: Path | None = None
-    cameras: int = 40  # the fewest dome positions with mirror pairs on the sample (a gloss fit)
+    cameras: int = 40  # a sparse dome that fits fast; every count from 1 to 151 reaches a fitted material
     frame: str = "160x120"  # the smallest frame the board detection calibrates from
     workers: int = 2
     timing_scale: float = 0.25  # the controller's delays, against a real dome's
     measure: bool = True
+    reply_timeout_s: float = 2.0  # the daemon's Modbus reply timeout
+    link_lost_timeout_s: float = 60.0  # how long a capture waits, suspended, for a silent controller
+    render_workers: int = 2  # the simulated cameras' render processes
+    exit_after: bool = False  # stop once the measurement has ended
+    lights: int | None = None  # measure lights 0..N-1 only (tests: a reduced measurement); default all
+
+
+def check_cameras(cameras: int) -> None:
+    """Refuse camera counts the demo cannot take to a fitted material, with the reason. Every count
+    from 1 to 151 does (tried: 1, 2, 4, 6, 12 and 40 reach a fitted model; the fit falls back to
+    edge highlights for its gloss lobe on sparse domes, docs/fitting.md)."""
+    if cameras < MIN_CAMERAS:
+        raise DemoError(f"--cameras {cameras}: the demo needs at least {MIN_CAMERAS} camera (with its flash) to "
+                        f"measure anything")
+    if cameras > MAX_CAMERAS:
+        raise DemoError(f"--cameras {cameras}: the dome has {MAX_CAMERAS} camera positions; the demo measures "
+                        f"{MIN_CAMERAS} to {MAX_CAMERAS}")
 
 
 @dataclass
@@ -178,6 +208,8 @@ class Driver(threading.Thread):
         self.env = env  # the children's environment
         self.base = f"http://{options.host}:{options.port}"
         self.failed: str | None = None
+        self.succeeded = False
+        self.material_seconds: float | None = None
         self.finished = threading.Event()
         self.stop = threading.Event()
 
@@ -192,6 +224,8 @@ class Driver(threading.Thread):
             self.say(f"demo: the demo's measurement stopped: {self.failed}")
         finally:
             self.finished.set()
+            if self.options.exit_after and not self.stop.is_set():
+                os.kill(os.getpid(), signal.SIGTERM)  # the server shuts down gracefully, run_demo returns
 
     def _client(self):
         import httpx
@@ -231,9 +265,11 @@ class Driver(threading.Thread):
                 "name": "Demo silver metallic", "paint_code": "DEMO-SILVER", "manufacturer": "paintlab virtual paint",
                 "tags": ["demo", "metallic"], "notes": "measured on the simulated dome by `paintlab demo`"}),
                 "creating the material")
+            plan = {"name": "measurement"}
+            if self.options.lights is not None:
+                plan["lights"] = list(range(self.options.lights))
             measurement = self._check(api.post("/measurements", json={
-                "material_id": material["id"], "rig_id": rig["id"], "plan": {"name": "measurement"}}),
-                "starting the measurement")
+                "material_id": material["id"], "rig_id": rig["id"], "plan": plan}), "starting the measurement")
             self.say(f"measurement {measurement['id']}: started on the simulated dome "
                      f"(watch it at {self.base}/measurements/{measurement['id']})")
             self._follow(api, measurement["id"], material["id"], started)
@@ -252,10 +288,11 @@ class Driver(threading.Thread):
 
     def _follow(self, api, measurement_id: int, material_id: int, started: float) -> None:
         last = None
+        logs = self.data / "logs"
         while not self.stop.is_set():
             dead = self.children.dead()
             if dead:
-                raise DemoError(f"{', '.join(dead)} stopped unexpectedly; logs in {self.data / 'logs'}")
+                raise DemoError(f"{', '.join(dead)} stopped unexpectedly; logs in {logs}")
             m = self._check(api.get(f"/measurements/{measurement_id}"), "reading the measurement")
             line = f"measurement {measurement_id}: {m['state']}"
             if m["state"] in ("capturing", "paused"):
@@ -268,12 +305,64 @@ class Driver(threading.Thread):
                 self.say(line)
                 last = line
             if m["state"] == "completed":
-                self.say(f"measurement {measurement_id}: done in {time.monotonic() - started:.0f} s; the material: "
+                material = self._check(api.get(f"/materials/{material_id}"), "reading the material")
+                diagnostics = (material.get("latest_model") or {}).get("diagnostics") or {}
+                self.material_seconds = time.monotonic() - started
+                self.say(f"measurement {measurement_id}: done in {self.material_seconds:.0f} s; the material: "
                          f"{self.base}/materials/{material_id}")
+                self.say(f"  fitted model v{material.get('latest_version')}: {fit_summary(diagnostics)}")
+                self.say(f"  logs in {logs} (rig-daemon.log, dome-sim.log, workers.log)")
+                self.succeeded = True
                 return
             if m["state"] in ("failed", "aborted"):
-                raise DemoError(f"measurement {measurement_id} {m['state']}: {m.get('error') or 'no reason given'}")
+                raise DemoError(failure_report(measurement_id, m, self.data, self.base))
             self.stop.wait(1.0)
+
+
+def fit_summary(diagnostics: dict) -> str:
+    """The fit's error in one line: relative RMS of the homogeneous part, the fit's own error, its status."""
+    parts = []
+    if isinstance(diagnostics.get("relative_rms"), (int, float)):
+        parts.append(f"relative RMS {100 * diagnostics['relative_rms']:.1f}%")
+    if isinstance(diagnostics.get("fit_error"), (int, float)):
+        parts.append(f"fit error {diagnostics['fit_error']:.4g}")
+    if diagnostics.get("lobes") is not None:
+        parts.append(f"{diagnostics['lobes']} lobes")
+    if diagnostics.get("fit_status"):
+        parts.append(f"status {diagnostics['fit_status']}")
+    return ", ".join(parts) or "no diagnostics recorded"
+
+
+def _last_problem(log: Path) -> str | None:
+    """The last warning or error line of a log, if any."""
+    try:
+        lines = log.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if any(word in line for word in ("ERROR", "WARNING", "Error", "error:", "failed")):
+            return line.strip()[:400]
+    return None
+
+
+def failure_report(measurement_id: int, m: dict, data: Path, base: str) -> str:
+    """Why a measurement failed, which log says more, and what to do next."""
+    logs = data / "logs"
+    cause = m.get("error") or "no reason given"
+    failed_jobs = [j for j in m.get("jobs") or [] if j.get("state") == "failed"]
+    if failed_jobs:
+        job = failed_jobs[0]
+        cause = f"the {job['kind']} job failed: {job.get('error') or 'no reason given'}"
+        log, next_step = logs / "workers.log", (f"the job can be retried from {base}/jobs/{job['id']}; or run the "
+                                                f"demo again")
+    else:
+        log = logs / "rig-daemon.log"
+        next_step = (f"resume it from its journal: the Resume button at {base}/measurements/{measurement_id}, or "
+                     f"POST /api/v1/measurements/{measurement_id}/resume; or run the demo again")
+    detail = _last_problem(log)
+    return (f"measurement {measurement_id} {m['state']}: {cause}\n"
+            + (f"  last problem in {log.name}: {detail}\n" if detail and detail not in cause else "")
+            + f"  log: {log}\n  next: {next_step}")
 
 
 def run_demo(options: DemoOptions, say=print) -> int:
@@ -282,6 +371,7 @@ def run_demo(options: DemoOptions, say=print) -> int:
     from server.serving import serve
     from server.settings import default_data_dir, get_settings
 
+    check_cameras(options.cameras)
     with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
         raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")
     data = prepare_data_dir(options.data_dir or default_data_dir() / "demo")
@@ -301,13 +391,15 @@ def run_demo(options: DemoOptions, say=print) -> int:
         sim = children.start("simulated dome", [
             "rig", "sim", "--tcp", f"127.0.0.1:{modbus_port}", "--spool", str(data / "spool"),
             "--cameras", str(options.cameras), "--frame", options.frame, "--seed", str(SEED),
-            "--timing-scale", str(options.timing_scale)], env=env, log=logs / "dome-sim.log")
+            "--timing-scale", str(options.timing_scale), "--render-workers", str(options.render_workers)], env=env,
+            log=logs / "dome-sim.log")
         wait_for_port("127.0.0.1", modbus_port, timeout_s=60, process=sim, name="the simulated dome",
                       log=logs / "dome-sim.log")
         daemon = children.start("rig daemon", [
             "rig", "daemon", "--controller", f"tcp://127.0.0.1:{modbus_port}", "--spool", str(data / "spool"),
             "--captures", str(data / "captures"), "--cameras", str(options.cameras),
-            "--listen", f"127.0.0.1:{rig_port}"], env=env, log=logs / "rig-daemon.log")
+            "--listen", f"127.0.0.1:{rig_port}", "--timeout", str(options.reply_timeout_s),
+            "--link-lost-timeout", str(options.link_lost_timeout_s)], env=env, log=logs / "rig-daemon.log")
         wait_for_port("127.0.0.1", rig_port, timeout_s=60, process=daemon, name="the rig daemon",
                       log=logs / "rig-daemon.log")
         children.start("workers", ["worker", "--processes", str(options.workers)], env=env, log=logs / "workers.log")
@@ -325,22 +417,48 @@ def run_demo(options: DemoOptions, say=print) -> int:
         say("paintlab demo: stopping")
         children.stop()
         engine.dispose()
+    if options.exit_after and options.measure:
+        driver.finished.wait(5)
+        return 0 if driver.succeeded else 1
     return 0
 
 
 def add_commands(sub) -> None:
     p = sub.add_parser("demo", help="the whole lab on embedded defaults: server, dashboard, local workers, the "
-                                    "simulated dome, and one measurement end to end")
+                                    "simulated dome, and one measurement end to end",
+                       description="The whole lab on one machine: the server and dashboard, local workers, the "
+                                   "simulated dome and its rig daemon; it calibrates the dome and measures one "
+                                   "material to a fitted model. The knobs below tune the simulated dome and the "
+                                   "daemon's link to it; the defaults reach a fitted material on a busy 2-core "
+                                   "machine.")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8000, help="port to serve on (default 8000)")
     p.add_argument("--data-dir", type=Path, help="where the demo keeps everything (emptied at start; default "
                                                   "demo/ in the paintlab data directory)")
-    p.add_argument("--cameras", type=int, default=40, help="cameras (and flashes) of the simulated dome (default 40)")
+    p.add_argument("--cameras", type=int, default=40,
+                   help=f"cameras (and flashes) of the simulated dome, {MIN_CAMERAS} to {MAX_CAMERAS} (default 40; "
+                        f"fewer is faster, with a less accurate fit)")
     p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     p.add_argument("--no-measurement", action="store_true", help="calibrate and serve, but start no measurement")
+    p.add_argument("--exit-after", action="store_true",
+                   help="stop once the measurement has ended: exit status 0 with a fitted material, 1 without")
+    p.add_argument("--lights", type=int, help="measure with lights 0..N-1 only (default: every light)")
+    p.add_argument("--reply-timeout", type=float, default=2.0,
+                   help="the rig daemon's Modbus reply timeout [s] (default 2.0: the simulated controller answers "
+                        "in milliseconds, this leaves room for a loaded machine)")
+    p.add_argument("--link-lost-timeout", type=float, default=60.0,
+                   help="how long a capture waits, suspended, for a controller that stopped answering before it "
+                        "fails (then Resume continues it from its journal) [s] (default 60)")
+    p.add_argument("--timing-scale", type=float, default=0.25,
+                   help="the simulated controller's hardware delays against a real dome's (default 0.25)")
+    p.add_argument("--render-workers", type=int, default=2,
+                   help="processes rendering the simulated cameras' frames, at a lower priority than the "
+                        "controller (default 2)")
     p.set_defaults(run=lambda args: run_demo(DemoOptions(
         host=args.host, port=args.port, data_dir=args.data_dir, cameras=args.cameras, workers=args.workers,
-        measure=not args.no_measurement)))
+        measure=not args.no_measurement, exit_after=args.exit_after, lights=args.lights,
+        reply_timeout_s=args.reply_timeout, link_lost_timeout_s=args.link_lost_timeout,
+        timing_scale=args.timing_scale, render_workers=args.render_workers)))
 
 
 USER_ERRORS = (DemoError,)

@@ -39,6 +39,7 @@ def _frame_size(text: str) -> tuple[int, int]:
 
 
 async def _sim(args) -> int:
+    _log_levels(args)
     array_kwargs = dict(cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint, seed=args.seed,
                         spool=args.spool)
     cameras = VirtualCameraArray(**array_kwargs)
@@ -180,8 +181,10 @@ def add_commands(sub) -> None:
     p.add_argument("--render-workers", type=int, default=2,
                    help="processes that render the frames, away from the controller's Modbus loop (default 2; "
                         "0: a thread of the controller's process)")
-    p.add_argument("--render-nice", type=int, default=10,
-                   help="OS niceness added to the render processes, so the controller wins the CPU (default 10)")
+    p.add_argument("--trace-modbus", action="store_true", help="log pymodbus's frame dumps and errors")
+    p.add_argument("--render-nice", type=int, default=2,
+                   help="OS niceness added to the render processes, so the controller wins the CPU (default 2; "
+                        "more starves them behind other work)")
     p.add_argument("--truth", help="directory to write the simulator's ground truth into on exit")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
 

@@ -145,6 +145,7 @@ class Engine:
             self.store.log("resume", completed=len(done))
             log.info("resuming %s: %d of %d steps already complete", self.store.root, len(done), report.steps_total)
         heartbeat = None
+        link_lost = False
         try:
             status = await self.controller.connect()
             await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
@@ -163,10 +164,14 @@ class Engine:
         except (ControllerError, LinkError, StepProblem, OSError) as error:
             report.status, report.message = "failed", str(error)
             log.error("run failed: %s", error)
+            link_lost = isinstance(error, (LinkLost, LinkError))
         finally:
             if heartbeat:
                 heartbeat.cancel()
-            await self._make_safe()
+            if report.status == "failed" and link_lost:  # nobody to tell: its watchdog disarms the flash
+                self.store.log("unsafe", message="the link is lost; the controller's watchdog disarms it")
+            else:
+                await self._make_safe()
             try:
                 await self._drain()
             except OSError as error:  # the frames of the last steps could not be written

@@ -1,13 +1,17 @@
 """``paintlab demo`` as a new user runs it: it prints the URL and a login that works, sets up
-the simulated rig with its calibration in force, and stops cleanly on Ctrl-C. (The whole
+the simulated rig with its calibration in force, and stops cleanly on Ctrl-C; and the main
+job itself, a measurement on the simulated dome to a fitted material, on an idle machine
+and with both cores kept busy by other processes (reduced: 12 cameras). (The whole
 measurement, through the dashboard, is tests/web/test_dashboard_measurement.py.)"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import time
@@ -102,3 +106,54 @@ def test_the_demo_says_when_its_port_is_taken(tmp_path):
         out, _ = demo.communicate(timeout=60)
     assert demo.returncode == 2
     assert "is in use; choose another with --port" in out and "Traceback" not in out
+
+
+def run_demo_to_a_material(tmp_path: Path, cameras: int, timeout_s: float) -> str:
+    """The demo's real path on a reduced dome: calibration, capture, processing, the fit."""
+    data = tmp_path / "demo"
+    demo = start_demo("--port", str(free_port()), "--data-dir", str(data), "--cameras", str(cameras),
+                      "--exit-after")
+    try:
+        out, _ = demo.communicate(timeout=timeout_s)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.communicate()
+    assert demo.returncode == 0, out
+    assert "Traceback" not in out
+    material = re.search(r"measurement 1: done in (\d+) s; the material: (http://\S+/materials/(\d+))", out)
+    assert material, out
+    assert re.search(r"fitted model v1: relative RMS [\d.]+%, fit error [\d.]+", out), out
+    assert f"logs in {data.resolve() / 'logs'}" in out
+    with contextlib.closing(sqlite3.connect(data / "paintlab.db")) as db:  # the material has its fitted model
+        (count,) = db.execute("SELECT count(*) FROM fitted_models WHERE material_id = ?",
+                              (int(material.group(3)),)).fetchone()
+        (state,) = db.execute("SELECT state FROM measurements WHERE id = 1").fetchone()
+    assert count == 1 and state == "completed"
+    return out
+
+
+def test_the_demo_measures_a_material_to_a_fitted_model(tmp_path):
+    run_demo_to_a_material(tmp_path, cameras=6, timeout_s=600)
+
+
+def test_the_demo_reaches_a_fitted_material_with_both_cores_busy(tmp_path):
+    """Two processes that burn a core each run for the whole demo (the issue-10 machine: a capture
+    crashed at 4-51% there, the simulator's renders blocking its Modbus replies)."""
+    burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        run_demo_to_a_material(tmp_path, cameras=12, timeout_s=900)
+        assert all(b.poll() is None for b in burners)  # they burned all along
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+
+
+def test_the_demo_refuses_a_camera_count_it_cannot_fit_with_the_reason(tmp_path):
+    for cameras, reason in (("0", "--cameras 0: the demo needs at least 1 camera"),
+                            ("152", "--cameras 152: the dome has 151 camera positions")):
+        demo = start_demo("--port", str(free_port()), "--data-dir", str(tmp_path / "demo"), "--cameras", cameras)
+        out, _ = demo.communicate(timeout=60)
+        assert demo.returncode == 2
+        assert reason in out and "Traceback" not in out

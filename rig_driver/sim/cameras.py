@@ -419,7 +419,7 @@ class RenderPool:
     a trigger's render chunks are split among the workers. Workers run at a lower OS
     priority (``niceness``) than the controller."""
 
-    def __init__(self, array_kwargs: dict, *, workers: int = 2, niceness: int = 10):
+    def __init__(self, array_kwargs: dict, *, workers: int = 2, niceness: int = 2):
         self.workers = max(1, workers)
         self._executor = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("forkserver"),
                                              initializer=_start_worker, initargs=(array_kwargs, niceness))

@@ -95,7 +95,8 @@ def pause(measurement: MeasurementDep, session: SessionDep, settings: SettingsDe
     return _control("pause", measurement, session, settings)
 
 
-@router.post("/{measurement_id}/resume", status_code=202, summary="Resume a paused measurement",
+@router.post("/{measurement_id}/resume", status_code=202, summary="Resume a paused measurement, or continue a "
+                                                                  "failed capture from its journal",
              responses=RIG_ERRORS, **CONTROL)
 def resume(measurement: MeasurementDep, session: SessionDep, settings: SettingsDep) -> ControlReply:
     return _control("resume", measurement, session, settings)

@@ -32,7 +32,7 @@ log = logging.getLogger("paintlab.server.measurements")
 
 ACTIVE_STATES = ("pending", "capturing", "paused")
 ENDED_BY_RIG = {"aborted": "aborted", "failed": "failed"}  # daemon state -> measurement state
-CONTROL_STATES = {"pause": ("capturing",), "resume": ("paused",), "abort": ACTIVE_STATES}
+CONTROL_STATES = {"pause": ("capturing",), "resume": ("paused", "failed"), "abort": ACTIVE_STATES}
 
 
 def capture_name(measurement_id: int) -> str:
@@ -113,7 +113,8 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
 
     When the daemon runs no capture (it was restarted mid-capture), ``resume`` starts the
     measurement's capture again, which the daemon resumes from its journal at the first
-    incomplete step, and ``abort`` ends the measurement here.
+    incomplete step, and ``abort`` ends the measurement here. ``resume`` does the same for
+    a measurement whose capture failed on the rig (a link that stayed lost, say).
     """
     allowed = CONTROL_STATES[command]
     if measurement.state not in allowed:
@@ -122,6 +123,8 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
     rig = session.get(Rig, measurement.rig_id) if measurement.rig_id is not None else None
     if rig is None:
         raise ApiError(409, f"measurement {measurement.id} has no rig any more")
+    if measurement.state == "failed":
+        return _resume_failed_capture(session, measurement, rig, timeout_s=timeout_s)
     try:
         reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": command}, timeout_s=timeout_s)
     except rig_client.RigRefused as error:
@@ -141,6 +144,28 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
         measurement.state = "capturing"
         session.commit()
     return rig_state
+
+
+def _resume_failed_capture(session: Session, measurement: Measurement, rig: Rig, *, timeout_s: float) -> str:
+    """Start a failed measurement's capture again: the daemon continues its journal at the first step not
+    yet captured. Only a capture that failed on the rig: one that completed failed in processing."""
+    if measurement.captured_at is not None:
+        raise ApiError(409, f"measurement {measurement.id} failed in processing, after its capture was complete; "
+                            f"retry its failed job instead")
+    busy = active_measurement(session, rig_id=rig.id)
+    if busy is not None:
+        raise ApiError(409, f"rig {rig.id} is busy with measurement {busy.id} ({busy.state})")
+    if _rig_runs_a_capture(rig, timeout_s=timeout_s):
+        raise ApiError(409, f"rig {rig.id} is running a capture; wait for it to end", code="rig_refused")
+    try:
+        reply = rig_client.command(rig.daemon_host, rig.daemon_port, start_request(measurement), timeout_s=timeout_s)
+    except rig_client.RigRefused as error:  # e.g. the capture directory holds another plan's journal
+        raise ApiError(409, f"the rig cannot continue measurement {measurement.id}: {error.message}",
+                       code="rig_refused") from None
+    measurement.state, measurement.error, measurement.finished_at = "capturing", None, None
+    measurement.capture_path = str(reply.get("capture") or measurement.capture_path)
+    session.commit()
+    return "running"
 
 
 def _filtered(query: Select, *, state: str | None, material_id: int | None, rig_id: int | None) -> Select:

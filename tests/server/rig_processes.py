@@ -62,7 +62,15 @@ class RigProcesses:
         os.kill(self.daemon.pid, signal.SIGCONT)
         self.frozen = False
 
+    def freeze_controller(self) -> None:
+        """SIGSTOP the simulated dome: its Modbus socket stays open, nothing answers (a lost link)."""
+        os.kill(self.sim.pid, signal.SIGSTOP)
+
+    def thaw_controller(self) -> None:
+        os.kill(self.sim.pid, signal.SIGCONT)
+
     def stop(self) -> None:
+        self.thaw_controller()
         if self.frozen:
             self.thaw()
         for proc in (self.daemon, self.sim):
@@ -78,7 +86,8 @@ class RigProcesses:
                 proc.stdout.close()
 
 
-def start_rig(tmp: Path, *, cameras: int = 4, timing_scale: float = 0.05) -> RigProcesses:
+def start_rig(tmp: Path, *, cameras: int = 4, timing_scale: float = 0.05,
+              daemon_options: tuple[str, ...] = ()) -> RigProcesses:
     """A simulated dome and its daemon; ``stop()`` them when done."""
     modbus_port, daemon_port = free_port(), free_port()
     spool, captures = tmp / "spool", tmp / "captures"
@@ -90,7 +99,7 @@ def start_rig(tmp: Path, *, cameras: int = 4, timing_scale: float = 0.05) -> Rig
         _wait_for_line(sim, "simulated dome")
         daemon_args = paintlab("rig", "daemon", "--controller", f"tcp://127.0.0.1:{modbus_port}", "--spool",
                                str(spool), "--cameras", str(cameras), "--captures", str(captures), "--listen",
-                               f"127.0.0.1:{daemon_port}")
+                               f"127.0.0.1:{daemon_port}", *daemon_options)
         daemon = _start_daemon(daemon_args)
     except BaseException:
         for proc in (daemon, sim):

@@ -246,6 +246,35 @@ def test_a_daemon_killed_mid_capture_leaves_the_measurement_resumable_from_its_j
     assert any(e["type"] == "resume" for e in manifest["events"])  # the daemon resumed from the journal
 
 
+def test_a_capture_failed_by_a_lost_link_resumes_from_its_journal(monitored_api, engine, sample_materials, tmp_path):
+    """The controller stops answering for longer than the daemon's --link-lost-timeout: the measurement fails
+    with that reason; once the controller answers again, resume continues the capture at the first step not
+    yet captured."""
+    rig = start_rig(tmp_path / "rig", cameras=4, timing_scale=0.3, daemon_options=("--link-lost-timeout", "1"))
+    try:
+        api = monitored_api
+        tech = api.headers("technician")
+        rig_id = register(api, rig.host, rig.port)
+        mid = api.client.post("/api/v1/measurements", json={"material_id": material(api, sample_materials),
+                                                            "rig_id": rig_id}, headers=tech).json()["id"]
+        wait_for(api, mid, lambda m: m["progress"] >= 0.25)
+        rig.freeze_controller()
+        failed = wait_for(api, mid, lambda m: m["state"] == "failed", timeout_s=60)
+        assert "did not answer for 1 s" in failed["error"] and "resumed" in failed["error"], failed["error"]
+        rig.thaw_controller()
+        resumed = api.client.post(f"/api/v1/measurements/{mid}/resume", headers=tech)
+        assert resumed.status_code == 202 and resumed.json()["measurement"]["state"] == "capturing", resumed.text
+        final = wait_for(api, mid, lambda m: m["state"] == "processing" and m["jobs"], timeout_s=60)
+    finally:
+        rig.stop()
+    manifest = final["manifest"]
+    assert manifest["steps_completed"] == manifest["steps_planned"] == 16
+    assert sorted(s["index"] for s in manifest["steps"]) == list(range(16))
+    assert any(e["type"] == "resume" for e in manifest["events"])
+    again = api.client.post(f"/api/v1/measurements/{mid}/resume", headers=tech)
+    assert again.status_code == 409  # processing: nothing to resume
+
+
 def test_one_rig_monitor_per_deployment(engine):
     """However many server processes enable the monitor, one holds the lock; another takes it when it is freed."""
     from server.rig_monitor import MonitorLock

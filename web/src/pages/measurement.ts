@@ -127,7 +127,9 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     bar.value = m.progress;
     counts.replaceChildren(`${Math.round(100 * m.progress)}% of the steps; ${grid.doneSteps} steps and ` +
       `${grid.frames} frames seen live`);
-    const allowed = ENDED.has(m.state) || !can("rig:control") ? [] :
+    // A capture that failed on the rig (not in processing) continues from its journal: resume.
+    const resumable = m.state === "failed" && !m.captured_at;
+    const allowed = !can("rig:control") ? [] : resumable ? ["resume"] : ENDED.has(m.state) ? [] :
       m.state === "paused" ? ["resume", "abort"] : m.state === "processing" ? [] : ["pause", "abort"];
     controls.replaceChildren(...allowed.map((c) => control(c as "pause" | "resume" | "abort")));
     jobs.replaceChildren(m.jobs.length ? table(["Job", "Stage", "State", "Progress", "Attempts", "Error"],
