@@ -47,6 +47,7 @@ FLASH_INTENSITY = 0.4  # radiant intensity of a flash at FQ2, in the simulator's
 CALIBRATION_LAMP = 0.3  # radiance scale of the dome's continuous lamp that the LED_BOARD switch also powers
 FULL_WELL_DN = 4095
 RENDER_CHUNK_PIXELS = 4096
+RADIANCE_CACHE_BYTES = 512 * 2**20  # per camera array (so per render process): see _flash_radiance
 
 
 def board_poses(count: int = 8, *, tilt_deg: float = 25.0, lift_m: float = 0.01, raise_m: float = 0.04
@@ -160,6 +161,8 @@ class VirtualCameraArray:
         self._chunks = [self._concatenate(range(n, min(n + per_chunk, len(self.cameras))))
                         for n in range(0, len(self.cameras), per_chunk)]
         self.flash_energies: dict[int, float] = {}
+        self._unit_radiance: dict[tuple[int, int], np.ndarray] = {}  # (chunk, light) -> radiance at unit energy
+        self._cached_bytes = 0
         # The loops span 10 stops: FQ2 at ISO 50 exposes the dark, grazing views and
         # saturates the white standard (about 5x full well); FQ1 puts it at 15%, FQ0 at
         # ISO 400 at 4% and FQ0 at ISO 50 at 0.5% (about 20 DN, so that a dim loop is
@@ -255,10 +258,12 @@ class VirtualCameraArray:
         """Every camera's 12-bit frame of one event, in dome order."""
         return [frame for chunk in self._chunks for frame in self._render_chunk(chunk, event, energy)]
 
-    def _render_chunk(self, chunk: dict, event: FireEvent, energy: float,
-                      rng: np.random.Generator | None = None) -> list[np.ndarray]:
+    def _render_chunk(self, chunk: dict, event: FireEvent, energy: float, rng: np.random.Generator | None = None,
+                      radiance: np.ndarray | None = None) -> list[np.ndarray]:
         exposure = (event.exposure_us / 5000.0) * ISO_GAIN[event.iso] * self.exposure_scale * chunk["sensitivity"]
-        dn = self._develop(self._scene_radiance(chunk, event, energy) * exposure[:, None], chunk["gamma"], rng)
+        if radiance is None:
+            radiance = self._scene_radiance(chunk, event, energy)
+        dn = self._develop(radiance * exposure[:, None], chunk["gamma"], rng)
         offsets = chunk["offsets"]
         frames = []
         for k, n in enumerate(chunk["cameras"]):
@@ -333,7 +338,9 @@ class VirtualCameraArray:
         meta = {}
         for index in chunks:
             chunk = self._chunks[index]
-            for n, frame in zip(chunk["cameras"], self._render_chunk(chunk, event, energy, rng), strict=True):
+            radiance = self._flash_radiance(index, event, energy) if event.flash else None
+            for n, frame in zip(chunk["cameras"], self._render_chunk(chunk, event, energy, rng, radiance),
+                                strict=True):
                 cam = self.cameras[n]
                 if (event.sequence, cam.id) in faults["missing"]:
                     continue
@@ -348,6 +355,19 @@ class VirtualCameraArray:
                                 "flash_quantity": int(event.flash_quantity), "light": event.light,
                                 "flash": event.flash, "shape": list(frame.shape)}
         return meta
+
+    def _flash_radiance(self, index: int, event: FireEvent, energy: float) -> np.ndarray:
+        """A flash's scene radiance over render chunk ``index``: linear in the flash energy, so the
+        radiance at unit energy is kept per (chunk, light), in float32, up to RADIANCE_CACHE_BYTES,
+        and a measurement's four exposure loops over the same lights render the scene once."""
+        key = (index, event.light)
+        unit = self._unit_radiance.get(key)
+        if unit is None:
+            unit = self._scene_radiance(self._chunks[index], event, 1.0).astype(np.float32)
+            if self._cached_bytes + unit.nbytes <= RADIANCE_CACHE_BYTES:
+                self._unit_radiance[key] = unit
+                self._cached_bytes += unit.nbytes
+        return unit * energy
 
     async def on_trigger(self, event: FireEvent) -> None:
         """Called by the simulated controller at each trigger: render and spool every frame, then

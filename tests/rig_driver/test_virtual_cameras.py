@@ -72,3 +72,25 @@ def test_truth_has_every_camera_model():
         assert 0 < offset_mm < 10  # perturbed by millimetres
         assert {"fx", "fy", "cx", "cy", "k1", "k2", "response_gamma", "rotation_world_to_camera"} <= set(entry)
     assert truth["paint"] == "silver-metallic" and len(truth["lights_m"]) == 7
+
+
+def test_spooled_frames_of_a_repeated_light_match_a_fresh_render_at_any_flash_energy(tmp_path):
+    """The spool path keeps each light's radiance at unit energy (a measurement's four loops repeat
+    every light at another flash quantity); what it writes is what a fresh render gives, to 1 DN
+    (float32 rounding), and a misfire (energy 0) stays dark."""
+    array = VirtualCameraArray(cameras=5, frame_size=(48, 36), noise=False, spool=tmp_path)
+    chunks = list(range(len(array._chunks)))
+    none = {"missing": set(), "truncated": set()}
+    for sequence, (fq, energy) in enumerate([(FlashQuantity.FQ2, 1.0), (FlashQuantity.FQ1, 1 / 32),
+                                             (FlashQuantity.FQ0, 0.0)], start=1):
+        fire = FireEvent(sequence, 2, fq, 50, 5000, True, False, False, 0.0)
+        meta = array.spool_frames(fire, energy, chunks, none)
+        assert sorted(meta) == sorted(array.camera_ids)
+        fresh = array.render_all(fire, energy)
+        for cam, expected in zip(array.cameras, fresh, strict=True):
+            got = np.load(tmp_path / str(sequence) / f"{cam.id}.npy")
+            assert got.shape == expected.shape and got.dtype == np.uint16
+            assert np.abs(got.astype(int) - expected.astype(int)).max() <= 1
+        if energy == 0.0:
+            assert max(int(np.load(tmp_path / str(sequence) / f"{c}.npy").max()) for c in array.camera_ids) == 0
+    assert len(array._unit_radiance) == len(chunks)  # one light: rendered once per chunk
