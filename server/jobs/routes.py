@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Query
 
-from server.deps import MAX_ID, SessionDep, requires
+from server.deps import MAX_ID, Reader, SessionDep, requires
 from server.errors import error_responses
 from server.jobs import service
 from server.jobs.schemas import JobDetail, JobPage, JobPublic, JobState
@@ -35,8 +35,26 @@ def list_jobs(
 
 @router.get("/{job_id}", summary="A job with its payload, result, log and error",
             responses=error_responses(401, 403, 404), **READ)
-def get_job(job_id: JobId, session: SessionDep) -> JobDetail:
-    return JobDetail.from_row(service.get_job(session, job_id=job_id))
+def get_job(job_id: JobId, session: SessionDep, principal: Reader) -> JobDetail:
+    detail = JobDetail.from_row(service.get_job(session, job_id=job_id))
+    if "jobs:run" not in principal.scopes:  # tracebacks (code, paths) are for those who run jobs
+        detail = detail.model_copy(update={"log": without_tracebacks(detail.log)})
+    return detail
+
+
+def without_tracebacks(log: str) -> str:
+    """``log`` with each Python traceback replaced by one line (the exception's own line is kept)."""
+    out, inside = [], False
+    for line in log.splitlines(keepends=True):
+        if line.startswith("Traceback (most recent call last):"):
+            inside = True
+            out.append("(a traceback: shown to technicians and admins)\n")
+        elif inside and (line.startswith((" ", "\t")) or not line.strip()):
+            continue
+        else:
+            inside = False
+            out.append(line)
+    return "".join(out)
 
 
 @router.post("/{job_id}/retry", summary="Run a failed or cancelled job again (same row, attempts reset)",

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Path, Query, Response
 
 from server.auth import Principal
-from server.deps import MAX_ID, SessionDep, SettingsDep, guard, requires
+from server.deps import MAX_ID, Reader, SessionDep, SettingsDep, guard, requires
 from server.errors import ApiError, error_responses
 from server.jobs.schemas import JobPublic
 from server.measurements import service
@@ -41,8 +41,15 @@ def get_measurement(session: SessionDep, measurement_id: Annotated[int, Path(ge=
 MeasurementDep = Annotated[Measurement, Depends(get_measurement)]
 
 
-def _public(session, row: Measurement) -> MeasurementPublic:
-    return MeasurementPublic.from_row(row, service.operator_names(session, [row]).get(row.operator_id))
+def _public(session, row: Measurement, principal: Principal | None = None) -> MeasurementPublic:
+    return _for(principal, MeasurementPublic.from_row(row, service.operator_names(session, [row]).get(row.operator_id)))
+
+
+def _for(principal: Principal | None, public: MeasurementPublic) -> MeasurementPublic:
+    """The capture's path on the rig's machine is for those who run the rig (rig:control), not every reader."""
+    if principal is not None and "rig:control" not in principal.scopes:
+        return public.model_copy(update={"capture_path": None})
+    return public
 
 
 @router.post("", status_code=201, summary="Start a measurement on a rig",
@@ -62,6 +69,7 @@ def start_measurement(data: MeasurementCreate, session: SessionDep, settings: Se
 @router.get("", summary="List measurements, newest first", responses=error_responses(401, 403, 422), **READ)
 def list_measurements(
     session: SessionDep,
+    principal: Reader,
     state: Annotated[MeasurementState | None, Query(description="only measurements in this state")] = None,
     material_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
     rig_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
@@ -71,14 +79,14 @@ def list_measurements(
     rows, total = service.list_measurements(session, state=state, material_id=material_id, rig_id=rig_id,
                                             limit=limit, offset=offset)
     names = service.operator_names(session, rows)
-    return MeasurementPage(items=[MeasurementPublic.from_row(r, names.get(r.operator_id)) for r in rows],
-                           total=total, limit=limit, offset=offset)
+    return MeasurementPage(items=[_for(principal, MeasurementPublic.from_row(r, names.get(r.operator_id)))
+                                  for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{measurement_id}", summary="A measurement with its manifest and jobs",
             responses=error_responses(401, 403, 404), **READ)
-def get_measurement_route(measurement: MeasurementDep, session: SessionDep) -> MeasurementDetail:
-    base = _public(session, measurement)
+def get_measurement_route(measurement: MeasurementDep, session: SessionDep, principal: Reader) -> MeasurementDetail:
+    base = _public(session, measurement, principal)
     return MeasurementDetail(**base.model_dump(), manifest=measurement.manifest or {},
                              jobs=[JobPublic.from_row(j) for j in service.jobs_of(session,
                                                                                   measurement_id=measurement.id)])

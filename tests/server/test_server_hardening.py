@@ -8,6 +8,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
+from store import db
+from store.models import Job, Material, Measurement
 
 
 def test_a_nul_in_a_dashboard_path_is_a_400(api):
@@ -71,3 +73,32 @@ def test_options_lists_every_method_of_the_path_and_head_works_like_get(api, sam
     assert head.status_code == 200 and head.content == b""
     assert head.headers["content-length"] == "5" and head.headers["etag"] == f'"{artifact["sha256"]}"'
     assert api.client.options("/api/v1/no/such/route").status_code in (404, 405)
+
+
+def test_paths_and_tracebacks_are_for_those_who_run_the_rig_and_the_jobs(api, engine):
+    trace = ('Traceback (most recent call last):\n  File "/srv/paintlab/workers/stages.py", line 12, in run\n'
+             '    fit(bundle)\nValueError: the bundle has no valid pixels\n')
+    with db.session_scope(engine) as session:
+        material = Material(name="exposed")
+        session.add(material)
+        session.flush()
+        measurement = Measurement(material_id=material.id, state="failed", capture_path="/data/captures/m-1")
+        session.add(measurement)
+        session.flush()
+        job = Job(key="e" * 64, kind="fit", state="failed", measurement_id=measurement.id, payload={},
+                  error="ValueError: the bundle has no valid pixels",
+                  log=f"[10:00:00] started\n{trace}[10:00:05] failed: the bundle has no valid pixels\n")
+        session.add(job)
+        session.flush()
+        ids = measurement.id, job.id
+    for role, sees in (("viewer", False), ("designer", False), ("technician", True), ("admin", True)):
+        headers = api.headers(role)
+        listed = api.client.get("/api/v1/measurements", headers=headers).json()["items"][0]
+        detail = api.client.get(f"/api/v1/measurements/{ids[0]}", headers=headers).json()
+        assert (listed["capture_path"], detail["capture_path"]) == (("/data/captures/m-1",) * 2 if sees
+                                                                    else (None, None)), role
+        log = api.client.get(f"/api/v1/jobs/{ids[1]}", headers=headers).json()["log"]
+        assert ("/srv/paintlab" in log) is sees, role
+        assert "ValueError: the bundle has no valid pixels" in log and "failed: the bundle" in log
+        if not sees:
+            assert "(a traceback: shown to technicians and admins)" in log and "File " not in log
