@@ -19,7 +19,7 @@ from server import __version__, rig_monitor
 from server.artifacts.routes import router as artifacts_router
 from server.auth import SCOPES, KeyCache
 from server.calibrations.routes import router as calibrations_router
-from server.errors import install_handlers
+from server.errors import Incidents, install_handlers
 from server.events.routes import router as events_router
 from server.health import router as health_router
 from server.jobs.routes import router as jobs_router
@@ -94,6 +94,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
                                  re.compile(f"{API_PREFIX}/rigs/[^/]+/calibrations")),
                        large=(re.compile(f"{API_PREFIX}/materials/[^/]+/models"),), timeout_s=settings.body_timeout_s)
     app.add_middleware(SecurityHeaders, production=settings.environment == "production")
+    app.add_middleware(Incidents)  # outermost of ours: every error above is answered and logged once
 
     for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
                    calibrations_router, measurements_router, jobs_router, schedules_router, variants_router):

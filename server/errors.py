@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, JsonValue
 from sqlalchemy.exc import DataError, DBAPIError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 
 from store.blobs import BlobError, BlobHashMismatch, BlobStoreFull, BlobTooLarge
 
@@ -137,9 +138,45 @@ async def _blob_error(request: Request, error: BlobError) -> JSONResponse:
 
 
 async def _unexpected(request: Request, error: Exception) -> JSONResponse:
+    return _incident(request.method, request.url.path, error)
+
+
+def _incident(method: str, path: str, error: BaseException) -> JSONResponse:
     incident = secrets.token_hex(6)
-    log.error("incident %s: unhandled error in %s %s", incident, request.method, request.url.path, exc_info=error)
+    log.error("incident %s: unhandled error in %s %s", incident, method, path, exc_info=error)
     return error_json(500, "internal_error", f"internal server error (incident {incident} is in the server log)")
+
+
+class Incidents:
+    """Pure ASGI middleware, just inside Starlette's own error middleware: an unexpected error is
+    logged once (one line with its incident id, and its traceback), answered with the API's 500,
+    and not raised on (Starlette's middleware and uvicorn would each log the traceback again). A
+    client that went away mid-request is one INFO line, not a 500.
+    """
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def send_tracking(message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_tracking)
+        except ClientDisconnect:
+            log.info("%s %s: the client disconnected before the request ended", scope["method"], scope["path"])
+        except Exception as error:  # the last line of defence: everything else has its own handler
+            response = _incident(scope["method"], scope["path"], error)
+            if not started:
+                await response(scope, receive, send)
 
 
 def install_handlers(app: FastAPI) -> None:

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import logging
+import socket
+import time
 
+import live_server as live_servers
 import pytest
 from fastapi.testclient import TestClient
 
+from server.app import create_app
 from store import db
 from store.models import Job
 from workers.config import worker_settings
@@ -44,11 +48,34 @@ def test_an_unexpected_error_is_a_500_with_an_incident_id(api, caplog):
     def boom() -> dict:
         raise ZeroDivisionError("secret internals")
 
-    client = TestClient(app, raise_server_exceptions=False)
-    error = assert_error(client.get("/api/v1/boom"), 500, "internal_error")
+    client = TestClient(app)  # nothing is raised past the app: the error is answered and logged, once
+    with caplog.at_level(logging.INFO):
+        error = assert_error(client.get("/api/v1/boom"), 500, "internal_error")
     assert "secret internals" not in error["message"] and "incident" in error["message"]
     incident = error["message"].split("incident ")[1].split()[0]
-    assert any(incident in record.getMessage() for record in caplog.records)
+    tracebacks = [r for r in caplog.records if r.exc_info]
+    assert len(tracebacks) == 1 and incident in tracebacks[0].getMessage()
+
+
+def test_a_client_that_leaves_mid_upload_is_one_info_line_not_a_500(api, settings, engine, sample_materials,
+                                                                      caplog):
+    material = api.client.post("/api/v1/materials", json=sample_materials["red"], headers=api.as_admin()).json()
+    server = live_servers.start(create_app(settings, engine=engine))
+    try:
+        host, port = server.url.removeprefix("http://").split(":")
+        with caplog.at_level(logging.INFO), socket.create_connection((host, int(port))) as sock:
+            sock.sendall(f"POST /api/v1/materials/{material['id']}/artifacts?kind=other HTTP/1.1\r\nHost: t\r\n"
+                         f"Authorization: {api.as_admin()['Authorization']}\r\nContent-Length: 100000\r\n\r\n"
+                         .encode() + b"x" * 1000)
+            time.sleep(0.5)
+            sock.close()
+            deadline = time.monotonic() + 10
+            while not any("disconnected" in r.getMessage() for r in caplog.records):
+                assert time.monotonic() < deadline, [r.getMessage() for r in caplog.records]
+                time.sleep(0.05)
+    finally:
+        server.stop()
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR], [r.getMessage() for r in caplog.records]
 
 
 @pytest.fixture
