@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import math
-from typing import Annotated
+from typing import Annotated, Any
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, JsonValue, StringConstraints
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
 from server.deps import MAX_ID
@@ -41,24 +42,41 @@ Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
                 BeforeValidator(lambda v: v.strip().lower() if isinstance(v, str) else v)]
 
 
-def _finite(value: JsonValue, where: str = "") -> JsonValue:
-    """Reject NaN and infinities (JSON has no such numbers), NULs and lone surrogates anywhere in a JSON document."""
+def _finite(value: Any) -> Any:
+    """Reject NaN and infinities (JSON has no such numbers), NULs, lone surrogates and non-JSON values anywhere in
+    a JSON document, naming where. One pass of the C JSON encoder checks it all (a 5 MB model in ~50 ms, where
+    pydantic's JsonValue and a Python walk took seconds on the event loop); only a document that fails is walked
+    to name the place."""
+    try:
+        text = json.dumps(value, allow_nan=False, ensure_ascii=False, check_circular=False)
+        text.encode("utf-8")
+        if "\\u0000" not in text:
+            return value
+    except (ValueError, TypeError, UnicodeEncodeError, RecursionError):
+        pass
+    _walk(value, "")
+    return value  # the encoder's doubt was a false alarm (an escaped backslash before u0000)
+
+
+def _walk(value: Any, where: str) -> None:
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"non-finite number {value!r} at {where or 'top level'}; JSON numbers must be finite")
-    if isinstance(value, str) and (problem := _text_problem(value)):
-        raise ValueError(f"{problem} in the text at {where or 'top level'}")
-    if isinstance(value, dict):
+    if isinstance(value, str):
+        if problem := _text_problem(value):
+            raise ValueError(f"{problem} in the text at {where or 'top level'}")
+    elif isinstance(value, dict):
         for key, item in value.items():
-            if problem := _text_problem(key):
-                raise ValueError(f"{problem} in a key at {where or 'top level'}")
-            _finite(item, f"{where}.{key}" if where else str(key))
+            if not isinstance(key, str) or (problem := _text_problem(key)):
+                raise ValueError(f"{problem or 'a key that is not text'} in a key at {where or 'top level'}")
+            _walk(item, f"{where}.{key}" if where else key)
     elif isinstance(value, list):
         for index, item in enumerate(value):
-            _finite(item, f"{where}.{index}" if where else str(index))
-    return value
+            _walk(item, f"{where}.{index}" if where else str(index))
+    elif not (value is None or isinstance(value, bool | int | float)):
+        raise ValueError(f"a {type(value).__name__}, not a JSON value, at {where or 'top level'}")
 
 
-JsonObject = Annotated[dict[str, JsonValue], AfterValidator(_finite)]
+JsonObject = Annotated[dict[str, Any], AfterValidator(_finite)]
 EXAMPLE_SHA = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"
 
 
