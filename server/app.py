@@ -73,6 +73,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.openapi()  # built once at start (server.methods reads it), not on the first request's time
         async with rig_monitor.lifespan(app):
             yield
         app.state.engine.dispose()

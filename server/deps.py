@@ -8,6 +8,7 @@ whether an id exists) and is listed in the OpenAPI operation as ``x-required-sco
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 from collections.abc import Iterator
 from typing import Annotated
 
@@ -148,6 +149,28 @@ def utc_query(value: dt.datetime | None) -> dt.datetime | None:
         return (value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value).astimezone(dt.UTC)
     except OverflowError:
         raise ApiError(422, f"{value.isoformat()} is out of range in UTC", code="validation_error") from None
+
+
+def etag_matches(if_none_match: str, etag: str) -> bool:
+    """Whether an If-None-Match header names ``etag`` (weak comparison, as RFC 9110 says for GET)."""
+    tags = [t.strip() for t in if_none_match.split(",")]
+    return "*" in tags or any(t.removeprefix("W/") == etag for t in tags)
+
+
+def cached_json(model: BaseModel, if_none_match: str | None, *, immutable: bool) -> Response:
+    """``model`` with a strong ETag (a hash of its JSON) and its caching rule; 304 when the client's copy is it.
+
+    A fitted-model version never changes (``immutable``: cached for a year); anything else is
+    revalidated on each use (``no-cache``), cheaply, by the ETag. ``private``: the answers are
+    per credential.
+    """
+    body = model.model_dump_json()
+    etag = f'"{hashlib.sha256(body.encode()).hexdigest()[:32]}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=31536000, immutable" if immutable
+               else "private, no-cache"}
+    if if_none_match is not None and etag_matches(if_none_match, etag):
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type="application/json", headers=headers)
 
 
 def json_response(model: BaseModel, status_code: int = 200, headers: dict[str, str] | None = None) -> Response:

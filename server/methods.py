@@ -1,4 +1,5 @@
-"""HEAD and OPTIONS on every route, and a true ``Allow``: a pure ASGI middleware in front of the routes.
+"""HEAD and OPTIONS on every route, a true ``Allow``, and unknown query parameters refused: a pure ASGI
+middleware in front of the API's routes.
 
 FastAPI routes answer only the methods they declare, so ``HEAD`` on a download was 405,
 and ``OPTIONS`` was 405 with an ``Allow`` that named one route's methods where a path has
@@ -6,21 +7,42 @@ several (``GET`` and ``POST /api/v1/materials`` are two routes). Here:
 
 - ``HEAD`` runs the ``GET`` route and sends its status and headers without the body;
 - ``OPTIONS`` answers 204 with ``Allow``: every method of every route matching the path;
-- a 405's ``Allow`` is the same list.
+- a 405's ``Allow`` is the same list;
+- a query parameter that the route does not declare is a 422 naming it (``?manufacturor=x``
+  used to be ignored, and the client's typo silently returned everything).
 """
 
 from __future__ import annotations
 
 import re
+from urllib.parse import parse_qsl
+
+from server.errors import error_json
 
 
-def _path_table(app) -> list[tuple[re.Pattern, set[str]]]:
-    """(path pattern, methods) of every route in the OpenAPI schema: the API's own routes, however they nest."""
+def _path_table(app) -> list[tuple[re.Pattern, dict[str, set[str]]]]:
+    """(path pattern, {method: its query parameters}) of every route in the OpenAPI schema: the API's own
+    routes, however they nest."""
     table = []
     for template, operations in app.openapi().get("paths", {}).items():
         pattern = re.compile(re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)))
-        table.append((pattern, {method.upper() for method in operations if method.upper() in METHODS}))
+        table.append((pattern, {method.upper(): {p["name"] for p in operation.get("parameters", [])
+                                                 if p.get("in") == "query"}
+                                for method, operation in operations.items() if method.upper() in METHODS}))
     return table
+
+
+def unknown_query(table, path: str, method: str, query_string: bytes) -> list[str]:
+    """The query parameters of a request that its route does not declare (none where no route matches)."""
+    declared, matched = set(), False
+    for pattern, operations in table:
+        if method in operations and pattern.fullmatch(path):
+            matched = True
+            declared |= operations[method]
+    if not matched:
+        return []
+    names = dict.fromkeys(name for name, _ in parse_qsl(query_string.decode("latin-1"), keep_blank_values=True))
+    return [name for name in names if name not in declared]
 
 
 METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
@@ -29,9 +51,9 @@ METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
 def allowed_methods(table, path: str) -> list[str]:
     """The methods the routes offer at ``path`` (HEAD with GET; OPTIONS always), sorted; [] if none."""
     methods: set[str] = set()
-    for pattern, route_methods in table:
+    for pattern, operations in table:
         if pattern.fullmatch(path):
-            methods |= route_methods
+            methods |= set(operations)
     if not methods:
         return []
     if "GET" in methods:
@@ -62,6 +84,16 @@ class MethodHandling:
                             "headers": [(b"allow", ", ".join(allow).encode()), (b"content-length", b"0")]})
                 await send({"type": "http.response.body", "body": b""})
                 return
+        if self._table is None:
+            self._table = _path_table(self.api)
+        unknown = unknown_query(self._table, scope["path"], "GET" if method == "HEAD" else method,
+                                scope.get("query_string", b""))
+        if unknown:
+            response = error_json(422, "validation_error", f"unknown query parameter(s): {', '.join(unknown)}",
+                                  details=[{"field": f"query.{name}", "message": "not a parameter of this route",
+                                            "type": "extra_forbidden"} for name in unknown])
+            await response(scope, receive, send)
+            return
         if method == "HEAD":
             scope = {**scope, "method": "GET"}
 

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from server.artifacts import service
 from server.artifacts.schemas import ArtifactKind, ArtifactPublic
-from server.deps import MAX_ID, BlobsDep, MaterialDep, SessionDep, SettingsDep, Writer, requires
+from server.deps import MAX_ID, BlobsDep, MaterialDep, SessionDep, SettingsDep, Writer, etag_matches, requires
 from server.errors import ApiError, error_responses
 
 router = APIRouter(tags=["artifacts"])
@@ -90,11 +90,6 @@ def get_artifact(artifact_id: ArtifactId, session: SessionDep) -> ArtifactPublic
     return ArtifactPublic.from_row(service.get_artifact(session, artifact_id=artifact_id))
 
 
-def _etag_matches(if_none_match: str, etag: str) -> bool:
-    tags = [t.strip() for t in if_none_match.split(",")]
-    return "*" in tags or any(t.removeprefix("W/") == etag for t in tags)
-
-
 @router.get("/artifacts/{artifact_id}/content", summary="Download an artifact",
             description="ETag is the quoted SHA-256 of the content; If-None-Match with it answers 304.",
             response_class=FileResponse,
@@ -109,7 +104,7 @@ def download_artifact(artifact_id: ArtifactId, session: SessionDep, blobs: Blobs
     row = service.get_artifact(session, artifact_id=artifact_id)
     etag = f'"{row.sha256}"'
     headers = {"ETag": etag, "Cache-Control": "private, max-age=86400"}
-    if if_none_match is not None and _etag_matches(if_none_match, etag):
+    if if_none_match is not None and etag_matches(if_none_match, etag):
         return Response(status_code=304, headers=headers)
     path = blobs.path_for(row.sha256)
     if not path.is_file():

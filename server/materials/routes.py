@@ -5,11 +5,11 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query, Response
+from fastapi import APIRouter, Header, Path, Query, Response
 from pydantic import StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
-from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, json_response, requires, utc_query
+from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, cached_json, json_response, requires, utc_query
 from server.errors import error_responses
 from server.materials import service
 from server.materials.schemas import (
@@ -59,17 +59,24 @@ def list_materials(
                               offset=offset))
 
 
+CACHING = {304: {"description": "Not Modified: the client's copy (If-None-Match with the ETag) is current"}}
+IfNoneMatch = Annotated[str | None, Header(description="an ETag of this answer: 304 if it is still current")]
+
+
 @router.get("/{material_id}", summary="A material with its latest fitted model and version history",
-            responses=error_responses(401, 403, 404), response_model=MaterialDetail, **READ)
-def get_material(material: MaterialDep, session: SessionDep) -> Response:
+            description="ETag: a hash of the answer; `Cache-Control: private, no-cache` (revalidate with "
+                        "If-None-Match, 304 when unchanged).",
+            responses={**CACHING, **error_responses(401, 403, 404)}, response_model=MaterialDetail, **READ)
+def get_material(material: MaterialDep, session: SessionDep, if_none_match: IfNoneMatch = None) -> Response:
     versions = service.version_summaries(session, material_id=material.id)
     latest = (service.get_fitted_model(session, material_id=material.id, version=versions[-1].version)
               if versions else None)
     base = MaterialPublic.from_row(material, latest.version if latest else None)
-    return json_response(MaterialDetail(**base.model_dump(),
-                                latest_model=FittedModelPublic.from_row(latest) if latest else None,
-                                versions=versions,
-                                artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts]))
+    return cached_json(MaterialDetail(**base.model_dump(),
+                                      latest_model=FittedModelPublic.from_row(latest) if latest else None,
+                                      versions=versions,
+                                      artifacts=[ArtifactPublic.from_row(a) for a in material.artifacts]),
+                       if_none_match, immutable=False)
 
 
 @router.get("/{material_id}/models", summary="Every fitted-model version of a material, oldest first",
@@ -88,7 +95,11 @@ def add_model(material: MaterialDep, data: FittedModelCreate, session: SessionDe
 
 
 @router.get("/{material_id}/models/{version}", summary="One fitted-model version",
-            responses=error_responses(401, 403, 404), **READ)
+            description="A version never changes: a strong ETag and `Cache-Control: private, max-age=31536000, "
+                        "immutable`; If-None-Match answers 304.",
+            responses={**CACHING, **error_responses(401, 403, 404)}, response_model=FittedModelPublic, **READ)
 def get_model(material: MaterialDep, version: Annotated[int, Path(ge=1, le=MAX_ID)],
-              session: SessionDep) -> FittedModelPublic:
-    return FittedModelPublic.from_row(service.get_fitted_model(session, material_id=material.id, version=version))
+              session: SessionDep, if_none_match: IfNoneMatch = None) -> Response:
+    return cached_json(FittedModelPublic.from_row(service.get_fitted_model(session, material_id=material.id,
+                                                                            version=version)),
+                       if_none_match, immutable=True)

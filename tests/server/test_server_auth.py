@@ -17,8 +17,9 @@ from store.models import ApiKey, Job, Measurement, User
 PUBLIC = {("get", "/api/v1/health"), ("post", "/api/v1/login"), ("post", "/api/v1/logout")}
 RESPONSE_JSON = json.dumps({"format": "paintlab-response", "version": 1, "method": "debevec", "cameras": {
     "c000": {"camera": "c000", "method": "debevec", "saturation_dn": 4095, "noise_dn": 2.0, "inverse": [[0.0]]}}})
-# Routes that ask a rig daemon: the seeded rig's daemon is down, so a caller who passed auth gets this clear 503.
-ASKS_THE_RIG = {("get", "/api/v1/rigs/{rig_id}/status")}
+# Routes that ask a rig daemon (resume: of the seeded failed capture, from its journal): the seeded rig's daemon
+# is down, so a caller who passed auth gets this clear 503.
+ASKS_THE_RIG = {("get", "/api/v1/rigs/{rig_id}/status"), ("post", "/api/v1/measurements/{measurement_id}/resume")}
 
 
 @pytest.fixture
@@ -159,12 +160,12 @@ def test_checked_keys_are_trusted_for_the_cache_time_then_read_again(api, engine
     ``auth_cache_s``; an entry never outlives its key's expiry; a bad key is never cached."""
     now = [1000.0]
     cache = api.client.app.state.key_cache = auth.KeyCache(5.0, clock=lambda: now[0])
+    client, viewer = api.client, api.headers("viewer")
+    assert client.get("/api/v1/materials", headers=viewer).status_code == 200  # the app's first request: warm
     with db.session_scope(engine) as session:
         user = session.scalar(select(User).where(User.name == "designer-user"))
         _, short = auth.create_api_key(session, owner=user, name="short",
                                        expires_at=db.utcnow() + dt.timedelta(seconds=0.5))
-    client, viewer = api.client, api.headers("viewer")
-    assert client.get("/api/v1/materials", headers=viewer).status_code == 200
     assert client.get("/api/v1/materials", headers={"X-API-Key": short}).status_code == 200
     with db.session_scope(engine) as session:
         auth.revoke_api_key(session, prefix=api.keys["viewer"].split("_")[1])

@@ -102,3 +102,36 @@ def test_paths_and_tracebacks_are_for_those_who_run_the_rig_and_the_jobs(api, en
         assert "ValueError: the bundle has no valid pixels" in log and "failed: the bundle" in log
         if not sees:
             assert "(a traceback: shown to technicians and admins)" in log and "File " not in log
+
+
+def test_an_unknown_query_parameter_is_a_422_naming_it(api):
+    viewer = api.headers("viewer")
+    typo = api.client.get("/api/v1/materials?manufacturor=acme&limit=5", headers=viewer)
+    assert typo.status_code == 422, typo.text
+    error = typo.json()["error"]
+    assert "manufacturor" in error["message"] and error["details"][0]["field"] == "query.manufacturor"
+    assert api.client.get("/api/v1/materials?manufacturer=acme&limit=5", headers=viewer).status_code == 200
+    assert api.client.head("/api/v1/materials?bogus=1", headers=viewer).status_code == 422
+    assert api.client.get("/no/such/page?anything=1").status_code == 200  # the dashboard's, not the API's
+
+
+def test_materials_and_model_versions_have_etags_and_answer_304(api, sample_materials, fit_body):
+    viewer, admin = api.headers("viewer"), api.as_admin()
+    material = api.client.post("/api/v1/materials", json=sample_materials["silver"], headers=admin).json()
+    api.client.post(f"/api/v1/materials/{material['id']}/models", json=fit_body(), headers=admin)
+    version = api.client.get(f"/api/v1/materials/{material['id']}/models/1", headers=viewer)
+    assert version.status_code == 200 and version.json()["version"] == 1
+    assert version.headers["cache-control"] == "private, max-age=31536000, immutable"
+    etag = version.headers["etag"]
+    again = api.client.get(f"/api/v1/materials/{material['id']}/models/1", headers={**viewer, "If-None-Match": etag})
+    assert again.status_code == 304 and again.content == b"" and again.headers["etag"] == etag
+    first = api.client.get(f"/api/v1/materials/{material['id']}", headers=viewer)
+    assert first.headers["cache-control"] == "private, no-cache"
+    unchanged = api.client.get(f"/api/v1/materials/{material['id']}",
+                               headers={**viewer, "If-None-Match": first.headers["etag"]})
+    assert unchanged.status_code == 304
+    api.client.post(f"/api/v1/materials/{material['id']}/models", json=fit_body(kd=0.07), headers=admin)
+    changed = api.client.get(f"/api/v1/materials/{material['id']}",
+                             headers={**viewer, "If-None-Match": first.headers["etag"]})
+    assert changed.status_code == 200 and changed.json()["latest_model"]["version"] == 2
+    assert changed.headers["etag"] != first.headers["etag"]
