@@ -32,7 +32,7 @@ from server.rigs.routes import router as rigs_router
 from server.schedules.routes import router as schedules_router
 from server.throttle import LoginThrottle
 from server.variants.routes import router as variants_router
-from server.web import mount_dashboard
+from server.web import mount_dashboard, mount_docs
 from store.blobs import BlobStore
 from store.db import check_schema, make_engine, session_factory
 from store.settings import Settings, get_settings
@@ -79,7 +79,7 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
         app.state.engine.dispose()
 
     app = FastAPI(title="paintlab", version=__version__, description=DESCRIPTION, openapi_url="/openapi.json",
-                  docs_url="/docs", redoc_url=None, lifespan=lifespan)
+                  docs_url=None, redoc_url=None, lifespan=lifespan)
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessions = session_factory(engine)
@@ -100,5 +100,6 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
                    calibrations_router, measurements_router, jobs_router, schedules_router, variants_router):
         app.include_router(router, prefix=API_PREFIX)
+    mount_docs(app)  # Swagger UI at /docs, from the dashboard build's own copy
     mount_dashboard(app)  # last: the API routes above are matched first
     return app

@@ -164,15 +164,15 @@ async def _refuse(scope, send, status: int, message: str) -> None:
 
 
 # Security headers on every response. The dashboard's policy allows only its own origin
-# (inline style attributes are set by the pages' code); /docs, FastAPI's Swagger UI, loads
-# its script and style from a CDN and starts with an inline script.
+# (inline style attributes are set by the pages' code); /docs, Swagger UI, starts with an
+# inline script, and loads from a CDN where the dashboard build has no copy of it.
 DASHBOARD_CSP = ("default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
                  "img-src 'self' data: blob:; connect-src 'self'; object-src 'none'; base-uri 'self'; "
                  "form-action 'self'; frame-ancestors 'none'")
 DOCS_CSP = ("default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
             "style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
             "img-src 'self' data: https://fastapi.tiangolo.com; connect-src 'self'; object-src 'none'; "
-            "frame-ancestors 'none'")
+            "frame-ancestors 'none'")  # the CDN only where the build has no copy of Swagger UI (server/web.py)
 HSTS = "max-age=31536000; includeSubDomains"
 
 

@@ -17,6 +17,7 @@ import os
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import Request
@@ -67,6 +68,32 @@ def _file_in(dist: Path, path: str) -> Path | None:
     if not candidate.is_relative_to(dist) or not candidate.is_file():
         return None
     return candidate
+
+
+DOCS_ASSETS = ("swagger-ui-bundle.js", "swagger-ui.css", "favicon-32x32.png")
+
+
+def mount_docs(app: FastAPI, *, dist: Path | None = None) -> None:
+    """``/docs``, Swagger UI, from the build's own copy (``web/scripts/docs-assets.mjs``): a lab PC
+    without internet shows it too. Without a build, from the CDN FastAPI names by default."""
+    assets = (dist or dist_dir()).resolve() / "docs-assets"
+
+    async def docs(request: Request) -> HTMLResponse:
+        local = all((assets / name).is_file() for name in DOCS_ASSETS)
+        urls = ({"swagger_js_url": "/docs/assets/swagger-ui-bundle.js",
+                 "swagger_css_url": "/docs/assets/swagger-ui.css",
+                 "swagger_favicon_url": "/docs/assets/favicon-32x32.png"} if local else {})
+        return get_swagger_ui_html(openapi_url=app.openapi_url or "/openapi.json", title=f"{app.title} - API",
+                                   **urls)
+
+    async def asset(request: Request) -> FileResponse:
+        name = request.path_params["name"]
+        if name not in DOCS_ASSETS or not (assets / name).is_file():
+            raise ApiError(404, f"no documentation asset {name}")
+        return FileResponse(assets / name, headers={"Cache-Control": "public, max-age=86400"})
+
+    app.add_route("/docs", docs, methods=["GET"], include_in_schema=False)
+    app.add_route("/docs/assets/{name}", asset, methods=["GET"], include_in_schema=False)
 
 
 def mount_dashboard(app: FastAPI, *, dist: Path | None = None) -> None:

@@ -277,3 +277,22 @@ def test_jobs_page_lists_or_says_unavailable(page, server: Server, keys):
         assert "No job yet" in text or page.locator("#job-table").count() == 1
     else:
         assert "not available on this server" in text
+
+
+def test_api_docs_render_without_internet(page, server: Server):
+    """/docs on a lab PC without internet: Swagger UI comes from the build (web/scripts/docs-assets.mjs)."""
+    outside = []
+
+    def only_this_server(route):
+        if route.request.url.startswith(server.url):
+            route.continue_()
+        else:
+            outside.append(route.request.url)
+            route.abort()
+
+    page.route("**/*", only_this_server)
+    page.goto(f"{server.url}/docs")
+    page.wait_for_selector(".opblock", timeout=30_000)
+    assert page.locator(".opblock").count() > 20
+    assert "paintlab" in page.inner_text(".info")
+    assert outside == []
