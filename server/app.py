@@ -16,6 +16,7 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import SQLAlchemyError
 
 from server import __version__, rig_monitor
+from server.admin.routes import router as admin_router
 from server.artifacts.routes import router as artifacts_router
 from server.auth import SCOPES, KeyCache
 from server.calibrations.routes import router as calibrations_router
@@ -97,8 +98,9 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     app.add_middleware(SecurityHeaders, production=settings.environment == "production")
     app.add_middleware(Incidents)  # outermost of ours: every error above is answered and logged once
 
-    for router in (health_router, materials_router, artifacts_router, events_router, login_router, rigs_router,
-                   calibrations_router, measurements_router, jobs_router, schedules_router, variants_router):
+    for router in (admin_router, health_router, materials_router, artifacts_router, events_router, login_router,
+                   rigs_router, calibrations_router, measurements_router, jobs_router, schedules_router,
+                   variants_router):
         app.include_router(router, prefix=API_PREFIX)
     mount_docs(app)  # Swagger UI at /docs, from the dashboard build's own copy
     mount_dashboard(app)  # last: the API routes above are matched first

@@ -180,6 +180,14 @@ class KeyCache:
             self._entries[self._slot(key)] = (self.clock() + self.ttl_s, principal)
 
 
+    def forget(self, *, key_id: int | None = None, user_id: int | None = None) -> None:
+        """Drop the entries of a key (revoked) or of a user (changed, disabled) from this process's cache."""
+        with self._lock:
+            for slot, (_, principal) in list(self._entries.items()):
+                if principal.key_id == key_id or principal.user_id == user_id:
+                    self._entries.pop(slot, None)
+
+
 def revoke_api_key(session: Session, *, prefix: str) -> ApiKey:
     row = session.scalar(select(ApiKey).where(ApiKey.prefix == prefix))
     if row is None:
