@@ -20,6 +20,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from store.blobs import BlobError, BlobHashMismatch, BlobStoreFull, BlobTooLarge
+from store.errors import Conflict, Invalid, NotFound, StoreError
 
 log = logging.getLogger("paintlab.server")
 
@@ -82,6 +83,15 @@ async def _api_error(request: Request, error: ApiError) -> JSONResponse:
     return error_json(error.status, error.code, error.message, details=error.details, headers=error.headers)
 
 
+# The store's refusals (store/errors.py) as the statuses the API documents for them.
+STORE_STATUS: dict[type[StoreError], int] = {NotFound: 404, Invalid: 422, Conflict: 409}
+
+
+async def _store_error(request: Request, error: StoreError) -> JSONResponse:
+    status = next((code for kind, code in STORE_STATUS.items() if isinstance(error, kind)), 400)
+    return error_json(status, CODES[status], str(error))
+
+
 async def _http_error(request: Request, error: StarletteHTTPException) -> JSONResponse:
     if error.status_code == 404 and error.detail == "Not Found":
         message = f"no route {request.method} {request.url.path}; the API is under /api/v1 (see /openapi.json)"
@@ -142,6 +152,7 @@ async def _unexpected(request: Request, error: Exception) -> JSONResponse:
 
 def install_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ApiError, _api_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StoreError, _store_error)  # type: ignore[arg-type]
     app.add_exception_handler(StarletteHTTPException, _http_error)  # type: ignore[arg-type]
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
     for kind in (OperationalError, InterfaceError, PoolTimeoutError, DBAPIError):

@@ -25,6 +25,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
+from store.enums import ArtifactKind
+from store.fitted_models import FittedModelCreate, add_fitted_model
 from store.models import Artifact, Event, FittedModel, Job, Material, Measurement
 from workers import queue
 
@@ -245,9 +247,6 @@ def after_record(session: Session, job: Job) -> None:
 def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) -> dict:
     """Store the fit as the material's next FittedModel version (once per record job, however often
     it runs), with artifacts for the bundle, the fit JSON and the difference BTF; complete the measurement."""
-    from server.artifacts.schemas import ArtifactKind
-    from server.materials.schemas import FittedModelCreate
-    from server.materials.service import add_fitted_model
     from workers.files import blob_store, get_bytes
 
     material = session.get(Material, payload["material_id"])
@@ -277,7 +276,7 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
                                                          "fit_sha256": payload["fit_sha256"],
                                                          "difference_sha256": payload["difference_sha256"],
                                                          "measurement_id": payload.get("measurement_id")}})
-        existing = add_fitted_model(session, material=material, data=data, created_by=None)
+        existing = add_fitted_model(session, material_id=material.id, data=data, created_by=None)
     model = existing
     wanted = [(ArtifactKind.bundle, payload["bundle_sha256"], "application/x-tar", "bundle.tar", None),
               (ArtifactKind.fit_json, payload["fit_sha256"], "application/json", "fit.json", model.id),

@@ -25,11 +25,10 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
+from store.enums import FINAL_STATES
 from store.models import Job, Measurement
 from workers.events import job_event
 from workers.registry import get_kind
-
-FINAL_STATES = ("succeeded", "failed", "cancelled")
 
 
 class JobError(ValueError):

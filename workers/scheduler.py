@@ -29,17 +29,16 @@ from typing import Any
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.events.settings import EventSettings
-from server.schedules.cron import next_time
-from server.schedules.schemas import STAGE_NAMES, MaterialFilter
-from server.schedules.service import CHANNEL, fit_error, latest_model, select_materials
+from store.cron import next_time
 from store.db import utcnow
+from store.enums import FINAL_STATES
+from store.event_settings import EventSettings
 from store.events import prune_events, publish
 from store.models import FittedModel, Job, Schedule, ScheduleRun
+from store.schedules import CHANNEL, STAGE_NAMES, MaterialFilter, fit_error, latest_model, select_materials
 
 log = logging.getLogger("paintlab.scheduler")
 
-FINAL_STATES = ("succeeded", "failed", "cancelled")
 DEFAULT_WAIT_S = 24 * 3600.0
 PRUNE_EVERY_S = 3600.0
 STALL_S = 30.0  # a chain whose jobs all ended this long ago without its final kind has stopped

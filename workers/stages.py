@@ -58,8 +58,7 @@ def calibrate(context) -> dict:
     (and stored as the rig's next calibration versions)."""
     from carpaint import geometric, radiometric
     from carpaint.raw_capture import RawCapture
-    from server.calibrations.schemas import CalibrationKind
-    from server.calibrations.service import add_calibration, in_force
+    from store.calibrations import CalibrationKind, add_calibration, in_force
     from store.db import utcnow
     from store.models import Measurement, Rig
     from workers.files import blob_store

@@ -3,24 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
-from enum import StrEnum
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from store.enums import ArtifactKind
 from store.models import Artifact
-
-
-class ArtifactKind(StrEnum):
-    """What an artifact is. New kinds are added here (and nowhere else)."""
-
-    bundle = "bundle"  # a rectified BTF bundle, as a tar
-    fit_json = "fit-json"  # FIT.json of paintlab fit
-    exr = "exr"
-    capture_manifest = "capture-manifest"
-    quality_report = "quality-report"
-    compressed_btf = "compressed-btf"
-    render = "render"
-    other = "other"
 
 
 class ArtifactPublic(BaseModel):

@@ -29,7 +29,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from server.events.settings import EventSettings
+from store.event_settings import EventSettings
 from store.events import EventRecord, events_after, last_event_id, matcher
 from store.models import Event
 

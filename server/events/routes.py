@@ -23,7 +23,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 from server.deps import SessionDep, guard
 from server.errors import ApiError, error_responses
 from server.events.hub import EventHub, HubClosed
-from server.events.settings import EventSettings
+from store.event_settings import EventSettings
 from store.events import EventError, EventRecord, events_after, parse_channels
 
 REPLAY_CHUNK = 500

@@ -13,13 +13,13 @@ from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, json_response, 
 from server.errors import error_responses
 from server.materials import service
 from server.materials.schemas import (
-    FittedModelCreate,
     FittedModelPublic,
     MaterialCreate,
     MaterialDetail,
     MaterialPage,
     MaterialPublic,
 )
+from store.fitted_models import FittedModelCreate
 
 router = APIRouter(prefix="/materials", tags=["materials"])
 
@@ -82,7 +82,7 @@ def list_models(material: MaterialDep, session: SessionDep) -> list[FittedModelP
              responses=error_responses(401, 403, 404, 409, 422), **WRITE)
 def add_model(material: MaterialDep, data: FittedModelCreate, session: SessionDep, principal: Writer,
               response: Response) -> FittedModelPublic:
-    row = service.add_fitted_model(session, material=material, data=data, created_by=principal.user_id)
+    row = service.add_fitted_model(session, material_id=material.id, data=data, created_by=principal.user_id)
     response.headers["Location"] = f"/api/v1/materials/{material.id}/models/{row.version}"
     return FittedModelPublic.from_row(row)
 

@@ -3,49 +3,13 @@
 from __future__ import annotations
 
 import datetime as dt
-import math
-from typing import Annotated
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, JsonValue, StringConstraints
+from pydantic import BaseModel, ConfigDict, Field
 
 from server.artifacts.schemas import ArtifactPublic
+from store.fitted_models import FittedModelBase, ProvenanceCreate
 from store.models import FittedModel, Material
-
-
-def _no_nul(value: str) -> str:
-    if "\x00" in value:
-        raise ValueError("text must not contain NUL characters")
-    return value
-
-
-Sha256 = Annotated[str, StringConstraints(pattern=r"^[0-9a-f]{64}$")]
-# The pattern says in the OpenAPI schema what the validator enforces (with its own, clearer message).
-Text = Annotated[str, AfterValidator(_no_nul), Field(json_schema_extra={"pattern": "^[^\\u0000]*$"})]
-# A tag is kept stripped and lower-case. The constraints come before the normalising validator (after it,
-# pydantic leaves the pattern out of the OpenAPI schema); they check the normalised value, and the
-# pattern, any case and spaced, describes what is accepted.
-Tag = Annotated[str, StringConstraints(min_length=1, max_length=64,
-                                       pattern=r"^\s*[A-Za-z0-9][A-Za-z0-9 ._:/+-]*\s*$"),
-                BeforeValidator(lambda v: v.strip().lower() if isinstance(v, str) else v)]
-
-
-def _finite(value: JsonValue, where: str = "") -> JsonValue:
-    """Reject NaN and infinities (JSON has no such numbers) and NUL characters anywhere in a JSON document."""
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"non-finite number {value!r} at {where or 'top level'}; JSON numbers must be finite")
-    if isinstance(value, str) and "\x00" in value:
-        raise ValueError(f"NUL character in the text at {where or 'top level'}")
-    if isinstance(value, dict):
-        for key, item in value.items():
-            _finite(item, f"{where}.{key}" if where else str(key))
-    elif isinstance(value, list):
-        for index, item in enumerate(value):
-            _finite(item, f"{where}.{index}" if where else str(index))
-    return value
-
-
-JsonObject = Annotated[dict[str, JsonValue], AfterValidator(_finite)]
-EXAMPLE_SHA = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"
+from store.types import Sha256, Tag, Text
 
 
 class MaterialBase(BaseModel):
@@ -86,44 +50,9 @@ class MaterialPage(BaseModel):
     offset: int
 
 
-class InputRef(BaseModel):
-    """One input of a fit: a bundle, a calibration, a capture; by content hash."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    role: Text = Field(min_length=1, max_length=64, description="what the input is to the fit, e.g. bundle")
-    sha256: Sha256
-    artifact_id: int | None = Field(default=None, description="the artifact holding it, when it is stored here")
-
-
-class ProvenanceCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    inputs: list[InputRef] = Field(default_factory=list, max_length=1000)
-    options: JsonObject = Field(default_factory=dict, description="the fit's settings")
-    producer: Text | None = Field(default=None, max_length=200, description="program and version that fitted")
-
-
 class Provenance(ProvenanceCreate):
     parameters_sha256: Sha256 = Field(description="SHA-256 of the parameters as canonical JSON (server-computed)")
     inputs_sha256: Sha256 = Field(description="SHA-256 of the sorted (role, sha256) inputs (server-computed)")
-
-
-class FittedModelBase(BaseModel):
-    parameters: JsonObject = Field(description="the fitted model, as paintlab fit writes it")
-    diagnostics: JsonObject = Field(default_factory=dict, description="fit error, residuals, quality")
-    pipeline_version: Text = Field(min_length=1, max_length=64, description="version of the pipeline that fitted")
-
-
-class FittedModelCreate(FittedModelBase):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "parameters": {"kd": [0.05, 0.05, 0.06], "lobes": [{"ks": 0.4, "m": 0.3, "f0": 0.9}]},
-        "diagnostics": {"relative_rms": 0.031, "lobes": 1},
-        "pipeline_version": "0.1.0",
-        "provenance": {"inputs": [{"role": "bundle", "sha256": EXAMPLE_SHA}], "options": {"method": "sr1"},
-                       "producer": "paintlab fit 0.1.0"}}]})
-
-    provenance: ProvenanceCreate = Field(default_factory=ProvenanceCreate)
 
 
 class FittedModelPublic(FittedModelBase):

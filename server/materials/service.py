@@ -3,23 +3,17 @@
 from __future__ import annotations
 
 import datetime as dt
-import hashlib
-import json
 from collections.abc import Sequence
 
 from sqlalchemy import Select, exists, func, or_, select
 from sqlalchemy.orm import Session
 
 from server.errors import ApiError
-from server.materials.schemas import FittedModelCreate, FittedModelSummary, MaterialCreate
-from store.db import NoFreeVersion, insert_next_version
-from store.models import Artifact, FittedModel, Material, MaterialTag
+from server.materials.schemas import FittedModelSummary, MaterialCreate
+from store.fitted_models import add_fitted_model, canonical_sha256, latest_version
+from store.models import FittedModel, Material, MaterialTag
 
-
-def canonical_sha256(value: object) -> str:
-    """SHA-256 of ``value`` as canonical JSON (sorted keys, no spaces, no NaN): the provenance hashes."""
-    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-    return hashlib.sha256(text.encode()).hexdigest()
+__all__ = ["add_fitted_model", "canonical_sha256", "latest_version"]  # the store's, used through this module too
 
 
 def create_material(session: Session, *, data: MaterialCreate, created_by: int | None) -> Material:
@@ -76,10 +70,6 @@ def search_materials(session: Session, *, q: str | None = None, tags: Sequence[s
     return rows, total
 
 
-def latest_version(session: Session, *, material_id: int) -> int | None:
-    return session.scalar(select(func.max(FittedModel.version)).where(FittedModel.material_id == material_id))
-
-
 def list_fitted_models(session: Session, *, material_id: int) -> list[FittedModel]:
     return list(session.scalars(select(FittedModel).where(FittedModel.material_id == material_id)
                                 .order_by(FittedModel.version)))
@@ -106,34 +96,3 @@ def get_fitted_model(session: Session, *, material_id: int, version: int) -> Fit
     return row
 
 
-def _check_inputs(session: Session, *, material: Material, data: FittedModelCreate) -> None:
-    for index, ref in enumerate(data.provenance.inputs):
-        if ref.artifact_id is None:
-            continue
-        artifact = session.get(Artifact, ref.artifact_id)
-        if artifact is None or artifact.material_id != material.id:
-            raise ApiError(422, f"provenance.inputs.{index}: material {material.id} has no artifact "
-                                f"{ref.artifact_id}", code="validation_error")
-        if artifact.sha256 != ref.sha256:
-            raise ApiError(422, f"provenance.inputs.{index}: artifact {ref.artifact_id} has sha256 "
-                                f"{artifact.sha256}, not {ref.sha256}", code="validation_error")
-
-
-def add_fitted_model(session: Session, *, material: Material, data: FittedModelCreate,
-                     created_by: int | None) -> FittedModel:
-    """Store a fit as the material's next version (1 for the first). Earlier versions are untouched."""
-    _check_inputs(session, material=material, data=data)
-    provenance = data.provenance.model_dump(mode="json")
-    parameters_sha256 = canonical_sha256(data.parameters)
-    inputs_sha256 = canonical_sha256(sorted([ref.role, ref.sha256] for ref in data.provenance.inputs))
-    material_id = material.id
-    try:
-        return insert_next_version(
-            session, lambda: latest_version(session, material_id=material_id),
-            lambda version: FittedModel(material_id=material_id, version=version, parameters=data.parameters,
-                                        diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
-                                        provenance=provenance, parameters_sha256=parameters_sha256,
-                                        inputs_sha256=inputs_sha256, created_by=created_by))
-    except NoFreeVersion:
-        raise ApiError(409, f"could not allocate the next version of material {material_id}: too many concurrent "
-                            f"writers; try again") from None

@@ -6,8 +6,8 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
-from server.materials.schemas import Text
 from store.models import Rig
+from store.types import Text
 
 HOST_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9.\-:]*$"  # a host name, IPv4 or IPv6 address; no scheme, no port
 

@@ -5,16 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any
 
-from packaging.version import InvalidVersion, Version
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, WithJsonSchema
 
-from server.materials.schemas import Tag, Text
-from server.schedules.cron import CronError, validate_cron
+from store.cron import CronError, validate_cron
 from store.models import Schedule, ScheduleRun
-
-# The stages a schedule can re-run; workers/scheduler.py has one entry per name (STAGES).
-STAGE_NAMES = ("fit",)
-MAX_ID = 2**31 - 1
+from store.schedules import STAGE_NAMES, MaterialFilter
+from store.types import Text
 
 
 def _cron(value: str) -> str:
@@ -30,14 +26,6 @@ def _stage(value: str) -> str:
     return value
 
 
-def _pep440(value: str) -> str:
-    try:
-        Version(value)
-    except InvalidVersion:
-        raise ValueError(f"{value!r} is not a version number (PEP 440, e.g. 0.2.0)") from None
-    return value
-
-
 # The syntax, in the OpenAPI schema only: validation (croniter: syntax, ranges, that it ever fires) gives
 # messages that say what is wrong, where a pattern mismatch would not.
 _FIELD = r"(\*|\d{1,2}|[A-Za-z]{3})(-(\d{1,2}|[A-Za-z]{3}))?(/\d{1,2})?"
@@ -46,29 +34,6 @@ CRON_PATTERN = rf"^\s*(@[A-Za-z]+|{_LIST}(\s+{_LIST}){{4}})\s*$"
 Cron = Annotated[str, StringConstraints(min_length=1, max_length=100), AfterValidator(_cron),
                  WithJsonSchema({"type": "string", "minLength": 1, "maxLength": 100, "pattern": CRON_PATTERN})]
 Stage = Annotated[str, StringConstraints(min_length=1, max_length=32), AfterValidator(_stage)]
-PipelineVersion = Annotated[str, StringConstraints(min_length=1, max_length=64), AfterValidator(_pep440)]
-
-
-class MaterialFilter(BaseModel):
-    """Which materials a run re-processes: all of the given conditions hold (an empty filter: every material)."""
-
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"pipeline_version_below": "0.2.0"}, {"tags": ["metallic"], "paint_code": "LY7W"}]})
-
-    material_ids: list[Annotated[int, Field(ge=1, le=MAX_ID)]] | None = Field(
-        default=None, max_length=10000, description="only these materials")
-    tags: list[Tag] = Field(default_factory=list, max_length=20, description="has every one of these tags")
-    paint_code: Text | None = Field(default=None, min_length=1, max_length=64, description="exact, any case")
-    manufacturer: Text | None = Field(default=None, min_length=1, max_length=200, description="exact, any case")
-    q: Text | None = Field(default=None, min_length=1, max_length=200, description="text in the name or notes")
-    pipeline_version_below: PipelineVersion | None = Field(
-        default=None, description="the latest fitted model was made by an older pipeline (PEP 440 order); "
-                                  "materials without a model match too")
-    fit_error_above: float | None = Field(default=None, ge=0, le=1e6,
-                                          description="the latest model's fit error is above this")
-
-    def as_json(self) -> dict[str, Any]:
-        return self.model_dump(mode="json", exclude_defaults=True)
 
 
 class ScheduleBase(BaseModel):

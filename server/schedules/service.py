@@ -9,22 +9,21 @@ disabled); the scheduler process (``workers/scheduler.py``) claims a due schedul
 from __future__ import annotations
 
 import datetime as dt
-import math
-from typing import Any
 
-from packaging.version import InvalidVersion, Version
-from sqlalchemy import exists, func, or_, select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.errors import ApiError
-from server.schedules.cron import next_time
-from server.schedules.schemas import MaterialFilter, ScheduleCreate, ScheduleUpdate
+from server.schedules.schemas import ScheduleCreate, ScheduleUpdate
+from store.cron import next_time
 from store.db import utcnow
 from store.events import publish
-from store.models import FittedModel, Material, MaterialTag, Schedule, ScheduleRun
+from store.models import Schedule, ScheduleRun
+from store.schedules import CHANNEL, fit_error, latest_model, select_materials
 
-CHANNEL = "schedules"
+__all__ = ["fit_error", "latest_model", "select_materials"]  # the store's, used through this module too
+
 
 
 def _next_run(cron: str, enabled: bool, now: dt.datetime | None) -> dt.datetime | None:
@@ -104,72 +103,3 @@ def queue_run(session: Session, *, schedule: Schedule) -> ScheduleRun:
     publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": "queued"})
     session.commit()
     return run
-
-
-# ------------------------------------------------------------------ which materials a run re-processes
-
-
-def fit_error(model: FittedModel | None) -> float | None:
-    """The fit error a model reports (relative, the paper's eq. 7 normalised), if it reports one.
-
-    Read from ``diagnostics``: ``fit_error``, else ``relative_rms``, else the error of the
-    chosen lobe count in ``lobe_errors`` (as ``paintlab fit`` writes it).
-    """
-    if model is None:
-        return None
-    for source in (model.diagnostics or {}, model.parameters or {}):
-        for key in ("fit_error", "relative_rms"):
-            value = source.get(key)
-            if isinstance(value, int | float) and math.isfinite(value):
-                return float(value)
-        errors, count = source.get("lobe_errors"), source.get("lobe_count")
-        if isinstance(errors, dict) and count is not None:
-            value = errors.get(str(count))
-            if isinstance(value, int | float) and math.isfinite(value):
-                return float(value)
-    return None
-
-
-def _older(pipeline_version: str, below: str) -> bool:
-    try:
-        return Version(pipeline_version) < Version(below)
-    except InvalidVersion:
-        return pipeline_version < below
-
-
-def latest_model(session: Session, *, material_id: int) -> FittedModel | None:
-    return session.scalar(select(FittedModel).where(FittedModel.material_id == material_id)
-                          .order_by(FittedModel.version.desc()).limit(1))
-
-
-def select_materials(session: Session, *, filter: MaterialFilter | dict[str, Any]) -> list[Material]:
-    """The materials matching every condition of ``filter``, oldest first."""
-    spec = filter if isinstance(filter, MaterialFilter) else MaterialFilter.model_validate(filter)
-    query = select(Material).order_by(Material.id)
-    if spec.material_ids is not None:
-        query = query.where(Material.id.in_(spec.material_ids))
-    for tag in dict.fromkeys(spec.tags):
-        query = query.where(exists().where(MaterialTag.material_id == Material.id, MaterialTag.tag == tag))
-    if spec.paint_code:
-        query = query.where(func.lower(Material.paint_code) == spec.paint_code.lower())
-    if spec.manufacturer:
-        query = query.where(func.lower(Material.manufacturer) == spec.manufacturer.lower())
-    if spec.q:
-        needle = spec.q.lower()
-        query = query.where(or_(func.lower(Material.name).contains(needle, autoescape=True),
-                                func.lower(Material.notes).contains(needle, autoescape=True)))
-    materials = list(session.scalars(query))
-    if spec.pipeline_version_below is None and spec.fit_error_above is None:
-        return materials
-    selected = []
-    for material in materials:
-        model = latest_model(session, material_id=material.id)
-        if spec.pipeline_version_below is not None and model is not None \
-                and not _older(model.pipeline_version, spec.pipeline_version_below):
-            continue
-        if spec.fit_error_above is not None:
-            error = fit_error(model)
-            if error is None or error <= spec.fit_error_above:
-                continue
-        selected.append(material)
-    return selected

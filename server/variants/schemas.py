@@ -18,8 +18,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from carpaint import colour_table
-from server.materials.schemas import Text
 from store.models import Variant
+from store.types import Text
 
 HALF_PI = math.pi / 2
 MAX_NODES = 256  # half-diff grid nodes per axis

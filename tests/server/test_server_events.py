@@ -24,8 +24,8 @@ from sqlalchemy import func, select, update
 from paintlab.net import free_port
 from server import auth
 from server.app import create_app
-from server.events.settings import EventSettings
 from store import db
+from store.event_settings import EventSettings
 from store.events import EventError, parse_channels, prune_events, publish
 from store.models import Event
 

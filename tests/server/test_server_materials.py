@@ -165,7 +165,7 @@ def test_unknown_material_or_version_is_a_json_404(api, three):
 
 
 def test_a_lost_race_for_the_next_version_takes_the_one_after(api, three, fit_body, monkeypatch):
-    from server.materials import service
+    from store import fitted_models as service
 
     material = f"{URL}/{three['silver']}"
     headers = api.headers("technician")

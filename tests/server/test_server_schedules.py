@@ -424,7 +424,7 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
 
 
 def test_the_scheduler_prunes_old_events(api, engine):
-    from server.events.settings import EventSettings
+    from store.event_settings import EventSettings
     from store.events import publish
 
     with db.session_scope(engine) as session:

@@ -164,8 +164,7 @@ def test_a_failing_view_fails_the_measurement_and_is_retried_alone(rq_env, sessi
                                                                                          "exposure-series")))
     blobs = BlobStore(Path(env["PAINTLAB_DATA_DIR"]) / "blobs")
     with sessions() as session:
-        from server.calibrations.schemas import CalibrationKind
-        from server.calibrations.service import add_calibration
+        from store.calibrations import CalibrationKind, add_calibration
         from store.db import utcnow
 
         rig = session.get(Rig, rig_id)

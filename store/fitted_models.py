@@ -1,0 +1,99 @@
+"""Fitted-model versions: what a fit record holds, its provenance hashes, and the next version of a material.
+
+Both the API (``POST /materials/{id}/models``) and the pipeline's record stage store a fit
+through :func:`add_fitted_model`; earlier versions are never changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from store.db import NoFreeVersion, insert_next_version
+from store.errors import Conflict, Invalid
+from store.models import Artifact, FittedModel
+from store.types import EXAMPLE_SHA, JsonObject, Sha256, Text
+
+
+class InputRef(BaseModel):
+    """One input of a fit: a bundle, a calibration, a capture; by content hash."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    role: Text = Field(min_length=1, max_length=64, description="what the input is to the fit, e.g. bundle")
+    sha256: Sha256
+    artifact_id: int | None = Field(default=None, description="the artifact holding it, when it is stored here")
+
+
+class ProvenanceCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    inputs: list[InputRef] = Field(default_factory=list, max_length=1000)
+    options: JsonObject = Field(default_factory=dict, description="the fit's settings")
+    producer: Text | None = Field(default=None, max_length=200, description="program and version that fitted")
+
+
+class FittedModelBase(BaseModel):
+    parameters: JsonObject = Field(description="the fitted model, as paintlab fit writes it")
+    diagnostics: JsonObject = Field(default_factory=dict, description="fit error, residuals, quality")
+    pipeline_version: Text = Field(min_length=1, max_length=64, description="version of the pipeline that fitted")
+
+
+class FittedModelCreate(FittedModelBase):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "parameters": {"kd": [0.05, 0.05, 0.06], "lobes": [{"ks": 0.4, "m": 0.3, "f0": 0.9}]},
+        "diagnostics": {"relative_rms": 0.031, "lobes": 1},
+        "pipeline_version": "0.1.0",
+        "provenance": {"inputs": [{"role": "bundle", "sha256": EXAMPLE_SHA}], "options": {"method": "sr1"},
+                       "producer": "paintlab fit 0.1.0"}}]})
+
+    provenance: ProvenanceCreate = Field(default_factory=ProvenanceCreate)
+
+
+def canonical_sha256(value: object) -> str:
+    """SHA-256 of ``value`` as canonical JSON (sorted keys, no spaces, no NaN): the provenance hashes."""
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def latest_version(session: Session, *, material_id: int) -> int | None:
+    return session.scalar(select(func.max(FittedModel.version)).where(FittedModel.material_id == material_id))
+
+
+def check_inputs(session: Session, *, material_id: int, data: FittedModelCreate) -> None:
+    """Every input that names an artifact names one of this material with that hash; else :class:`Invalid`."""
+    for index, ref in enumerate(data.provenance.inputs):
+        if ref.artifact_id is None:
+            continue
+        artifact = session.get(Artifact, ref.artifact_id)
+        if artifact is None or artifact.material_id != material_id:
+            raise Invalid(f"provenance.inputs.{index}: material {material_id} has no artifact {ref.artifact_id}")
+        if artifact.sha256 != ref.sha256:
+            raise Invalid(f"provenance.inputs.{index}: artifact {ref.artifact_id} has sha256 "
+                          f"{artifact.sha256}, not {ref.sha256}")
+
+
+def add_fitted_model(session: Session, *, material_id: int, data: FittedModelCreate,
+                     created_by: int | None) -> FittedModel:
+    """Store a fit as the material's next version (1 for the first). Earlier versions are untouched.
+
+    :class:`Invalid` for an input that names a wrong artifact, :class:`Conflict` when every
+    try at the next version lost a race with another writer."""
+    check_inputs(session, material_id=material_id, data=data)
+    provenance = data.provenance.model_dump(mode="json")
+    parameters_sha256 = canonical_sha256(data.parameters)
+    inputs_sha256 = canonical_sha256(sorted([ref.role, ref.sha256] for ref in data.provenance.inputs))
+    try:
+        return insert_next_version(
+            session, lambda: latest_version(session, material_id=material_id),
+            lambda version: FittedModel(material_id=material_id, version=version, parameters=data.parameters,
+                                        diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
+                                        provenance=provenance, parameters_sha256=parameters_sha256,
+                                        inputs_sha256=inputs_sha256, created_by=created_by))
+    except NoFreeVersion:
+        raise Conflict(f"could not allocate the next version of material {material_id}: too many concurrent "
+                       f"writers; try again") from None
