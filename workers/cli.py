@@ -38,7 +38,7 @@ def _worker(args) -> int:
     if queue.backend == "rq":
         from redis.exceptions import RedisError
 
-        from workers.rq_backend import connection
+        from workers.queue.rq import connection
 
         try:
             connection(queue.redis_url).ping()

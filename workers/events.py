@@ -1,4 +1,4 @@
-"""Job events for the live stream: one :class:`store.models.Event` row per change, on the
+"""Job events for the live stream: one event per change (:func:`store.events.publish`), on the
 ``jobs`` channel and, for a job of a measurement, on ``measurement:<id>``.
 
 The rows are added to the caller's session; they are committed with the change they report.
@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from store.models import Event, Job
+from store.events import publish
+from store.models import Job
 
 
 def job_event(session: Session, job: Job, *, message: str | None = None, state: str | None = None,
@@ -20,4 +21,4 @@ def job_event(session: Session, job: Job, *, message: str | None = None, state: 
         data["measurement_id"] = job.measurement_id
     channels = ["jobs"] + ([f"measurement:{job.measurement_id}"] if job.measurement_id is not None else [])
     for channel in channels:
-        session.add(Event(channel=channel, type="job", data=data))
+        publish(session, channel, "job", data)

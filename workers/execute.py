@@ -24,6 +24,7 @@ from store.models import Job
 from workers.config import worker_settings
 from workers.context import Heartbeat, JobContext, JobLost
 from workers.events import job_event
+from workers.queue.backends import enqueue
 from workers.registry import get_kind
 
 log = logging.getLogger("paintlab.workers")
@@ -168,6 +169,4 @@ def _requeue_own(sessions, context: JobContext, why: str) -> None:
             job = session.get(Job, context.job_id)
             job_event(session, job, message=why)
             session.commit()
-            from workers.backends import enqueue
-
             enqueue(job)

@@ -3,7 +3,8 @@ extract and fit (with the colour table) -> difference BTF -> record.
 
 Entry points (called by the API and by scheduled reprocessing):
 
-- :func:`submit_measurement`: when a capture completes; returns the first job (``pipeline.calibrate``).
+- :func:`submit_measurement` (:mod:`workers.queue.measurements`): when a capture completes; returns the first
+  job (``pipeline.calibrate``).
 - :func:`refit`: re-run the fit stage on a material's latest bundle; a new FittedModel version.
 
 Each stage is a job kind (:mod:`workers.stages`); the ``after`` hooks here submit the next
@@ -27,51 +28,20 @@ from sqlalchemy.orm import Session
 from store.db import utcnow
 from store.enums import ArtifactKind
 from store.fitted_models import FittedModelCreate, add_fitted_model
-from store.models import Artifact, Event, FittedModel, Job, Material, Measurement
+from store.measurements import set_state
+from store.models import Artifact, FittedModel, Job, Material, Measurement
 from workers import queue
+from workers.queue.measurements import DEFAULT_RESOLUTION, PIPELINE_VERSION, submit_measurement
+
+__all__ = ["DEFAULT_RESOLUTION", "PIPELINE_VERSION", "submit_measurement"]  # the queue's, named here too
 
 log = logging.getLogger("paintlab.workers")
 
-PIPELINE_VERSION = "1"  # bump when a stage's output for the same inputs changes
-# Texels per side when the plan names none. Rectify no finer than the cameras resolve: at
-# the simulated dome's 160 x 120 frames a 64 x 64 grid put every highlight within a texel
-# or two of the invalid border, and extraction then found no usable gloss sample.
-DEFAULT_RESOLUTION = (32, 32)
 PROGRESS = {"pipeline.calibrate": 0.05, "pipeline.prepare": 0.15, "pipeline.view": 0.2, "pipeline.bundle": 0.7,
             "pipeline.fit": 0.75, "pipeline.difference": 0.9, "pipeline.record": 0.97}
 
 
 # --------------------------------------------------------------------------- entry points
-def _plan_resolution(plan: dict) -> tuple[int, int] | None:
-    value = plan.get("resolution")
-    if value is None:
-        return None
-    return (int(value), int(value)) if isinstance(value, int) else tuple(value)
-
-
-def submit_measurement(session: Session, measurement_id: int, *, resolution: tuple[int, int] | None = None,
-                       fit_options: dict | None = None) -> Job:
-    """Start processing a captured measurement; the measurement goes to ``processing``.
-    Submitting it again returns the same job."""
-    measurement = session.get(Measurement, measurement_id)
-    if measurement is None:
-        raise queue.JobNotFound(f"there is no measurement {measurement_id}")
-    if not measurement.capture_path:
-        raise queue.JobError(f"measurement {measurement_id} has no capture yet (state {measurement.state})")
-    plan = measurement.plan or {}
-    payload = {"measurement_id": measurement.id, "capture": measurement.capture_path, "rig_id": measurement.rig_id,
-               "resolution": list(resolution or _plan_resolution(plan) or DEFAULT_RESOLUTION),
-               "fit_options": fit_options if fit_options is not None else dict(plan.get("fit_options") or {}),
-               "pipeline": PIPELINE_VERSION}
-    existing = queue.find_job(session, "pipeline.calibrate", payload)
-    if existing is not None:
-        return existing
-    if measurement.state not in ("completed",):
-        _measurement_state(session, measurement, "processing", stage="queued", progress=0.0)
-    return queue.submit(session, "pipeline.calibrate", payload, measurement_id=measurement.id,
-                        material_id=measurement.material_id)
-
-
 def refit(session: Session, material_id: int, *, options: dict | None = None, force: bool = False) -> Job:
     """Fit the material's latest bundle again (the fit stage, then difference and record: a new
     version). The same bundle, options and pipeline version return the earlier job unless ``force``."""
@@ -101,28 +71,12 @@ def _bundle_calibration(session: Session, bundle: Artifact) -> dict:
 
 
 # --------------------------------------------------------------------------- measurement state
-def _measurement_state(session: Session, measurement: Measurement, state: str, *, stage: str,
-                       progress: float | None = None, error: str | None = None) -> None:
-    measurement.state = state
-    if progress is not None:
-        measurement.progress = max(0.0, min(1.0, progress))
-    if state == "failed":
-        measurement.error = error
-        measurement.finished_at = utcnow()
-    elif state == "completed":
-        measurement.error, measurement.finished_at, measurement.progress = None, utcnow(), 1.0
-    session.add(Event(channel=f"measurement:{measurement.id}", type="measurement",
-                      data={"measurement_id": measurement.id, "state": state, "stage": stage,
-                            "progress": round(measurement.progress, 4), "error": error}))
-    session.commit()
-
-
 def _advance(session: Session, job: Job, stage: str, progress: float) -> Measurement | None:
     if job.measurement_id is None:
         return None
     measurement = session.get(Measurement, job.measurement_id)
     if measurement is not None and measurement.state not in ("failed", "aborted", "completed"):
-        _measurement_state(session, measurement, "processing", stage=stage, progress=progress)
+        set_state(session, measurement, "processing", stage=stage, progress=progress)
     return measurement
 
 
@@ -131,7 +85,7 @@ def _fail(session: Session, job: Job, report: str) -> None:
         return
     measurement = session.get(Measurement, job.measurement_id)
     if measurement is not None and measurement.state != "failed":
-        _measurement_state(session, measurement, "failed", stage=job.kind, error=report)
+        set_state(session, measurement, "failed", stage=job.kind, error=report)
 
 
 def _stage_failed(session: Session, job: Job) -> bool:
@@ -295,7 +249,7 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
         measurement = session.get(Measurement, payload["measurement_id"])
         if measurement is not None:
             measurement.fitted_model_id = model.id
-            _measurement_state(session, measurement, "completed", stage="record", progress=1.0)
+            set_state(session, measurement, "completed", stage="record", progress=1.0)
     session.commit()
     return {"fitted_model_id": model.id, "version": model.version, "artifacts": artifacts,
             "recorded_at": utcnow().isoformat(), "job_id": job_id}

@@ -16,6 +16,7 @@ from store.db import utcnow
 from store.models import Job
 from workers.config import worker_settings
 from workers.events import job_event
+from workers.queue.backends import enqueue
 from workers.registry import get_kind
 
 log = logging.getLogger("paintlab.workers")
@@ -48,8 +49,6 @@ def reap(sessions: sessionmaker[Session], *, stale_s: float | None = None) -> li
             log.warning("job %s (%s): %s", job.id, job.kind, why)
             acted.append(job.id)
             if job.state == "queued":
-                from workers.backends import enqueue
-
                 enqueue(job)
             else:
                 try:

@@ -78,8 +78,8 @@ def embedded_process(burst: bool) -> None:
 
 
 def rq_process(burst: bool) -> None:
+    from workers.queue.rq import work
     from workers.registry import load_kinds
-    from workers.rq_backend import work
 
     load_kinds()
     work(worker_settings(), burst=burst)
@@ -116,7 +116,7 @@ def supervise(processes: int = 1, *, burst: bool = False, grace_s: float = 30.0)
                     with sessions() as session:
                         resume_stalled(session, quiet_s=settings.job_stale_s)
                 if settings.backend == "rq":
-                    from workers.rq_backend import resend_orphans
+                    from workers.queue.rq import resend_orphans
 
                     resend_orphans(sessions, settings)
             except Exception as error:  # the database or Redis away for a moment: try again next round

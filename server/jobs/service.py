@@ -7,6 +7,7 @@ from sqlalchemy.orm import Session
 
 from server.errors import ApiError
 from store.models import Job
+from workers import queue
 
 
 def _filtered(query: Select, *, state: str | None, kind: str | None, measurement_id: int | None,
@@ -38,25 +39,21 @@ def get_job(session: Session, *, job_id: int) -> Job:
 
 def retry_job(session: Session, *, job_id: int) -> Job:
     """Queue a failed or cancelled job again (:func:`workers.queue.retry`); 409 for a job in another state."""
-    from workers.queue import JobError, JobNotFound, retry
-
     get_job(session, job_id=job_id)
     try:
-        return retry(session, job_id)
-    except JobNotFound as error:
+        return queue.retry(session, job_id)
+    except queue.JobNotFound as error:
         raise ApiError(404, str(error)) from None
-    except JobError as error:
+    except queue.JobError as error:
         raise ApiError(409, str(error)) from None
 
 
 def cancel_job(session: Session, *, job_id: int) -> Job:
     """Cancel a queued or running job (:func:`workers.queue.cancel`); 409 for one that has finished."""
-    from workers.queue import JobError, JobNotFound, cancel
-
     get_job(session, job_id=job_id)
     try:
-        return cancel(session, job_id)
-    except JobNotFound as error:
+        return queue.cancel(session, job_id)
+    except queue.JobNotFound as error:
         raise ApiError(404, str(error)) from None
-    except JobError as error:
+    except queue.JobError as error:
         raise ApiError(409, str(error)) from None

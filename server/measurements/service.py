@@ -27,6 +27,7 @@ from server.measurements.schemas import MeasurementCreate
 from store.db import utcnow
 from store.events import publish
 from store.models import Job, Material, Measurement, Rig, User
+from workers import queue
 
 log = logging.getLogger("paintlab.server.measurements")
 
@@ -180,14 +181,9 @@ def read_manifest(capture_path: str | None) -> dict[str, JsonValue]:
 
 
 def _submit_processing(session: Session, measurement: Measurement) -> None:
-    """Queue the measurement's processing (:func:`workers.pipeline.submit_measurement`)."""
+    """Queue the measurement's processing (:func:`workers.queue.submit_measurement`)."""
     try:
-        from workers.pipeline import submit_measurement
-    except ImportError as error:
-        log.error("measurement %s captured, but its processing cannot be queued: %s", measurement.id, error)
-        return
-    try:
-        submit_measurement(session, measurement.id)
+        queue.submit_measurement(session, measurement.id)
     except Exception as error:  # the pipeline's refusal is the measurement's failure, not the monitor's
         log.exception("queueing the processing of measurement %s failed", measurement.id)
         session.rollback()

@@ -110,3 +110,28 @@ def test_a_job_of_a_kind_no_worker_knows_fails_saying_so(sessions, start_worker)
     with sessions() as session:
         job = session.get(Job, row.id)
         assert job.state == "failed" and job.error.startswith("unknown job kind 'pipeline.future' (known: diag.fail")
+
+
+def test_an_rq_message_queued_under_the_old_entry_point_still_runs(rq_env, sessions, start_worker, wait_for,
+                                                                   monkeypatch):
+    """A message names its function by dotted path: one queued before workers/queue/ existed names
+    workers.rq_backend.perform. Submitted without a message of its own, the job runs from that one alone."""
+    from rq.job import Job as RQJob
+
+    from workers.config import worker_settings
+    from workers.queue import backends, rq
+
+    monkeypatch.setitem(backends.BACKENDS, "rq", backends.Embedded())  # the row only; the old message below
+    with sessions() as session:
+        job = queue.submit(session, "diag.sleep", {"seconds": 0.1, "old": "entry point"})
+    settings = worker_settings()
+    old = rq.queue(settings).enqueue("workers.rq_backend.perform", job.id, job_id=f"{rq.MESSAGE_PREFIX}{job.id}-old")
+    start_worker(1, burst=True)
+
+    def ended():
+        with sessions() as session:
+            row = session.get(Job, job.id)
+            return row if row.state in queue.FINAL_STATES else None
+
+    assert wait_for(ended, 60, "the job to run from the old message").state == "succeeded"
+    assert RQJob.fetch(old.id, connection=rq.connection(settings.redis_url)).get_status() == "finished"

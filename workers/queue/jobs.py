@@ -6,7 +6,7 @@ inputs), unique in the table: submitting the same work again returns the existin
 and enqueues nothing, even when two processes submit at once (the loser of the insert
 race reads the winner's row). Whatever determines a job's output belongs in its payload.
 
-Backends (:mod:`workers.backends`): with ``PAINTLAB_REDIS_URL`` set, a submitted job is
+Backends (:mod:`workers.queue.backends`): with ``PAINTLAB_REDIS_URL`` set, a submitted job is
 also put on the RQ queue; without it, the embedded workers find it in the table.
 
 A job that raises fails at once (its error says why; :func:`retry` runs it again). A job
@@ -28,6 +28,7 @@ from store.db import utcnow
 from store.enums import FINAL_STATES
 from store.models import Job, Measurement
 from workers.events import job_event
+from workers.queue.backends import enqueue
 from workers.registry import get_kind
 
 
@@ -93,7 +94,7 @@ def submit(session: Session, kind: str, payload: dict, *, measurement_id: int | 
         if existing is None:
             raise
         return existing
-    _enqueue(job)
+    enqueue(job)
     return job
 
 
@@ -112,7 +113,7 @@ def retry(session: Session, job_id: int) -> Job:
             measurement.state, measurement.error, measurement.finished_at = "processing", None, None
     job_event(session, job, message="retried")
     session.commit()
-    _enqueue(job)
+    enqueue(job)
     return job
 
 
@@ -133,8 +134,3 @@ def _kind(kind: str):
     except KeyError as error:
         raise JobError(str(error.args[0])) from None
 
-
-def _enqueue(job: Job) -> None:
-    from workers.backends import enqueue
-
-    enqueue(job)

@@ -1,8 +1,8 @@
 """The RQ backend: one RQ message per (re)queue of a job; the ``jobs`` row stays the record of truth.
 
 An RQ job only carries our job's id to a worker, which claims the row as on the embedded
-backend (:func:`workers.execute.run_job`): a message for a job that another worker
-already runs, or that has ended, does nothing. That makes every way RQ may deliver a
+backend (:func:`workers.execute.run_job`, through :mod:`workers.queue.rq_entry`): a message
+for a job that another worker already runs, or that has ended, does nothing. That makes every way RQ may deliver a
 message twice harmless.
 
 A worker killed mid-job (kill -9, the machine lost): RQ 2.x leaves the job's entry in the
@@ -24,6 +24,7 @@ import os
 import secrets
 from functools import cache
 
+from redis import Redis
 from sqlalchemy import select, update
 
 from store.db import utcnow
@@ -34,12 +35,17 @@ log = logging.getLogger("paintlab.workers")
 
 RQ_TIMEOUT_GRACE_S = 60
 MESSAGE_PREFIX = "pl-"
+# What an RQ work horse runs (its own module, so that this one imports no job code). Messages queued before the
+# move name workers.rq_backend.perform, which re-exports it.
+ENTRY_POINT = "workers.queue.rq_entry.perform"
+
+
+# rq is imported where it is used: a process on the embedded backend, or one that only submits (the API),
+# does not load it until it first sends a message.
 
 
 @cache
-def connection(url: str):
-    from redis import Redis
-
+def connection(url: str) -> Redis:
     return Redis.from_url(url, socket_connect_timeout=3, socket_timeout=10)
 
 
@@ -55,19 +61,10 @@ def enqueue(job: Job, settings: WorkerSettings) -> str:
 
     message_id = f"{MESSAGE_PREFIX}{job.id}-{secrets.token_hex(4)}"
     retry = Retry(max=job.max_attempts - 1) if job.max_attempts > 1 else None
-    queue(settings).enqueue("workers.rq_backend.perform", job.id, job_id=message_id,
+    queue(settings).enqueue(ENTRY_POINT, job.id, job_id=message_id,
                             job_timeout=job.timeout_s + RQ_TIMEOUT_GRACE_S, retry=retry, result_ttl=3600,
                             failure_ttl=7 * 24 * 3600, description=f"paintlab job {job.id} ({job.kind})")
     return message_id
-
-
-def perform(job_id: int) -> bool:
-    """What an RQ work horse runs: claim and run our job ``job_id``."""
-    from workers.execute import run_job, worker_name
-    from workers.runtime import runtime
-
-    sessions, data_dir = runtime()
-    return run_job(sessions, job_id, worker=worker_name("rq"), data_dir=data_dir)
 
 
 def pending_message_job_ids(settings: WorkerSettings) -> set[int]:
