@@ -7,6 +7,7 @@ import json
 import logging
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from rig_driver import plan as plans
@@ -118,13 +119,12 @@ async def _daemon(args) -> int:
 
 
 def _simulate_session(args) -> int:
-    from carpaint.cli import Progress
     from rig_driver.sim.session import simulate_session
 
-    bars: dict[str, Progress] = {}
+    bars: dict[str, Callable[[int, int], None]] = {}  # args.progress: the command line's progress factory
     simulate_session(args.session, cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
                      poses=args.poses, seed=args.seed, measurement=not args.calibration_only,
-                     progress=lambda plan, done, total: bars.setdefault(plan, Progress(plan))(done, total))
+                     progress=lambda plan, done, total: bars.setdefault(plan, args.progress(plan))(done, total))
     measured = "" if args.calibration_only else f", measurement of {args.cameras} lights"
     print(f"session {args.session}: {args.poses} board poses, exposure series{measured}; truth in "
           f"{args.session}/simulator-truth.json")

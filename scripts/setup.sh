@@ -17,7 +17,7 @@ stamp=.venv/.paintlab-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     echo "setup: installing Python dependencies into .venv" >&2
     .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e '.[test]'
+    .venv/bin/python -m pip install --quiet -e '.[test,bench]'
     touch "$stamp"
 fi
 # mbpoll (libmodbus's Modbus master) for the wire tests; they skip without it. Installed only as root with apt.

@@ -82,10 +82,9 @@ def _paintlab_commands(compose) -> dict[str, list[str]]:
 def test_every_service_command_is_one_paintlab_accepts(compose):
     commands = _paintlab_commands(compose)
     assert set(commands) == {"migrate", "api", "worker", "scheduler", "rig", "dome-sim"}
-    from carpaint.cli import build_parser
-    from paintlab.cli import COMMANDS
+    from paintlab.cli import build_parser
 
-    parser = build_parser(tuple(m.add_commands for m in COMMANDS))
+    parser = build_parser()
     for name, args in commands.items():
         try:  # parsed as `paintlab` parses them: an unknown command, option or value exits 2
             parsed = parser.parse_args(args)

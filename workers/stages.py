@@ -269,12 +269,9 @@ def plot_samples(samples, result) -> dict:
 @job_kind("pipeline.difference", timeout_s=1800, after=after_difference)
 def difference(context) -> dict:
     """The difference (flake) BTF: measured BTF minus f_hom per texel, RGB, signed (DESIGN.md, step 6)."""
-    import numpy as np
-
     from carpaint import bundle as bundle_io
-    from carpaint.bundle import BundleWriter
+    from carpaint.difference import difference_bundle
     from carpaint.fit.result import FitResult
-    from carpaint.frame import directions_from_points, pixel_centres_m
     from workers.files import blob_store, get_bytes, get_directory, put_directory
 
     p = context.payload
@@ -282,27 +279,12 @@ def difference(context) -> dict:
     out = context.output_dir
     source = bundle_io.open_bundle(get_directory(blobs, p["bundle_sha256"], out / "bundle"))
     fitted = FitResult.from_json(json.loads(get_bytes(blobs, p["fit_sha256"])))
-    texels = pixel_centres_m(source.size_m, source.resolution)
-    writer = BundleWriter(out / "difference", size_m=source.size_m, resolution=source.resolution,
-                          camera_ids=source.camera_ids, cameras_m=source.cameras_m, light_ids=source.light_ids,
-                          lights_m=source.lights_m)
-    squares, count, signal = 0.0, 0, 0.0
-    for n, (ref, image) in enumerate(source.iter_images()):
-        light_m, camera_m = source.image_positions(ref)
-        wi, wo = directions_from_points(light_m, camera_m, texels)
-        delta = (image - fitted.f_hom(wi, wo)).astype(np.float32)
-        writer.add(ref.camera, ref.light, delta)
-        good = np.isfinite(delta)
-        squares += float(np.sum(delta[good] ** 2))
-        signal += float(np.sum(image[good] ** 2))
-        count += int(good.sum())
-        context.progress(0.9 * (n + 1) / len(source.images), "difference BTF")
-    writer.close(metadata={"source": "paintlab difference BTF", "quantity": "brdf minus f_hom",
-                           "bundle_sha256": p["bundle_sha256"], "fit_sha256": p["fit_sha256"]})
+    summary = difference_bundle(source, fitted.f_hom, out / "difference",
+                                metadata={"bundle_sha256": p["bundle_sha256"], "fit_sha256": p["fit_sha256"]},
+                                progress=lambda done, total: context.progress(0.9 * done / total, "difference BTF"))
     stored = put_directory(blobs, out / "difference")
-    rms = (squares / max(count, 1)) ** 0.5
-    return {"difference_sha256": stored.sha256, "size_bytes": stored.size_bytes, "images": len(source.images),
-            "rms": rms, "relative_rms": rms / max((signal / max(count, 1)) ** 0.5, 1e-30)}
+    return {"difference_sha256": stored.sha256, "size_bytes": stored.size_bytes, "images": summary.images,
+            "rms": summary.rms, "relative_rms": summary.relative_rms}
 
 
 @job_kind("pipeline.record", timeout_s=600, after=after_record)

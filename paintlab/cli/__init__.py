@@ -1,27 +1,55 @@
-"""``paintlab``: the science commands of :mod:`carpaint.cli`, and the rig's, the server's, the workers' and the demo.
+"""The ``paintlab`` command line (DESIGN.md "Command line"): the root parser and the error policy.
 
-Each module in ``COMMANDS`` has ``add_commands(subparsers)`` and ``USER_ERRORS`` (the
-exceptions printed as one line with exit status 2 instead of a traceback).
+Each module in :data:`COMMANDS` has ``add_commands(subparsers)`` and ``USER_ERRORS`` (the
+exceptions printed as one line with exit status 2 instead of a traceback). Errors are one
+line on stderr and a non-zero exit; long commands show progress on stderr (``args.progress``,
+a :class:`~paintlab.cli.common.Progress` factory, for the packages' commands).
 """
 
 from __future__ import annotations
 
+import argparse
+import logging
 import sys
 
-from carpaint import cli as carpaint_cli
+from carpaint.bundle import BundleError
 from paintlab import demo
+from paintlab.cli import process, render, science
+from paintlab.cli.common import CommandError, Progress
 from rig_driver import cli as rig_cli
 from server import cli as server_cli
 from server.schedules import cli as schedule_cli
 from workers import cli as worker_cli
 
-COMMANDS = (rig_cli, server_cli, worker_cli, schedule_cli, demo)
+COMMANDS = (science, process, render, rig_cli, server_cli, worker_cli, schedule_cli, demo)
+DESCRIPTION = 'The ``paintlab`` command line (DESIGN.md "Command line").'
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="paintlab", description=DESCRIPTION)
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    parser.set_defaults(progress=Progress)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMANDS:
+        module.add_commands(sub)
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    return carpaint_cli.main(argv, extensions=tuple(m.add_commands for m in COMMANDS),
-                             errors=tuple(e for m in COMMANDS for e in m.USER_ERRORS))
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    """Run a command; a user-facing error is one line on stderr and exit status 2."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
+                        format="%(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "run", None):
+        parser.print_help()
+        return 2
+    errors = tuple(e for m in COMMANDS for e in m.USER_ERRORS)
+    try:
+        return args.run(args)
+    except (CommandError, BundleError, ValueError, OSError, *errors) as error:
+        print(f"paintlab {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"paintlab {args.command}: interrupted", file=sys.stderr)
+        return 130

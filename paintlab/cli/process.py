@@ -24,17 +24,9 @@ import numpy as np
 from carpaint import geometric, radiometric
 from carpaint.process import process_capture
 from carpaint.raw_capture import RawCapture
+from paintlab.cli.common import resolution, stage_progress
 
-
-def _progress(label: str):
-    from carpaint.cli import Progress
-
-    bars: dict[str, Progress] = {}
-
-    def report(stage: str, done: int, total: int) -> None:
-        bars.setdefault(stage, Progress(f"{label} {stage}"))(done, total)
-
-    return report
+USER_ERRORS: tuple[type[Exception], ...] = ()
 
 
 def _board_captures(paths: list[str | Path]) -> list[RawCapture]:
@@ -69,7 +61,7 @@ def _print_geometry(calibration: geometric.DomeCalibration, path) -> None:
 
 
 def cmd_calibrate_geometry(args) -> int:
-    calibration = geometric.calibrate_from_captures(_board_captures(args.boards), progress=_progress("geometry"))
+    calibration = geometric.calibrate_from_captures(_board_captures(args.boards), progress=stage_progress("geometry"))
     calibration.save(args.output)
     _print_geometry(calibration, args.output)
     return 0
@@ -82,7 +74,7 @@ def _print_responses(curves: dict, path) -> None:
 
 def cmd_calibrate_response(args) -> int:
     capture = RawCapture(args.series).require("exposure-series")
-    curves = radiometric.calibrate_responses(capture, method=args.method, progress=_progress("response"))
+    curves = radiometric.calibrate_responses(capture, method=args.method, progress=stage_progress("response"))
     radiometric.save_responses(args.output, curves)
     _print_responses(curves, args.output)
     return 0
@@ -106,7 +98,7 @@ def cmd_process(args) -> int:
         if not boards:
             raise ValueError(f"{root}: no LED board captures (led-board-*/); give --geometry GEOMETRY.json or "
                              f"--board BOARD_CAPTURE")
-        geometry = geometric.calibrate_from_captures(_board_captures(boards), progress=_progress("geometry"))
+        geometry = geometric.calibrate_from_captures(_board_captures(boards), progress=stage_progress("geometry"))
         geometry.save(calibration_dir / "geometry.json")
         _print_geometry(geometry, calibration_dir / "geometry.json")
     if args.response:
@@ -117,11 +109,11 @@ def cmd_process(args) -> int:
         if not series.is_dir():
             raise ValueError(f"{root}: no exposure-series capture; give --response RESPONSE.json or --series DIR")
         curves = radiometric.calibrate_responses(RawCapture(series).require("exposure-series"),
-                                                 method=args.method, progress=_progress("response"))
+                                                 method=args.method, progress=stage_progress("response"))
         radiometric.save_responses(calibration_dir / "response.json", curves)
         _print_responses(curves, calibration_dir / "response.json")
     report = process_capture(measurement, geometry, curves, out, resolution=args.resolution,
-                             progress=_progress("measurement"),
+                             progress=stage_progress("measurement"),
                              metadata={"calibration": {"geometry": "calibration/geometry.json",
                                                        "response": "calibration/response.json"}})
     summary = report.to_json()
@@ -134,7 +126,7 @@ def cmd_process(args) -> int:
     return 0
 
 
-def add_commands(sub, resolution_type) -> None:
+def add_commands(sub) -> None:
     p = sub.add_parser("calibrate-points", help="Zhang's method on point correspondences")
     p.add_argument("points", help="POINTS.json laid out as shared/data/zhang1998/zhang1998.json")
     p.add_argument("-o", "--output", required=True, help="CAMERA.json to write")
@@ -160,6 +152,6 @@ def add_commands(sub, resolution_type) -> None:
     p.add_argument("--series", help="exposure-series capture to calibrate from")
     p.add_argument("--method", default="parametric", choices=list(radiometric.RESPONSE_METHODS),
                    help="response-curve method when calibrating")
-    p.add_argument("--resolution", type=resolution_type, default=(64, 64), help="rectified N or WxH texels")
+    p.add_argument("--resolution", type=resolution, default=(64, 64), help="rectified N or WxH texels")
     p.add_argument("--force", action="store_true", help="overwrite an existing bundle")
     p.set_defaults(run=cmd_process)

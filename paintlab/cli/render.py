@@ -13,21 +13,21 @@ import time
 
 from carpaint import compress, flake_btf, radiometric
 from carpaint.fit import FitResult
-from carpaint.process_commands import _progress  # one progress-bar factory for the science commands
 from carpaint.render import envmap, material
 from carpaint.render.scene import SCENES
+from paintlab.cli.common import CommandError, resolution, stage_progress
+
+USER_ERRORS: tuple[type[Exception], ...] = ()
 
 
 def cmd_compress(args) -> int:
     if sum(v is not None for v in (args.rms, args.size_mb, args.components)) != 1:
-        from carpaint.cli import CommandError
-
         raise CommandError("give exactly one budget: --rms, --size-mb or --components")
     budget = compress.Budget(rms=args.rms, size_bytes=None if args.size_mb is None else args.size_mb * 1e6,
                              components=args.components)
     btf = flake_btf.open_flake_btf(args.btf)
     report = compress.compress(btf, args.output, budget=budget, layout_name=args.layout, method=args.method,
-                               group_size=args.group_size, progress=_progress("compress"))
+                               group_size=args.group_size, progress=stage_progress("compress"))
     print(f"wrote {args.output}: {report.layout}, groups of {report.group_size}, {int(report.components.sum())} "
           f"components, {report.size_with_mip_bytes / 1e6:.1f} MB with MIP levels, RMS error {report.rms:.4g} 1/sr "
           f"({report.relative_rms:.1%} of the BTF's), {report.seconds['total']:.1f} s")
@@ -44,7 +44,7 @@ def cmd_render(args) -> int:
             raise ValueError(f"{args.response}: no curve for camera {camera!r} (has {', '.join(sorted(curves))})")
         response = curves[camera]
     start = time.perf_counter()
-    bar = _progress("render")
+    bar = stage_progress("render")
     result = material.render_material(fit, flakes_path=args.flakes, scene=args.scene, environment=args.env,
                                       size=args.size, spp=args.spp, seed=args.seed, processes=args.processes,
                                       response=response, progress=lambda d, n: bar("bands", d, n))
@@ -56,7 +56,7 @@ def cmd_render(args) -> int:
     return 0
 
 
-def add_commands(sub, resolution_type) -> None:
+def add_commands(sub) -> None:
     p = sub.add_parser("compress", help="compress a flake BTF store (per-view or view-group PCA, a budget)")
     p.add_argument("btf", help="FLAKE_BTF.zarr (the difference BTF store)")
     p.add_argument("-o", "--output", required=True, help="MODEL.zarr to write")
@@ -74,7 +74,7 @@ def add_commands(sub, resolution_type) -> None:
     p.add_argument("--flakes", help="MODEL.zarr: the compressed flake BTF (default: f_hom alone)")
     p.add_argument("--scene", default="sphere", choices=list(SCENES))
     p.add_argument("--env", default="sunny", choices=list(envmap.ENVIRONMENTS))
-    p.add_argument("--size", type=resolution_type, default=(128, 128), help="N or WxH pixels")
+    p.add_argument("--size", type=resolution, default=(128, 128), help="N or WxH pixels")
     p.add_argument("--spp", type=int, default=64, help="samples per pixel")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--processes", type=int, default=1)

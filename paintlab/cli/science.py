@@ -1,62 +1,20 @@
-"""The ``paintlab`` command line (DESIGN.md "Command line").
-
-Errors are one line on stderr and a non-zero exit; long commands show progress on
-stderr.
-"""
+"""``paintlab synth | fit | eval``: a virtual paint's bundle, the fit of f_hom to a bundle, and its values."""
 
 from __future__ import annotations
 
-import argparse
 import logging
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from carpaint import bundle as bundle_io
-from carpaint import extract, frame, synth
+from carpaint import difference, extract, frame, synth
 from carpaint.fit import FIT_METHODS, FitOptions, FitResult, fit_samples
 from carpaint.virtual_paint import PRESETS, preset
+from paintlab.cli.common import CommandError, Progress, resolution
 
 log = logging.getLogger("paintlab")
-
-
-class CommandError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-class Progress:
-    """A one-line progress counter on stderr (rewritten in place on a terminal)."""
-
-    def __init__(self, label: str):
-        self.label = label
-        self.tty = sys.stderr.isatty()
-        self.last = 0.0
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.monotonic()
-        if done != total and now - self.last < (0.2 if self.tty else 5.0):
-            return
-        self.last = now
-        line = f"{self.label}: {done}/{total} ({100 * done / total:.0f}%)"
-        if self.tty:
-            sys.stderr.write("\r" + line + ("\n" if done == total else ""))
-        else:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
-
-
-def _resolution(text: str) -> tuple[int, int]:
-    try:
-        parts = [int(v) for v in text.lower().split("x")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected N or WxH, got {text!r}") from None
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2 or min(parts) < 2:
-        raise argparse.ArgumentTypeError(f"expected N or WxH with sides >= 2, got {text!r}")
-    return parts[0], parts[1]
 
 
 def cmd_synth(args) -> int:
@@ -161,17 +119,28 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def build_parser(extensions=()) -> argparse.ArgumentParser:
-    """The parser of the carpaint commands, plus those that ``extensions`` add to the subparsers."""
-    parser = argparse.ArgumentParser(prog="paintlab", description=__doc__.splitlines()[0])
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+def cmd_difference(args) -> int:
+    out = Path(args.output)
+    if (out / "manifest.json").exists() and not args.force:
+        raise CommandError(f"{out} already holds a bundle; pass --force to overwrite it")
+    source = bundle_io.open_bundle(args.bundle)
+    fitted = FitResult.load(args.fit)
+    start = time.perf_counter()
+    summary = difference.difference_bundle(source, fitted.f_hom, out, progress=Progress("difference"))
+    print(f"wrote {out}: {summary.images} images of the BTF minus f_hom, RMS {summary.rms:.4g} 1/sr "
+          f"({summary.relative_rms:.1%} of the BTF's) ({time.perf_counter() - start:.1f} s)")
+    return 0
 
+
+USER_ERRORS: tuple[type[Exception], ...] = ()
+
+
+def add_commands(sub) -> None:
     p = sub.add_parser("synth", help="write a bundle of a virtual paint")
     p.add_argument("preset", help=f"one of: {', '.join(PRESETS)}")
     p.add_argument("-o", "--output", required=True, help="bundle directory to write")
     p.add_argument("--cameras", type=int, default=151, help="dome positions, each a camera and a flash")
-    p.add_argument("--resolution", type=_resolution, default=(32, 32), help="N or WxH pixels")
+    p.add_argument("--resolution", type=resolution, default=(32, 32), help="N or WxH pixels")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--noise", type=float, default=0.0, help="relative noise per pixel, e.g. 0.02")
     p.add_argument("--no-flakes", action="store_true", help="render the homogeneous part only")
@@ -195,35 +164,9 @@ def build_parser(extensions=()) -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="VALUES.npy, float (N, 3) RGB in 1/sr")
     p.set_defaults(run=cmd_eval)
 
-    from carpaint import process_commands  # imports OpenCV-heavy modules; they need this module's Progress
-
-    process_commands.add_commands(sub, _resolution)
-    from carpaint import render_commands  # compress, render
-
-    render_commands.add_commands(sub, _resolution)
-    for extend in extensions:
-        extend(sub)
-    return parser
-
-
-def main(argv: list[str] | None = None, *, extensions=(), errors: tuple[type[Exception], ...] = ()) -> int:
-    """Run a command; ``extensions`` add subcommands, ``errors`` are more user-facing exceptions."""
-    parser = build_parser(extensions)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.ERROR,
-                        format="%(levelname)s %(name)s: %(message)s")
-    if not getattr(args, "run", None):
-        parser.print_help()
-        return 2
-    try:
-        return args.run(args)
-    except (CommandError, bundle_io.BundleError, ValueError, OSError, *errors) as error:
-        print(f"paintlab {args.command}: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"paintlab {args.command}: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    p = sub.add_parser("difference", help="the difference (flake) BTF: a bundle minus a fit's f_hom, as a bundle")
+    p.add_argument("bundle")
+    p.add_argument("fit", help="FIT.json of the bundle (paintlab fit)")
+    p.add_argument("-o", "--output", required=True, help="bundle directory to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing bundle")
+    p.set_defaults(run=cmd_difference)

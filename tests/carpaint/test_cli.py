@@ -1,6 +1,6 @@
-"""The ``paintlab`` command line (carpaint.cli): synth -> fit -> eval end to end, and its errors.
+"""The ``paintlab`` command line (paintlab.cli): synth -> fit -> eval end to end, and its errors.
 
-Commands run in-process through ``carpaint.cli.main``; one subprocess call proves the
+Commands run in-process through ``paintlab.cli.main``; one subprocess call proves the
 console script is installed. Errors must be one line on stderr and exit status 2,
 never a traceback (DESIGN.md "Command line").
 
@@ -24,11 +24,12 @@ import numpy as np
 import pytest
 from accuracy import held_out_pairs
 
-from carpaint import cli
 from carpaint.fit import FitResult
 from carpaint.virtual_paint import PRESETS
+from paintlab import cli
 
 SMALL = ["--resolution", "16", "--no-flakes"]
+HALF_STEP = 2.0**-24  # the spacing of half-precision floats below their normal range (6e-8)
 TRUTH_TOLERANCE = 0.02  # relative RMS of f_hom against the truth for an in-family paint (0.5% seen)
 
 
@@ -110,6 +111,27 @@ class TestEndToEnd:
         assert values.shape == (200, 3) and values.dtype == np.float64
         expected = FitResult.load(pipeline["fit"]).f_hom(dirs[:, 0], dirs[:, 1])
         np.testing.assert_allclose(values, expected, rtol=1e-12)
+
+    def test_difference_writes_the_bundle_minus_the_fit(self, pipeline, tmp_path, capsys):
+        from carpaint import bundle as bundle_io
+        from carpaint.frame import directions_from_points, pixel_centres_m
+
+        out = tmp_path / "difference"
+        assert cli.main(["difference", str(pipeline["bundle"]), str(pipeline["fit"]), "-o", str(out)]) == 0
+        line = capsys.readouterr().out.strip()
+        source, written = bundle_io.open_bundle(pipeline["bundle"]), bundle_io.open_bundle(out)
+        assert line.startswith(f"wrote {out}: {len(source.images)} images of the BTF minus f_hom, RMS ")
+        assert written.metadata["quantity"] == "brdf minus f_hom" and len(written.images) == len(source.images)
+        f_hom = FitResult.load(pipeline["fit"]).f_hom
+        texels = pixel_centres_m(source.size_m, source.resolution)
+        for ref in source.images[::97]:
+            wi, wo = directions_from_points(*source.image_positions(ref), texels)
+            expected = source.read_image(ref) - f_hom(wi, wo)
+            # The written bundle is half precision: 1e-3 of the values it stores, 6e-8 below half's normal range.
+            np.testing.assert_allclose(written.read_image(ref), expected,
+                                       atol=2e-3 * np.abs(expected).max() + HALF_STEP)
+        assert cli.main(["difference", str(pipeline["bundle"]), str(pipeline["fit"]), "-o", str(out)]) == 2
+        assert_one_line_error(capsys.readouterr().err, "difference", "already holds a bundle", "--force")
 
     def test_a_sparse_dome_fits_and_says_where_its_gloss_came_from(self, tmp_path, capsys):
         bundle, fit = tmp_path / "bundle", tmp_path / "FIT.json"

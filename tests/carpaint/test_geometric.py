@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from carpaint import geometric
-from carpaint.cli import main
 from carpaint.rig_layout import BOARD_LEDS_M
+from paintlab.cli import main
 from rig_driver.sim.cameras import VirtualCameraArray, board_poses
 
 ZHANG = Path(__file__).resolve().parents[1] / "data" / "zhang1998.json"  # a copy of shared/data/zhang1998

@@ -12,11 +12,11 @@ import pytest
 from accuracy import held_out_pairs, relative_rms
 
 from carpaint import bundle, extract, geometric, hdr, process, radiometric, synth
-from carpaint.cli import main
 from carpaint.fit import FitOptions, fit_samples
 from carpaint.frame import directions_from_points, pixel_centres_m
 from carpaint.raw_capture import CaptureError, RawCapture
 from carpaint.virtual_paint import preset
+from paintlab.cli import main
 from rig_driver.sim.cameras import FLASH_ENERGY
 from rig_driver.sim.session import simulate_session
 

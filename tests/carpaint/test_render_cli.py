@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from carpaint import cli, flake_btf, synth
+from carpaint import flake_btf, synth
 from carpaint.colour_table import HalfDiffTable
 from carpaint.fit import FitResult
 from carpaint.virtual_paint import preset
+from paintlab import cli
 
 
 @pytest.fixture(scope="module")
