@@ -16,11 +16,10 @@ import tempfile
 from pathlib import Path
 
 from store.blobs import CHUNK_BYTES, BlobStore, StoredBlob
+from store.settings import get_settings
 
 
 def blob_store() -> BlobStore:
-    from store.settings import get_settings
-
     return BlobStore(get_settings().blob_path)
 
 

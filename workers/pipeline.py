@@ -30,8 +30,11 @@ from store.enums import ArtifactKind
 from store.fitted_models import FittedModelCreate, add_fitted_model
 from store.measurements import set_state
 from store.models import Artifact, FittedModel, Job, Material, Measurement
+from store.settings import get_settings
 from workers import queue
+from workers.files import blob_store, get_bytes
 from workers.queue.measurements import DEFAULT_RESOLUTION, PIPELINE_VERSION, submit_measurement
+from workers.registry import get_kind
 
 __all__ = ["DEFAULT_RESOLUTION", "PIPELINE_VERSION", "submit_measurement"]  # the queue's, named here too
 
@@ -114,8 +117,6 @@ def after_calibrate(session: Session, job: Job) -> None:
 
 def output_dir(job: Job):
     """A finished job's output directory (``JobContext.output_dir``)."""
-    from store.settings import get_settings
-
     return get_settings().data_dir / "jobs" / job.key[:2] / job.key
 
 
@@ -201,8 +202,6 @@ def after_record(session: Session, job: Job) -> None:
 def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) -> dict:
     """Store the fit as the material's next FittedModel version (once per record job, however often
     it runs), with artifacts for the bundle, the fit JSON and the difference BTF; complete the measurement."""
-    from workers.files import blob_store, get_bytes
-
     material = session.get(Material, payload["material_id"])
     if material is None:
         raise ValueError(f"material {payload['material_id']} no longer exists")
@@ -295,8 +294,6 @@ def resume_stalled(session: Session, *, quiet_s: float) -> list[int]:
     ended jobs (each kind's, from the registry) submits what is missing, or fails the measurement
     with its report (submits are keyed by inputs, so nothing is doubled).
     Returns the measurements resumed."""
-    from workers.registry import get_kind
-
     cutoff = utcnow() - dt.timedelta(seconds=quiet_s)
     resumed = []
     for measurement in list(session.scalars(select(Measurement).where(Measurement.state == "processing"))):

@@ -36,6 +36,7 @@ from store.event_settings import EventSettings
 from store.events import prune_events, publish
 from store.models import FittedModel, Job, Schedule, ScheduleRun
 from store.schedules import CHANNEL, STAGE_NAMES, MaterialFilter, fit_error, latest_model, select_materials
+from workers import pipeline  # light: the stages' science is loaded with the job kinds (workers.stages)
 
 log = logging.getLogger("paintlab.scheduler")
 
@@ -69,8 +70,6 @@ class Stage:
 
 
 def _refit(session: Session, material_id: int) -> Job:
-    from workers import pipeline  # imported when used: it loads the science stack
-
     return pipeline.refit(session, material_id)
 
 
