@@ -23,6 +23,7 @@ from server.errors import ApiError
 from store.blobs import BlobStore
 from store.models import Material
 from store.settings import Settings
+from store.types import MAX_ID  # ids are 32-bit integers on every backend
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -126,8 +127,6 @@ def requires(scope: str) -> dict[str, object]:
 Reader = Annotated[Principal, Depends(guard("materials:read"))]
 Writer = Annotated[Principal, Depends(guard("materials:write"))]
 
-
-MAX_ID = 2**31 - 1  # ids are 32-bit integers on every backend
 
 
 def get_material(session: SessionDep,

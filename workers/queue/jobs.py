@@ -6,7 +6,7 @@ inputs), unique in the table: submitting the same work again returns the existin
 and enqueues nothing, even when two processes submit at once (the loser of the insert
 race reads the winner's row). Whatever determines a job's output belongs in its payload.
 
-Backends (:mod:`workers.backends`): with ``PAINTLAB_REDIS_URL`` set, a submitted job is
+Backends (:mod:`workers.queue.backends`): with ``PAINTLAB_REDIS_URL`` set, a submitted job is
 also put on the RQ queue; without it, the embedded workers find it in the table.
 
 A job that raises fails at once (its error says why; :func:`retry` runs it again). A job
@@ -26,14 +26,13 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
+from store.enums import FINAL_STATES
 from store.models import Job, Measurement
-from workers.config import worker_settings
 from workers.events import job_event
+from workers.queue.backends import enqueue
 from workers.registry import get_kind
 
 log = logging.getLogger("paintlab.workers")
-
-FINAL_STATES = ("succeeded", "failed", "cancelled")
 
 
 class JobError(ValueError):
@@ -98,7 +97,7 @@ def submit(session: Session, kind: str, payload: dict, *, measurement_id: int | 
         if existing is None:
             raise
         return existing
-    _enqueue(job)
+    enqueue(job)
     return job
 
 
@@ -127,7 +126,7 @@ def retry(session: Session, job_id: int) -> Job:
                         .execution_options(synchronize_session=False))
     job_event(session, job, message="retried")
     session.commit()
-    problem = _enqueue(job)
+    problem = enqueue(job)
     if problem:  # said in the job's log and its events, not only in the server's log
         job.log = (job.log or "") + f"[{utcnow():%Y-%m-%d %H:%M:%S}] {problem}\n"
         job_event(session, job, message=problem)
@@ -160,31 +159,3 @@ def _kind(kind: str):
         return get_kind(kind)
     except KeyError as error:
         raise JobError(str(error.args[0])) from None
-
-
-def _enqueue(job: Job) -> str | None:
-    from workers.backends import enqueue
-
-    return enqueue(job)
-
-
-def queue_health() -> dict[str, Any]:
-    """The backend and whether it can take jobs now: ``{"backend", "reachable", "message"}``.
-
-    The embedded backend is the jobs table itself (reachable with the database); RQ needs
-    Redis, asked with one PING (at most 3 s to connect).
-    """
-    settings = worker_settings()
-    if settings.backend != "rq":
-        return {"backend": "embedded", "reachable": True, "message": None}
-    from redis.exceptions import RedisError  # the RQ backend is optional: its modules load only when it is used
-
-    from workers.rq_backend import connection
-
-    try:
-        connection(settings.redis_url).ping()
-    except RedisError as error:
-        log.warning("the job queue's Redis is unreachable: %s", error)
-        return {"backend": "rq", "reachable": False,
-                "message": "Redis is unreachable: jobs stay queued in the database until it answers"}
-    return {"backend": "rq", "reachable": True, "message": None}
