@@ -201,16 +201,17 @@ def test_a_controller_that_stops_answering_fails_the_run_clearly(tmp_path):
 
 
 def test_a_link_that_goes_silent_for_a_while_suspends_the_run_which_then_completes(tmp_path):
-    """Replies 30..80 never come (each a timeout of its own); the run suspends for the lost link,
+    """Replies 30..130 never come (each a timeout of its own); the run suspends for the lost link,
     resumes by itself when the controller answers again, and completes every step."""
     plan = plans.measurement(range(CAMERAS))
     events = []
 
     async def scenario():
         async with running_dome(tmp_path, timeout_s=0.1) as dome:
-            dome.controller.faults.drop_replies = set(range(30, 80))
+            dome.controller.faults.drop_replies = set(range(30, 130))
             engine = Engine(dome.client, dome.cameras, CaptureStore(tmp_path / "cap"), plan,
-                            options=dataclasses.replace(FAST, link_lost_timeout_s=30.0), emit=events.append)
+                            options=dataclasses.replace(FAST, link_lost_timeout_s=30.0, heartbeat_s=1.0),
+                            emit=events.append)  # heartbeats slow: the dropped replies are the reads'
             return await engine.run(), dome.client.link.reconnects
 
     report, reconnects = run(scenario())
