@@ -156,8 +156,10 @@ class InProcessRig:
 
         self.thread = threading.Thread(target=self.loop.run_until_complete, args=(main(),), daemon=True)
         self.thread.start()
-        if not ready.wait(30):
-            raise RuntimeError("the in-process rig daemon did not start within 30 s")
+        # The simulator starts its render processes first (forkserver children that import the science
+        # stack and build the camera array): once 30 s were not enough late in the whole suite.
+        if not ready.wait(90):
+            raise RuntimeError("the in-process rig daemon did not start within 90 s")
 
     def call(self, fn, *args) -> None:
         self.loop.call_soon_threadsafe(fn, *args)

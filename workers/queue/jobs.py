@@ -124,6 +124,9 @@ def retry(session: Session, job_id: int) -> Job:
         session.execute(update(Measurement).where(Measurement.id == job.measurement_id, Measurement.state == "failed")
                         .values(state="processing", error=None, finished_at=None)
                         .execution_options(synchronize_session=False))
+        measurement = session.get(Measurement, job.measurement_id)
+        if measurement is not None:
+            session.refresh(measurement)  # the caller's copy of the row shows the new state
     job_event(session, job, message="retried")
     session.commit()
     problem = enqueue(job)
