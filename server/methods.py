@@ -14,6 +14,7 @@ several (``GET`` and ``POST /api/v1/materials`` are two routes). Here:
 
 from __future__ import annotations
 
+import functools
 import re
 from urllib.parse import parse_qsl
 
@@ -65,12 +66,13 @@ class MethodHandling:
     def __init__(self, app, *, api):
         self.app = app
         self.api = api  # the FastAPI app, whose schema names the routes (read once, on first use)
-        self._table = None
+
+    @functools.cached_property
+    def table(self) -> list[tuple[re.Pattern, dict[str, set[str]]]]:
+        return _path_table(self.api)
 
     def allowed(self, scope) -> list[str]:
-        if self._table is None:
-            self._table = _path_table(self.api)
-        return allowed_methods(self._table, scope["path"])
+        return allowed_methods(self.table, scope["path"])
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http" or not scope["path"].startswith(("/api/", "/openapi.json", "/docs")):
@@ -84,9 +86,7 @@ class MethodHandling:
                             "headers": [(b"allow", ", ".join(allow).encode()), (b"content-length", b"0")]})
                 await send({"type": "http.response.body", "body": b""})
                 return
-        if self._table is None:
-            self._table = _path_table(self.api)
-        unknown = unknown_query(self._table, scope["path"], "GET" if method == "HEAD" else method,
+        unknown = unknown_query(self.table, scope["path"], "GET" if method == "HEAD" else method,
                                 scope.get("query_string", b""))
         if unknown:
             response = error_json(422, "validation_error", f"unknown query parameter(s): {', '.join(unknown)}",

@@ -40,26 +40,20 @@ def test_the_tree_keeps_its_contracts():
     assert "0 broken" in result.stdout
 
 
-def test_the_store_importing_the_api_breaks_the_layers(tree):
-    assert lint(tree).returncode == 0  # the copy is as good as the tree
-    append(tree / "store" / "events.py", "from server import app  # reversed")
+def test_the_copy_of_the_tree_keeps_its_contracts(tree):
+    assert lint(tree).returncode == 0  # so a broken contract below is the reversed import's doing
+
+
+@pytest.mark.parametrize(("module", "line", "contract", "named"), [
+    ("store/events.py", "from server import app", "each imports only the ones below it", "store.events -> server.app"),
+    ("carpaint/bundle.py", "import sqlalchemy", "imports no framework and no part of the app",
+     "carpaint.bundle -> sqlalchemy"),
+    ("workers/files.py", "from paintlab import cli", "nothing imports paintlab (the app's entry point and demo)",
+     "workers.files -> paintlab.cli"),
+], ids=["store-imports-the-api", "framework-in-the-science", "library-imports-the-entry-point"])
+def test_a_reversed_import_breaks_its_contract_and_is_named(tree, module, line, contract, named):
+    append(tree / module, f"{line}  # reversed")
     result = lint(tree)
     assert result.returncode == 1, result.stdout + result.stderr
-    assert "each imports only the ones below it BROKEN" in result.stdout
-    assert "store.events -> server.app" in result.stdout
-
-
-def test_a_framework_in_the_science_breaks_its_contract(tree):
-    append(tree / "carpaint" / "bundle.py", "import sqlalchemy  # reversed")
-    result = lint(tree)
-    assert result.returncode == 1, result.stdout + result.stderr
-    assert "imports no framework and no part of the app BROKEN" in result.stdout
-    assert "carpaint.bundle -> sqlalchemy" in result.stdout
-
-
-def test_a_library_importing_the_entry_point_breaks_its_contract(tree):
-    append(tree / "workers" / "files.py", "from paintlab import cli  # reversed")
-    result = lint(tree)
-    assert result.returncode == 1, result.stdout + result.stderr
-    assert "nothing imports paintlab (the app's entry point and demo) BROKEN" in result.stdout
-    assert "workers.files -> paintlab.cli" in result.stdout
+    assert f"{contract} BROKEN" in result.stdout
+    assert named in result.stdout
