@@ -31,6 +31,7 @@ paintlab data directory), which is emptied at the start of each run.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import secrets
 import shutil
@@ -54,7 +55,7 @@ class DemoError(RuntimeError):
     """The demo could not start or run; the message says why."""
 
 
-MIN_CAMERAS, MAX_CAMERAS = 1, 151  # see check_cameras
+MIN_CAMERAS, MAX_CAMERAS = 1, 151  # see check_options
 
 
 @dataclass
@@ -74,16 +75,30 @@ class DemoOptions:
     lights: int | None = None  # measure lights 0..N-1 only (tests: a reduced measurement); default all
 
 
-def check_cameras(cameras: int) -> None:
-    """Refuse camera counts the demo cannot take to a fitted material, with the reason. Every count
+def check_options(options: DemoOptions) -> None:
+    """Refuse what the demo cannot take to a fitted material, with the reason. Every camera count
     from 1 to 151 does (tried: 1, 2, 4, 6, 12 and 40 reach a fitted model; the fit falls back to
     edge highlights for its gloss lobe on sparse domes, docs/fitting.md)."""
+    cameras = options.cameras
     if cameras < MIN_CAMERAS:
         raise DemoError(f"--cameras {cameras}: the demo needs at least {MIN_CAMERAS} camera (with its flash) to "
                         f"measure anything")
     if cameras > MAX_CAMERAS:
         raise DemoError(f"--cameras {cameras}: the dome has {MAX_CAMERAS} camera positions; the demo measures "
                         f"{MIN_CAMERAS} to {MAX_CAMERAS}")
+    if options.lights is not None and not 1 <= options.lights <= cameras:
+        raise DemoError(f"--lights {options.lights}: the simulated dome has {cameras} lights (one flash per "
+                        f"camera); measure 1 to {cameras} of them, or raise --cameras")
+    for flag, value, low in (("--workers", options.workers, 1), ("--render-workers", options.render_workers, 0)):
+        if value < low:
+            raise DemoError(f"{flag} {value}: at least {low}")
+    for flag, value in (("--reply-timeout", options.reply_timeout_s),
+                        ("--link-lost-timeout", options.link_lost_timeout_s)):
+        if not (value > 0 and math.isfinite(value)):
+            raise DemoError(f"{flag} {value}: a positive number of seconds")
+    if not (options.timing_scale >= 0 and math.isfinite(options.timing_scale)):
+        raise DemoError(f"--timing-scale {options.timing_scale}: a factor of 0 (no hardware delays) or more on "
+                        f"the real dome's delays")
 
 
 @dataclass
@@ -371,7 +386,7 @@ def run_demo(options: DemoOptions, say=print) -> int:
     from store import db
     from store.settings import default_data_dir, get_settings
 
-    check_cameras(options.cameras)
+    check_options(options)
     with contextlib.suppress(OSError), socket.create_connection((options.host, options.port), timeout=0.5):
         raise DemoError(f"port {options.port} on {options.host} is in use; choose another with --port")
     data = prepare_data_dir(options.data_dir or default_data_dir() / "demo")

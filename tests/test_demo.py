@@ -6,6 +6,7 @@ measurement, through the dashboard, is tests/web/test_dashboard_measurement.py.)
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import re
@@ -18,7 +19,9 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
+from paintlab import demo as demo_command
 from paintlab.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -150,10 +153,30 @@ def test_the_demo_reaches_a_fitted_material_with_both_cores_busy(tmp_path):
             burner.wait()
 
 
-def test_the_demo_refuses_a_camera_count_it_cannot_fit_with_the_reason(tmp_path):
-    for cameras, reason in (("0", "--cameras 0: the demo needs at least 1 camera"),
-                            ("152", "--cameras 152: the dome has 151 camera positions")):
-        demo = start_demo("--port", str(free_port()), "--data-dir", str(tmp_path / "demo"), "--cameras", cameras)
-        out, _ = demo.communicate(timeout=60)
-        assert demo.returncode == 2
-        assert reason in out and "Traceback" not in out
+REFUSED = ((["--cameras", "0"], "--cameras 0: the demo needs at least 1 camera"),
+           (["--cameras", "152"], "--cameras 152: the dome has 151 camera positions"),
+           (["--cameras", "6", "--lights", "7"], "--lights 7: the simulated dome has 6 lights"),
+           (["--lights", "0"], "--lights 0: the simulated dome has 40 lights"),
+           (["--reply-timeout", "0"], "--reply-timeout 0.0: a positive number of seconds"),
+           (["--link-lost-timeout", "nan"], "--link-lost-timeout nan: a positive number"),
+           (["--timing-scale", "-1"], "--timing-scale -1.0: a factor of 0"),
+           (["--workers", "0"], "--workers 0: at least 1"),
+           (["--render-workers", "-1"], "--render-workers -1: at least 0"))
+
+
+@pytest.mark.parametrize(("options", "reason"), REFUSED, ids=[" ".join(o) for o, _ in REFUSED])
+def test_the_demo_refuses_options_it_cannot_take_to_a_material_with_the_reason(options, reason):
+    parser = argparse.ArgumentParser()
+    commands = parser.add_subparsers()
+    demo_command.add_commands(commands)
+    args = parser.parse_args(["demo", *options])
+    with pytest.raises(demo_command.DemoError, match=re.escape(reason)):
+        args.run(args)
+
+
+def test_the_demo_command_refuses_at_start_with_the_reason_and_exit_status_2(tmp_path):
+    for options, reason in (REFUSED[0], REFUSED[2]):
+        process = start_demo("--port", str(free_port()), "--data-dir", str(tmp_path / "demo"), *options)
+        out, _ = process.communicate(timeout=60)
+        assert process.returncode == 2, options
+        assert reason in out and "Traceback" not in out, out
