@@ -17,7 +17,9 @@
    independent client in a process of its own polls the input registers and times every
    reply, and two CPU burners (``python -c 'while True: pass'``) occupy the cores. At 40 and
    151 cameras, rendering in the RenderPool (the default, 2 niced processes) against the
-   baseline of rendering in a thread of the controller's process (``--render-workers 0``).
+   baseline of rendering in a thread of the controller's process (``--render-workers 0``), and
+   the control: the same burners and poller for 30 s with no capture (what the machine's load
+   alone costs a reply); the ratio of the two p99s says how much the rendering adds.
 
 Targets (issue 3): overhead median under 5 ms on both transports; the 604-event plan
 under 60 s. Issue 10: reply time p99 under 20 ms at 40 and 151 cameras with both cores busy.
@@ -154,13 +156,16 @@ def _poll(url: str, seconds_path: str, stop_path: str) -> None:
     asyncio.run(poll())
 
 
-def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nice: int = 2) -> dict:
-    """The controller's reply times during a capture of ``steps`` steps, both cores busy."""
+def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nice: int = 2,
+               idle_seconds: float = 0.0) -> dict:
+    """The controller's reply times during a capture of ``steps`` steps, both cores busy. With
+    ``idle_seconds`` the control: no capture, the same burners and poller for that long (the
+    reply time the machine's load alone gives)."""
     import multiprocessing
 
     port = free_port()
     url = f"tcp://127.0.0.1:{port}"
-    tag = f"{cameras}-{render_workers}"
+    tag = f"{cameras}-{render_workers}-{'idle' if idle_seconds else 'capture'}"
     spool = workdir / f"spool-reply-{tag}"
     sim = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "rig", "sim", "--tcp", f"127.0.0.1:{port}",
                             "--spool", str(spool), "--cameras", str(cameras), "--frame", "160x120",
@@ -186,7 +191,11 @@ def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nic
             finally:
                 client.close()
 
-        report = asyncio.run(capture())
+        if idle_seconds:
+            time.sleep(idle_seconds)
+            report = None
+        else:
+            report = asyncio.run(capture())
     finally:
         stop_path.write_text("")
         poller.join(timeout=60)
@@ -198,9 +207,11 @@ def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nic
         sim.send_signal(signal.SIGINT)
         sim.wait(timeout=60)
     times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
-    return {"cameras": cameras, "frame_size": "160x120", "render": f"{render_workers} processes (nice {nice})"
-            if render_workers else "a thread of the controller's process", "burners": 2, "steps": len(plan.steps),
-            "status": report.status, "capture_seconds": report.seconds, "replies": len(times),
+    render = f"{render_workers} processes (nice {nice})" if render_workers else "a thread of the controller's process"
+    return {"cameras": cameras, "frame_size": "160x120", "render": "idle (no capture)" if idle_seconds else render,
+            "burners": 2, "steps": 0 if idle_seconds else len(plan.steps),
+            "status": "idle" if idle_seconds else report.status,
+            "capture_seconds": idle_seconds if idle_seconds else report.seconds, "replies": len(times),
             "reply_ms_p50": float(np.percentile(times, 50)), "reply_ms_p99": float(np.percentile(times, 99)),
             "reply_ms_max": float(times.max()), "replies_over_500ms": int((times > 500).sum())}
 
@@ -234,14 +245,18 @@ def main() -> int:
         results = json.loads((out / "rig.json").read_text()) if (out / "rig.json").exists() else {}
         results["reply_time"] = []
         for cameras in args.cameras:
-            for workers in (2, 0):
+            rows = []
+            for workers, idle in ((2, 0.0), (0, 0.0), (2, 30.0)):
                 r = reply_time(workdir, cameras, workers, args.reply_steps if cameras <= 40 else args.reply_steps // 2,
-                               args.render_nice)
+                               args.render_nice, idle_seconds=idle)
                 results["reply_time"].append(r)
+                rows.append(r)
                 print(f"reply time, {cameras} cameras rendering in {r['render']}, 2 burners: p50 "
                       f"{r['reply_ms_p50']:.1f} ms, p99 {r['reply_ms_p99']:.1f} ms, max {r['reply_ms_max']:.1f} ms "
                       f"({r['replies']} replies, {r['replies_over_500ms']} over 500 ms; capture {r['status']} in "
                       f"{r['capture_seconds']:.1f} s)", flush=True)
+            print(f"  {cameras} cameras: p99 while rendering in processes / p99 of the idle controller under the "
+                  f"same load = {rows[0]['reply_ms_p99'] / rows[2]['reply_ms_p99']:.2f}", flush=True)
         (out / "rig.json").write_text(json.dumps(results, indent=1))
         print(f"wrote {out / 'rig.json'}")
         return 0
