@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
@@ -61,6 +62,37 @@ def canonical_sha256(value: object) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _finite(value: object) -> float | None:
+    return float(value) if isinstance(value, int | float) and not isinstance(value, bool) \
+        and math.isfinite(value) else None
+
+
+def reported_fit_error(parameters: JsonObject | None, diagnostics: JsonObject | None) -> float | None:
+    """The fit error a model reports (relative, the paper's eq. 7 normalised), if it reports one.
+
+    Read from ``diagnostics``, then ``parameters``: ``fit_error``, else ``relative_rms``, else the
+    error of the chosen lobe count in ``lobe_errors`` (as ``paintlab fit`` writes it).
+    """
+    for source in (diagnostics or {}, parameters or {}):
+        for key in ("fit_error", "relative_rms"):
+            if (value := _finite(source.get(key))) is not None:
+                return value
+        errors, count = source.get("lobe_errors"), source.get("lobe_count")
+        if isinstance(errors, dict) and count is not None and (value := _finite(errors.get(str(count)))) is not None:
+            return value
+    return None
+
+
+def reported_lobe_count(parameters: JsonObject | None, diagnostics: JsonObject | None) -> int | None:
+    """How many specular lobes a model has: ``diagnostics.lobes``, else ``parameters.lobe_count``,
+    else the length of ``parameters.lobes`` (a list of lobes, as :mod:`carpaint.brdf` writes them)."""
+    for value in ((diagnostics or {}).get("lobes"), (parameters or {}).get("lobe_count")):
+        if isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= MAX_ID:
+            return value
+    lobes = (parameters or {}).get("lobes")
+    return len(lobes) if isinstance(lobes, list) else None
+
+
 def latest_version(session: Session, *, material_id: int) -> int | None:
     return session.scalar(select(func.max(FittedModel.version)).where(FittedModel.material_id == material_id))
 
@@ -94,7 +126,9 @@ def add_fitted_model(session: Session, *, material_id: int, data: FittedModelCre
             lambda version: FittedModel(material_id=material_id, version=version, parameters=data.parameters,
                                         diagnostics=data.diagnostics, pipeline_version=data.pipeline_version,
                                         provenance=provenance, parameters_sha256=parameters_sha256,
-                                        inputs_sha256=inputs_sha256, created_by=created_by))
+                                        inputs_sha256=inputs_sha256, created_by=created_by,
+                                        fit_error=reported_fit_error(data.parameters, data.diagnostics),
+                                        lobe_count=reported_lobe_count(data.parameters, data.diagnostics)))
     except NoFreeVersion:
         raise Conflict(f"could not allocate the next version of material {material_id}: too many concurrent "
                        f"writers; try again") from None

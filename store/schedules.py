@@ -6,7 +6,6 @@ The API validates a schedule's filter with :class:`MaterialFilter`; the schedule
 
 from __future__ import annotations
 
-import math
 from typing import Annotated, Any
 
 from packaging.version import InvalidVersion, Version
@@ -14,6 +13,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstra
 from sqlalchemy import exists, func, or_, select
 from sqlalchemy.orm import Session
 
+from store.fitted_models import reported_fit_error
 from store.models import FittedModel, Material, MaterialTag
 from store.types import Tag, Text
 
@@ -46,7 +46,8 @@ class MaterialFilter(BaseModel):
         default=None, max_length=10000, description="only these materials")
     tags: list[Tag] = Field(default_factory=list, max_length=20, description="has every one of these tags")
     paint_code: Text | None = Field(default=None, min_length=1, max_length=64, description="exact, any case")
-    manufacturer: Text | None = Field(default=None, min_length=1, max_length=200, description="exact, any case")
+    manufacturer: Text | None = Field(default=None, min_length=1, max_length=200,
+                                      description="a substring of the manufacturer, any case")
     q: Text | None = Field(default=None, min_length=1, max_length=200, description="text in the name or notes")
     pipeline_version_below: PipelineVersion | None = Field(
         default=None, description="the latest fitted model was made by an older pipeline (PEP 440 order); "
@@ -61,24 +62,8 @@ class MaterialFilter(BaseModel):
 
 
 def fit_error(model: FittedModel | None) -> float | None:
-    """The fit error a model reports (relative, the paper's eq. 7 normalised), if it reports one.
-
-    Read from ``diagnostics``: ``fit_error``, else ``relative_rms``, else the error of the
-    chosen lobe count in ``lobe_errors`` (as ``paintlab fit`` writes it).
-    """
-    if model is None:
-        return None
-    for source in (model.diagnostics or {}, model.parameters or {}):
-        for key in ("fit_error", "relative_rms"):
-            value = source.get(key)
-            if isinstance(value, int | float) and math.isfinite(value):
-                return float(value)
-        errors, count = source.get("lobe_errors"), source.get("lobe_count")
-        if isinstance(errors, dict) and count is not None:
-            value = errors.get(str(count))
-            if isinstance(value, int | float) and math.isfinite(value):
-                return float(value)
-    return None
+    """The fit error a model reports (:func:`store.fitted_models.reported_fit_error`), if it reports one."""
+    return None if model is None else reported_fit_error(model.parameters, model.diagnostics)
 
 
 def _older(pipeline_version: str, below: str) -> bool:
@@ -104,7 +89,7 @@ def select_materials(session: Session, *, filter: MaterialFilter | dict[str, Any
     if spec.paint_code:
         query = query.where(func.lower(Material.paint_code) == spec.paint_code.lower())
     if spec.manufacturer:
-        query = query.where(func.lower(Material.manufacturer) == spec.manufacturer.lower())
+        query = query.where(func.lower(Material.manufacturer).contains(spec.manufacturer.lower(), autoescape=True))
     if spec.q:
         needle = spec.q.lower()
         query = query.where(or_(func.lower(Material.name).contains(needle, autoescape=True),

@@ -5,12 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path, Query, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Response
 from pydantic import StringConstraints
 
 from server.artifacts.schemas import ArtifactPublic
 from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, cached_json, json_response, requires, utc_query
-from server.errors import error_responses
+from server.errors import ApiError, error_responses
 from server.materials import service
 from server.materials.schemas import (
     FittedModelPublic,
@@ -36,25 +36,51 @@ def create_material(data: MaterialCreate, session: SessionDep, principal: Writer
     return MaterialPublic.from_row(material, None)
 
 
-@router.get("", summary="List and search materials", responses=error_responses(401, 403, 422),
-            response_model=MaterialPage, **READ)
-def list_materials(
-    session: SessionDep,
+def search_filters(
     q: Annotated[str | None, Query(max_length=200, pattern=NO_NUL, description="text in the name or the notes")] = None,
     tag: Annotated[list[Annotated[str, StringConstraints(pattern=NO_NUL)]],
                    Query(max_length=20, description="has this tag (repeat for all of several)")] = [],  # noqa: B006
     paint_code: Annotated[str | None, Query(max_length=64, pattern=NO_NUL,
                                             description="paint code, exact, any case")] = None,
-    manufacturer: Annotated[str | None, Query(max_length=200, pattern=NO_NUL)] = None,
+    manufacturer: Annotated[str | None, Query(max_length=200, pattern=NO_NUL,
+                                              description="text in the manufacturer, any case")] = None,
     created_after: Annotated[dt.datetime | None, Query(description="created at or after (ISO 8601; UTC if no "
                                                                    "offset)")] = None,
     created_before: Annotated[dt.datetime | None, Query(description="created before")] = None,
+    min_fit_error: Annotated[float | None, Query(ge=0, le=1e6, description="the latest model's fit error is at "
+                                                                           "least this")] = None,
+    max_fit_error: Annotated[float | None, Query(ge=0, le=1e6, description="the latest model's fit error is at "
+                                                                           "most this")] = None,
+    lobes: Annotated[int | None, Query(ge=0, le=MAX_ID, description="the latest model has this many lobes")] = None,
+    min_lobes: Annotated[int | None, Query(ge=0, le=MAX_ID, description="... at least this many")] = None,
+    max_lobes: Annotated[int | None, Query(ge=0, le=MAX_ID, description="... at most this many")] = None,
+) -> service.MaterialSearch:
+    """The filters of ``GET /materials`` and ``GET /materials/export``, as query parameters."""
+    for low, high, name in ((min_fit_error, max_fit_error, "fit_error"), (min_lobes, max_lobes, "lobes")):
+        if low is not None and high is not None and low > high:
+            raise ApiError(422, f"min_{name} ({low}) is above max_{name} ({high}): nothing can match",
+                           code="validation_error")
+    return service.MaterialSearch(q=q, tags=tuple(tag), paint_code=paint_code, manufacturer=manufacturer,
+                                  created_after=utc_query(created_after), created_before=utc_query(created_before),
+                                  min_fit_error=min_fit_error, max_fit_error=max_fit_error, lobes=lobes,
+                                  min_lobes=min_lobes, max_lobes=max_lobes)
+
+
+SearchDep = Annotated[service.MaterialSearch, Depends(search_filters)]
+SORT_DOC = ("the order: a key, `-` before it for descending; ties by id in the same direction; names in any case; "
+            "materials without a fit error last either way")
+
+
+@router.get("", summary="List and search materials", responses=error_responses(401, 403, 422),
+            response_model=MaterialPage, **READ)
+def list_materials(
+    session: SessionDep,
+    search: SearchDep,
+    sort: Annotated[service.MaterialSort, Query(description=SORT_DOC)] = service.MaterialSort.created_at_desc,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
 ) -> Response:
-    rows, total = service.search_materials(session, q=q, tags=tag, paint_code=paint_code, manufacturer=manufacturer,
-                                           created_after=utc_query(created_after),
-                                           created_before=utc_query(created_before), limit=limit, offset=offset)
+    rows, total = service.search_materials(session, search=search, sort=sort, limit=limit, offset=offset)
     return json_response(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
                               offset=offset))
 

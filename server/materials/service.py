@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import datetime as dt
+import enum
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from sqlalchemy import Select, exists, func, or_, select
 from sqlalchemy.orm import Session
@@ -25,47 +27,106 @@ def create_material(session: Session, *, data: MaterialCreate, created_by: int |
     return material
 
 
-def _latest_versions():
-    return (select(FittedModel.material_id, func.max(FittedModel.version).label("latest"))
-            .group_by(FittedModel.material_id).subquery())
+class MaterialSort(enum.StrEnum):
+    """The orders of the materials list: a key, ``-`` for descending; the id breaks ties in the same direction."""
+
+    created_at = "created_at"
+    created_at_desc = "-created_at"
+    name = "name"
+    name_desc = "-name"
+    fit_error = "fit_error"
+    fit_error_desc = "-fit_error"
 
 
-def _filtered(query: Select, *, q: str | None, tags: Sequence[str], paint_code: str | None,
-              manufacturer: str | None, created_after: dt.datetime | None,
-              created_before: dt.datetime | None) -> Select:
-    if q:
-        needle = q.lower()
+@dataclass(frozen=True, kw_only=True)
+class MaterialSearch:
+    """The filters of the materials list (and of its bulk export); ``None`` or empty: not filtered on.
+
+    ``q`` matches name or notes and ``manufacturer`` the manufacturer, each a case-insensitive
+    substring; each of ``tags`` must be present; ``paint_code`` is exact in any case;
+    ``created_after`` is inclusive, ``created_before`` exclusive; the fit and lobe bounds are
+    inclusive and read the latest fitted model (a material without one, or whose model reports
+    no fit error or lobe count, matches none of them).
+    """
+
+    q: str | None = None
+    tags: Sequence[str] = ()
+    paint_code: str | None = None
+    manufacturer: str | None = None
+    created_after: dt.datetime | None = None
+    created_before: dt.datetime | None = None
+    min_fit_error: float | None = None
+    max_fit_error: float | None = None
+    lobes: int | None = None
+    min_lobes: int | None = None
+    max_lobes: int | None = None
+
+
+def _latest_models():
+    """(material id, latest version, its fit error, its lobe count) per material with a fitted model."""
+    latest = (select(FittedModel.material_id, func.max(FittedModel.version).label("version"))
+              .group_by(FittedModel.material_id).subquery())
+    return (select(latest.c.material_id, latest.c.version.label("latest"), FittedModel.fit_error,
+                   FittedModel.lobe_count)
+            .join(FittedModel, (FittedModel.material_id == latest.c.material_id)
+                  & (FittedModel.version == latest.c.version))
+            .subquery())
+
+
+def _filtered(query: Select, search: MaterialSearch, latest) -> Select:
+    if search.q:
+        needle = search.q.lower()
         query = query.where(or_(func.lower(Material.name).contains(needle, autoescape=True),
                                 func.lower(Material.notes).contains(needle, autoescape=True)))
-    for tag in dict.fromkeys(t.strip().lower() for t in tags):
+    for tag in dict.fromkeys(t.strip().lower() for t in search.tags):
         query = query.where(exists().where(MaterialTag.material_id == Material.id, MaterialTag.tag == tag))
-    if paint_code:
-        query = query.where(func.lower(Material.paint_code) == paint_code.lower())
-    if manufacturer:
-        query = query.where(func.lower(Material.manufacturer) == manufacturer.lower())
-    if created_after is not None:
-        query = query.where(Material.created_at >= created_after)
-    if created_before is not None:
-        query = query.where(Material.created_at < created_before)
+    if search.paint_code:
+        query = query.where(func.lower(Material.paint_code) == search.paint_code.lower())
+    if search.manufacturer:
+        query = query.where(func.lower(Material.manufacturer).contains(search.manufacturer.lower(), autoescape=True))
+    if search.created_after is not None:
+        query = query.where(Material.created_at >= search.created_after)
+    if search.created_before is not None:
+        query = query.where(Material.created_at < search.created_before)
+    bounds = ((latest.c.fit_error, search.min_fit_error, search.max_fit_error),
+              (latest.c.lobe_count, search.min_lobes, search.max_lobes),
+              (latest.c.lobe_count, search.lobes, search.lobes))
+    for column, low, high in bounds:
+        if low is not None:
+            query = query.where(column >= low)
+        if high is not None:
+            query = query.where(column <= high)
     return query
 
 
-def search_materials(session: Session, *, q: str | None = None, tags: Sequence[str] = (),
-                     paint_code: str | None = None, manufacturer: str | None = None,
-                     created_after: dt.datetime | None = None, created_before: dt.datetime | None = None,
-                     limit: int = 50, offset: int = 0) -> tuple[list[tuple[Material, int | None]], int]:
-    """Materials matching every filter, newest first, with their latest model version; and the total count.
+def _order(session: Session, sort: MaterialSort, latest) -> list:
+    """ORDER BY of ``sort``: materials without a fit error last in both directions of ``fit_error``;
+    names by lower case, byte order (PostgreSQL's locale collation would ignore punctuation and
+    order differently from SQLite)."""
+    key = sort.value.removeprefix("-")
+    descending = sort.value.startswith("-")
+    column = {"created_at": Material.created_at, "fit_error": latest.c.fit_error,
+              "name": func.lower(Material.name)}[key]
+    if key == "name" and session.get_bind().dialect.name == "postgresql":
+        column = column.collate("C")
+    direction = (lambda c: c.desc()) if descending else (lambda c: c.asc())
+    nulls_last = [latest.c.fit_error.is_(None)] if key == "fit_error" else []
+    return [*nulls_last, direction(column), direction(Material.id)]
 
-    ``q`` matches name or notes (case-insensitive substring); each of ``tags`` must be present;
-    ``created_after`` is inclusive, ``created_before`` exclusive.
-    """
-    filters = dict(q=q, tags=tags, paint_code=paint_code, manufacturer=manufacturer, created_after=created_after,
-                   created_before=created_before)
-    total = session.scalar(_filtered(select(func.count(Material.id)), **filters)) or 0
-    latest = _latest_versions()
-    query = (_filtered(select(Material, latest.c.latest), **filters)
-             .outerjoin(latest, latest.c.material_id == Material.id)
-             .order_by(Material.created_at.desc(), Material.id.desc()).limit(limit).offset(offset))
+
+def _joined(latest, *columns) -> Select:
+    return select(*columns).select_from(Material).outerjoin(latest, latest.c.material_id == Material.id)
+
+
+def search_materials(session: Session, *, search: MaterialSearch = MaterialSearch(),
+                     sort: MaterialSort = MaterialSort.created_at_desc, limit: int = 50,
+                     offset: int = 0) -> tuple[list[tuple[Material, int | None]], int]:
+    """One page of the materials matching every filter of ``search``, in the order ``sort``, each with
+    its latest model version; and how many match in all."""
+    latest = _latest_models()
+    total = session.scalar(_filtered(_joined(latest, func.count(Material.id)), search, latest)) or 0
+    query = (_filtered(_joined(latest, Material, latest.c.latest), search, latest)
+             .order_by(*_order(session, sort, latest)).limit(limit).offset(offset))
     rows = [(material, version) for material, version in session.execute(query).all()]
     return rows, total
 

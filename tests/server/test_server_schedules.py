@@ -187,6 +187,7 @@ def materials(api, sample_materials, fit_body):
     ({"tags": ["solid", "red"]}, ["red"]),
     ({"paint_code": "gbp1"}, ["pearl"]),
     ({"manufacturer": "reflex", "q": "candy"}, ["red"]),
+    ({"manufacturer": "EFLE"}, ["silver", "red"]),  # a substring, any case, as in GET /materials
     ({"fit_error_above": 0.02}, ["silver"]),
     ({"material_ids": []}, []),
 ])
