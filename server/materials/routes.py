@@ -3,15 +3,29 @@
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Header, Path, Query, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
+from fastapi.responses import StreamingResponse
 from pydantic import StringConstraints
 
+from server import __version__
 from server.artifacts.schemas import ArtifactPublic
-from server.deps import MAX_ID, MaterialDep, SessionDep, Writer, cached_json, json_response, requires, utc_query
+from server.deps import (
+    MAX_ID,
+    BlobsDep,
+    MaterialDep,
+    SessionDep,
+    Writer,
+    cached_json,
+    etag_matches,
+    json_response,
+    requires,
+    utc_query,
+)
 from server.errors import ApiError, error_responses
-from server.materials import service
+from server.materials import export, service
 from server.materials.schemas import (
     FittedModelPublic,
     MaterialCreate,
@@ -20,6 +34,7 @@ from server.materials.schemas import (
     MaterialPublic,
 )
 from store.fitted_models import FittedModelCreate
+from store.models import Material
 
 router = APIRouter(prefix="/materials", tags=["materials"])
 
@@ -56,10 +71,6 @@ def search_filters(
     max_lobes: Annotated[int | None, Query(ge=0, le=MAX_ID, description="... at most this many")] = None,
 ) -> service.MaterialSearch:
     """The filters of ``GET /materials`` and ``GET /materials/export``, as query parameters."""
-    for low, high, name in ((min_fit_error, max_fit_error, "fit_error"), (min_lobes, max_lobes, "lobes")):
-        if low is not None and high is not None and low > high:
-            raise ApiError(422, f"min_{name} ({low}) is above max_{name} ({high}): nothing can match",
-                           code="validation_error")
     return service.MaterialSearch(q=q, tags=tuple(tag), paint_code=paint_code, manufacturer=manufacturer,
                                   created_after=utc_query(created_after), created_before=utc_query(created_before),
                                   min_fit_error=min_fit_error, max_fit_error=max_fit_error, lobes=lobes,
@@ -83,6 +94,49 @@ def list_materials(
     rows, total = service.search_materials(session, search=search, sort=sort, limit=limit, offset=offset)
     return json_response(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
                               offset=offset))
+
+
+ZIP = {200: {"content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+             "description": "a zip archive, streamed"}}
+
+
+def _attachment(name: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{name}"'}
+
+
+@router.get("/export", summary="Export the materials of a search as one zip archive",
+            description=f"The filters and `sort` of `GET /materials`; one folder per material, as "
+                        f"`GET /materials/{{id}}/export` makes it (its latest version), with `index.json` and a "
+                        f"README at the root. At most {export.MAX_BULK_EXPORT} materials: a search matching more "
+                        f"is a 422 naming the limit.",
+            response_class=StreamingResponse, responses={**ZIP, **error_responses(401, 403, 422)}, **READ)
+def export_materials(request: Request, session: SessionDep, blobs: BlobsDep, search: SearchDep,
+                     sort: Annotated[service.MaterialSort, Query(description=SORT_DOC)] =
+                     service.MaterialSort.created_at_desc) -> StreamingResponse:
+    rows, total = service.search_materials(session, search=search, sort=sort, limit=export.MAX_BULK_EXPORT)
+    if total > export.MAX_BULK_EXPORT:
+        raise ApiError(422, f"the search matches {total} materials; one export holds at most "
+                            f"{export.MAX_BULK_EXPORT}: narrow the filters", code="export_too_large")
+    chosen = [(material.id, version) for material, version in rows]
+    sessions = request.app.state.sessions
+
+    def folders() -> Iterator[export.MaterialFolder]:
+        with sessions() as own:  # the request's session closes before the body streams
+            for material_id, version in chosen:
+                material = own.get(Material, material_id)
+                if material is not None:  # deleted since the search: left out
+                    model = export.find_model(own, material_id=material_id, version=version)
+                    yield export.material_folder(own, blobs, material=material, model=model,
+                                                 software_version=__version__)
+                own.expunge_all()
+
+    index = [{"material_id": m.id, "name": m.name, "version": v,
+              "folder": f"material-{m.id}" + (f"-v{v}" if v is not None else "")} for m, v in rows]
+    top = {"README.txt": export.bulk_readme(count=len(rows), software_version=__version__,
+                                            query=request.url.query),
+           "index.json": export.bulk_index(index)}
+    return StreamingResponse(export.stream_zip(folders(), blobs, top=top), media_type="application/zip",
+                             headers=_attachment("materials-export.zip"))
 
 
 CACHING = {304: {"description": "Not Modified: the client's copy (If-None-Match with the ETag) is current"}}
@@ -129,3 +183,28 @@ def get_model(material: MaterialDep, version: Annotated[int, Path(ge=1, le=MAX_I
     return cached_json(FittedModelPublic.from_row(service.get_fitted_model(session, material_id=material.id,
                                                                             version=version)),
                        if_none_match, immutable=True)
+
+
+@router.get("/{material_id}/export", summary="Export a material as one self-describing zip archive",
+            description="A folder `material-<id>-v<version>/` with README.txt, material.json, FIT.json and "
+                        "FIT.schema.json, colour_table.csv, flake-btf.tar (when stored) and provenance.json "
+                        "(docs/api.md, Export). `version`: that fitted-model version (default: the latest). "
+                        "The archive depends only on what is stored: a strong ETag, `Cache-Control: private, "
+                        "no-cache`; If-None-Match answers 304.",
+            response_class=StreamingResponse,
+            responses={**ZIP, **CACHING, **error_responses(401, 403, 404)}, **READ)
+def export_material(material: MaterialDep, session: SessionDep, blobs: BlobsDep,
+                    version: Annotated[int | None, Query(ge=1, le=MAX_ID, description="the fitted-model version "
+                                                                                      "(default: the latest)")]
+                    = None, if_none_match: IfNoneMatch = None) -> Response:
+    model = export.find_model(session, material_id=material.id,
+                              version=service.latest_version(session, material_id=material.id)
+                              if version is None else version)
+    if version is not None and model is None:
+        raise ApiError(404, f"material {material.id} has no fitted-model version {version}")
+    folder = export.material_folder(session, blobs, material=material, model=model, software_version=__version__)
+    headers = {"ETag": export.etag(folder), "Cache-Control": "private, no-cache",
+               **_attachment(f"{folder.folder}.zip")}
+    if if_none_match is not None and etag_matches(if_none_match, headers["ETag"]):
+        return Response(status_code=304, headers={k: v for k, v in headers.items() if k != "Content-Disposition"})
+    return StreamingResponse(export.stream_zip([folder], blobs), media_type="application/zip", headers=headers)

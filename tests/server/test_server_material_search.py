@@ -75,6 +75,7 @@ FILTERS = [
     ({"manufacturer": "%"}, []),  # LIKE wildcards are literal
     ({"manufacturer": "reflex", "max_fit_error": 0.1}, ["silver"]),
     ({"lobes": 2, "sort": "name"}, ["silver"]),
+    ({"min_fit_error": 0.5, "max_fit_error": 0.1}, []),  # a schema-valid request: empty, not refused
 ]
 
 
@@ -118,8 +119,6 @@ BAD = [
     ({"max_fit_error": -1}, "max_fit_error"),
     ({"max_fit_error": "nan"}, "max_fit_error"),
     ({"lobes": "two"}, "lobes"),
-    ({"min_fit_error": 0.5, "max_fit_error": 0.1}, "min_fit_error (0.5) is above max_fit_error (0.1)"),
-    ({"min_lobes": 3, "max_lobes": 1}, "min_lobes (3) is above max_lobes (1)"),
     ({"max_fit_eror": 0.1}, "max_fit_eror"),  # a typo is refused, not ignored
 ]
 
