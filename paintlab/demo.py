@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import shlex
 import shutil
 import signal
 import socket
@@ -365,6 +366,15 @@ def failure_report(measurement_id: int, m: dict, data: Path, base: str) -> str:
             + f"  log: {log}\n  next: {next_step}")
 
 
+def apikey_command(data: Path, database_url: str) -> str:
+    """The shell command that creates an API key in the demo's database (while the demo runs or after),
+    run by this installation's paintlab."""
+    program = Path(sys.executable).parent / "paintlab"
+    paintlab = shlex.quote(str(program)) if program.is_file() else f"{shlex.quote(sys.executable)} -m paintlab"
+    return (f"PAINTLAB_DATA_DIR={shlex.quote(str(data))} PAINTLAB_DATABASE_URL={shlex.quote(database_url)} "
+            f"{paintlab} apikey create --name {shlex.quote(os.environ.get('USER') or 'me')} --role technician")
+
+
 def run_demo(options: DemoOptions, say=print) -> int:
     from server.app import create_app
     from server.serving import serve
@@ -410,6 +420,7 @@ def run_demo(options: DemoOptions, say=print) -> int:
         say(f"paintlab demo: http://{options.host}:{options.port}/  log in as {DEMO_USER!r} with password "
             f"{password!r}")
         say(f"  data and logs in {data}; API under /api/v1, docs at /docs; Ctrl-C stops")
+        say(f"  an API key for scripts (this demo's database): {apikey_command(data, database_url)}")
         driver.start()
         serve(app, host=options.host, port=options.port)  # until Ctrl-C or SIGTERM, then a graceful shutdown
         driver.stop.set()

@@ -55,6 +55,7 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
         login = read_until(demo, r"paintlab demo: (http://\S+)\s+log in as '(\w+)' with password '([^']+)'", 60, seen)
         url, user, password = login.groups()
         assert url == f"http://127.0.0.1:{port}/"
+        command = read_until(demo, r"an API key for scripts \(this demo's database\): (.+)$", 10, seen).group(1)
         read_until(demo, r"calibration: 40 cameras placed, response curves for 40 cameras", 300, seen)
         children = children_of(demo.pid)
         assert len(children) >= 4  # the simulated dome, the rig daemon, the workers, the scheduler
@@ -77,6 +78,12 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
             assert [r.status_code for r in forced] == [200, 200], [r.text for r in forced]
             assert client.get(f"/api/v1/rigs/{rig['id']}/status").json()["state"] == "idle"
             assert client.get("/").status_code == 200  # the dashboard
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
+        made = subprocess.run(command, shell=True, capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path)
+        assert made.returncode == 0, made.stderr  # the banner's command, as printed, in a shell
+        key = made.stdout.strip()
+        with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {key}"}) as client:
+            assert client.get("/api/v1/materials").status_code == 200  # a key of the demo's database
     finally:
         demo.send_signal(signal.SIGINT)
         out, _ = demo.communicate(timeout=60)
