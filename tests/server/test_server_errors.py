@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
+import threading
 import time
 
 import live_server as live_servers
@@ -14,6 +16,7 @@ from server.app import create_app
 from store import db
 from store.models import Job
 from workers.config import worker_settings
+from workers.queue.backends import HEALTH_CACHE_S
 
 
 def assert_error(response, status: int, code: str) -> dict:
@@ -134,6 +137,56 @@ def test_health_is_degraded_and_a_retry_says_so_while_redis_is_unreachable(api, 
         worker_settings.cache_clear()
     assert api.client.get("/api/v1/health").json()["queue"] == {"backend": "embedded", "reachable": True,
                                                                  "message": None}
+
+
+@pytest.fixture
+def silent_redis():
+    """A port that accepts connections and never answers (a hung Redis, or one behind a stalled link); yields
+    (URL, the connections it accepted)."""
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(0.05)
+    accepted: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                accepted.append(listener.accept()[0])  # kept open, never answered
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    yield f"redis://127.0.0.1:{listener.getsockname()[1]}/0", accepted
+    stop.set()
+    thread.join(5)
+    for connection in accepted:
+        connection.close()
+    listener.close()
+
+
+def test_health_answers_quickly_while_redis_is_silent_or_closed(api, monkeypatch, silent_redis):
+    url, accepted = silent_redis
+    with socket.create_server(("127.0.0.1", 0)) as closed:
+        closed_url = f"redis://127.0.0.1:{closed.getsockname()[1]}/0"  # closed when the block ends
+    try:
+        monkeypatch.setenv("PAINTLAB_REDIS_URL", url)
+        worker_settings.cache_clear()
+        started = time.monotonic()
+        body = api.client.get("/api/v1/health").json()
+        first_s = time.monotonic() - started
+        assert body["status"] == "degraded" and body["queue"]["reachable"] is False
+        assert first_s < 3  # the PING's own 0.5 s timeouts, no retries (before: the queue connection's 10 s read)
+        for _ in range(10):  # within the cache period: the same answer, no PING
+            assert api.client.get("/api/v1/health").json()["queue"]["reachable"] is False
+        assert len(accepted) <= 1 + int((time.monotonic() - started) / HEALTH_CACHE_S)
+
+        monkeypatch.setenv("PAINTLAB_REDIS_URL", closed_url)
+        worker_settings.cache_clear()
+        started = time.monotonic()
+        assert api.client.get("/api/v1/health").json()["queue"]["reachable"] is False
+        assert time.monotonic() - started < 3
+    finally:
+        monkeypatch.delenv("PAINTLAB_REDIS_URL")
+        worker_settings.cache_clear()
 
 
 def test_nothing_is_lost_when_the_database_comes_back(api, backend, tmp_path, sample_materials):

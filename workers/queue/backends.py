@@ -9,6 +9,7 @@ message per (re)queue (:mod:`workers.queue.rq`).
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any, Protocol
 
 from redis.exceptions import RedisError
@@ -18,6 +19,7 @@ from workers.config import WorkerSettings, worker_settings
 from workers.queue import rq
 
 log = logging.getLogger("paintlab.workers")
+HEALTH_CACHE_S = 5.0  # how long the queue's health answer is kept
 
 
 class Backend(Protocol):
@@ -50,15 +52,26 @@ class RQ:
             return f"Redis is unreachable ({error}): the job stays queued and is sent when Redis answers again"
         return None
 
+    def __init__(self) -> None:
+        self._checked: dict[str, tuple[float, dict[str, Any]]] = {}  # Redis URL -> (monotonic time, answer)
+
     def health(self, settings: WorkerSettings) -> dict[str, Any]:
-        """One PING (at most 3 s to connect)."""
+        """One PING (at most about 1 s: :func:`workers.queue.rq.health_connection`), its answer kept for
+        :data:`HEALTH_CACHE_S`: a monitor polling ``/health`` while Redis is down costs one PING per period,
+        and its warning is logged once per period, not per request."""
+        now = time.monotonic()
+        checked = self._checked.get(settings.redis_url)
+        if checked is not None and now - checked[0] < HEALTH_CACHE_S:
+            return checked[1]
         try:
-            rq.connection(settings.redis_url).ping()
+            rq.health_connection(settings.redis_url).ping()
+            answer = {"backend": "rq", "reachable": True, "message": None}
         except RedisError as error:
             log.warning("the job queue's Redis is unreachable: %s", error)
-            return {"backend": "rq", "reachable": False,
-                    "message": "Redis is unreachable: jobs stay queued in the database until it answers"}
-        return {"backend": "rq", "reachable": True, "message": None}
+            answer = {"backend": "rq", "reachable": False,
+                      "message": "Redis is unreachable: jobs stay queued in the database until it answers"}
+        self._checked[settings.redis_url] = (time.monotonic(), answer)
+        return answer
 
 
 BACKENDS: dict[str, Backend] = {"embedded": Embedded(), "rq": RQ()}

@@ -25,6 +25,8 @@ import secrets
 from functools import cache
 
 from redis import Redis
+from redis.backoff import NoBackoff
+from redis.retry import Retry
 from sqlalchemy import select, update
 
 from store.db import utcnow
@@ -47,6 +49,18 @@ ENTRY_POINT = "workers.queue.rq_entry.perform"
 @cache
 def connection(url: str) -> Redis:
     return Redis.from_url(url, socket_connect_timeout=3, socket_timeout=10)
+
+
+HEALTH_TIMEOUT_S = 0.5
+
+
+@cache
+def health_connection(url: str) -> Redis:
+    """A connection for the health check's PING only: half a second to connect and to answer, no retries
+    (redis-py retries a failed command three times by default), so a Redis that is down or silent costs
+    ``/health`` at most about a second, not the 3 s connect and 10 s read of :func:`connection`."""
+    return Redis.from_url(url, socket_connect_timeout=HEALTH_TIMEOUT_S, socket_timeout=HEALTH_TIMEOUT_S,
+                          retry=Retry(NoBackoff(), 0))
 
 
 def queue(settings: WorkerSettings):
