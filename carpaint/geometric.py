@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from carpaint import rig_layout
+from carpaint.board_detect import BoardNotFound, detect_board
 
 log = logging.getLogger(__name__)
 
@@ -537,8 +538,6 @@ def detect_captures(board_captures: Sequence, *, progress: Callable[[int, int], 
     """Detect the board in every camera's frame of each board capture (one capture per
     pose, the flat one first). Returns detections per camera (None where not found),
     the reasons per camera, and the image size."""
-    from carpaint.board_detect import BoardNotFound, detect_board
-
     if not board_captures:
         raise CalibrationError("no LED board capture given")
     cameras = board_captures[0].cameras

@@ -20,6 +20,7 @@ from rig_driver.modbus import LinkError, ModbusLink
 from rig_driver.sim.cameras import RenderPool, VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
+from rig_driver.sim.session import simulate_session
 
 log = logging.getLogger("paintlab.rig")
 USER_ERRORS = (ControllerError, LinkError)
@@ -141,8 +142,6 @@ async def _daemon(args) -> int:
 
 
 def _simulate_session(args) -> int:
-    from rig_driver.sim.session import simulate_session
-
     bars: dict[str, Callable[[int, int], None]] = {}  # args.progress: the command line's progress factory
     simulate_session(args.session, cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint,
                      poses=args.poses, seed=args.seed, measurement=not args.calibration_only,

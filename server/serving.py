@@ -22,6 +22,8 @@ from typing import TYPE_CHECKING
 import uvicorn
 from fastapi import FastAPI
 
+from server.app import create_app
+
 if TYPE_CHECKING:
     from store.settings import Settings
 
@@ -80,8 +82,6 @@ def _worker(sock: socket.socket, log_level: str, parent: int) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
     threading.Thread(target=follow_parent, name="follow-parent", daemon=True).start()
-    from server.app import create_app
-
     config = uvicorn.Config(create_app(), log_level=log_level)
     Server(config).run(sockets=[sock])
 

@@ -82,7 +82,7 @@ def _paintlab_commands(compose) -> dict[str, list[str]]:
 def test_every_service_command_is_one_paintlab_accepts(compose):
     commands = _paintlab_commands(compose)
     assert set(commands) == {"migrate", "api", "worker", "scheduler", "rig", "dome-sim"}
-    from paintlab.cli import build_parser
+    from paintlab.cli import build_parser, load_handler
 
     parser = build_parser()
     for name, args in commands.items():
@@ -90,4 +90,5 @@ def test_every_service_command_is_one_paintlab_accepts(compose):
             parsed = parser.parse_args(args)
         except SystemExit as error:
             pytest.fail(f"{name}: paintlab {' '.join(args)} is refused (exit {error.code})")
-        assert callable(getattr(parsed, "run", None)), f"{name}: paintlab {' '.join(args)} names no command"
+        assert getattr(parsed, "run", None), f"{name}: paintlab {' '.join(args)} names no command"
+        assert callable(load_handler(parsed.run)), f"{name}: paintlab {' '.join(args)}'s handler does not load"

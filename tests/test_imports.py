@@ -1,8 +1,12 @@
 """The layer contracts of pyproject.toml (import-linter): the tree keeps them, and a copy of the tree with one
-import reversed breaks them, naming the import."""
+import reversed breaks them, naming the import. The library imports the project's modules at module top (a
+function-level one only with a ``# lazy: <why>`` comment on its line), and ``paintlab``'s root parser loads
+neither the server nor the queue."""
 
 from __future__ import annotations
 
+import argparse
+import ast
 import os
 import shutil
 import subprocess
@@ -13,6 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("paintlab", "carpaint", "rig_driver", "store", "workers", "server")
+LIBRARY = ("carpaint", "rig_driver", "store", "workers", "server", "paintlab/cli")  # all but the entry point's demo
+LAZY = "# lazy:"
 LINT_IMPORTS = str(Path(sys.executable).with_name("lint-imports"))
 
 
@@ -57,3 +63,62 @@ def test_a_reversed_import_breaks_its_contract_and_is_named(tree, module, line, 
     assert result.returncode == 1, result.stdout + result.stderr
     assert f"{contract} BROKEN" in result.stdout
     assert named in result.stdout
+
+
+def function_level_imports(source: str, where: str = "<source>") -> list[str]:
+    """``where:line: statement`` for each import of a project module inside a function of ``source``, unless
+    its line says why (``# lazy: ...``)."""
+    lines = source.splitlines()
+    found = set()
+    for function in ast.walk(ast.parse(source)):
+        if not isinstance(function, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            continue
+        for node in ast.walk(function):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = ["." if node.level else node.module or ""]
+            else:
+                continue
+            line = lines[node.lineno - 1]
+            if LAZY not in line and any(n == "." or n.split(".")[0] in PACKAGES for n in names):
+                found.add((node.lineno, f"{where}:{node.lineno}: {line.strip()}"))
+    return [text for _, text in sorted(found)]
+
+
+def test_the_finder_finds_a_function_level_import_and_honours_its_reason():
+    source = ("import store.db\n\ndef f():\n    import json\n    from store import db\n"
+              "    from . import sibling\n    from server.app import create_app  # lazy: an optional backend\n")
+    assert function_level_imports(source) == ["<source>:5: from store import db", "<source>:6: from . import sibling"]
+
+
+def test_the_library_imports_project_modules_at_module_top():
+    found = [hit for package in LIBRARY for path in sorted((ROOT / package).rglob("*.py"))
+             for hit in function_level_imports(path.read_text(encoding="utf-8"), str(path.relative_to(ROOT)))]
+    assert not found, "function-level imports of project modules (move them to the top, or say why with " \
+                      f"'{LAZY} ...' on the line):\n" + "\n".join(found)
+
+
+def test_the_root_parser_loads_neither_the_server_nor_the_queue_and_every_handler_resolves():
+    from paintlab.cli import build_parser, load_handler
+
+    probe = ("import sys\nfrom paintlab.cli import build_parser\nparser = build_parser()\n"
+             "print(' '.join(m for m in ('fastapi', 'sqlalchemy', 'redis', 'server.app', 'workers.worker') "
+             "if m in sys.modules))")
+    result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == ""
+
+    def handlers(parser):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    if "run" in sub._defaults:
+                        yield sub.prog, sub._defaults["run"]
+                    yield from handlers(sub)
+
+    found = dict(handlers(build_parser()))
+    assert {"paintlab serve", "paintlab db upgrade", "paintlab worker", "paintlab reprocess", "paintlab fit"} \
+        <= set(found)
+    for prog, run in found.items():
+        assert callable(load_handler(run)), prog

@@ -14,10 +14,26 @@ directory, follow from them: the same inputs never make a second job or a second
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
 
+import numpy as np
+from sqlalchemy import select
+
+from carpaint import bundle as bundle_io
+from carpaint import extract, geometric, radiometric
+from carpaint.difference import difference_bundle
+from carpaint.fit import FitOptions, fit_samples
+from carpaint.fit.result import FitResult
+from carpaint.frame import half_diff
+from carpaint.process import ProcessPlan, assemble_bundle, exposure_factors, plan_processing, process_view
+from carpaint.raw_capture import RawCapture
+from store.calibrations import CalibrationKind, add_calibration, in_force
+from store.db import utcnow
+from store.models import Calibration, Measurement, Rig
+from workers.files import blob_store, get_bytes, get_directory, put_directory, put_file
 from workers.pipeline import (
     PIPELINE_VERSION,
     after_bundle,
@@ -27,6 +43,7 @@ from workers.pipeline import (
     after_prepare,
     after_record,
     after_view,
+    record_fit,
 )
 from workers.registry import job_kind
 
@@ -41,9 +58,6 @@ def _measurement_capture(capture: Path) -> Path:
 
 
 def _load_calibration(blobs, geometry_sha256: str, response_sha256: str, where: Path):
-    from carpaint import geometric, radiometric
-    from workers.files import get_bytes
-
     where.mkdir(parents=True, exist_ok=True)
     (where / "geometry.json").write_bytes(get_bytes(blobs, geometry_sha256))
     (where / "response.json").write_bytes(get_bytes(blobs, response_sha256))
@@ -56,13 +70,6 @@ def calibrate(context) -> dict:
     """The geometric and radiometric calibration for a measurement: the rig's in force at the
     capture's date, else calibrated from the session's LED-board and exposure-series captures
     (and stored as the rig's next calibration versions)."""
-    from carpaint import geometric, radiometric
-    from carpaint.raw_capture import RawCapture
-    from store.calibrations import CalibrationKind, add_calibration, in_force
-    from store.db import utcnow
-    from store.models import Measurement, Rig
-    from workers.files import blob_store
-
     blobs = blob_store()
     payload = context.payload
     capture = Path(payload["capture"])
@@ -121,12 +128,6 @@ def calibrate(context) -> dict:
 
 
 def _existing_calibration(session, rig_id: int, kind: str, content: bytes):
-    import hashlib
-
-    from sqlalchemy import select
-
-    from store.models import Calibration
-
     sha = hashlib.sha256(content).hexdigest()
     return session.scalar(select(Calibration).where(Calibration.rig_id == rig_id, Calibration.kind == kind,
                                                     Calibration.sha256 == sha).order_by(Calibration.version.desc())
@@ -136,10 +137,6 @@ def _existing_calibration(session, rig_id: int, kind: str, content: bytes):
 @job_kind("pipeline.prepare", timeout_s=1800, after=after_prepare)
 def prepare(context) -> dict:
     """Which cameras and lights can be processed, and every light's exposure factors."""
-    from carpaint.process import exposure_factors, plan_processing
-    from carpaint.raw_capture import RawCapture
-    from workers.files import blob_store
-
     p = context.payload
     out = context.output_dir
     geometry, responses = _load_calibration(blob_store(), p["geometry_sha256"], p["response_sha256"],
@@ -156,10 +153,6 @@ def prepare(context) -> dict:
 @job_kind("pipeline.view", timeout_s=1800, after=after_view)
 def view(context) -> dict:
     """One camera's images under every light, rectified (``<light>.npy`` in the output directory)."""
-    from carpaint.process import ProcessPlan, process_view
-    from carpaint.raw_capture import RawCapture
-    from workers.files import blob_store
-
     p = context.payload
     prepared = Path(p["prepare_dir"])
     plan = ProcessPlan.from_json(json.loads((prepared / "plan.json").read_text()))
@@ -178,9 +171,6 @@ def view(context) -> dict:
 @job_kind("pipeline.bundle", timeout_s=1800, after=after_bundle)
 def bundle(context) -> dict:
     """The reducer: the views' images into one bundle, stored as a tar blob."""
-    from carpaint.process import ProcessPlan, assemble_bundle
-    from workers.files import blob_store, put_directory
-
     p = context.payload
     blobs = blob_store()
     prepared = Path(p["prepare_dir"])
@@ -211,11 +201,6 @@ def bundle(context) -> dict:
 @job_kind("pipeline.fit", timeout_s=3600, after=after_fit)
 def fit(context) -> dict:
     """Extract the samples of a bundle and fit the car-paint model (f_CT and the colour table)."""
-    from carpaint import bundle as bundle_io
-    from carpaint import extract
-    from carpaint.fit import FitOptions, fit_samples
-    from workers.files import blob_store, get_directory, put_file
-
     p = context.payload
     blobs = blob_store()
     out = context.output_dir
@@ -245,10 +230,6 @@ PLOT_SAMPLES = {"S_d": 400, "S_s": 200}  # samples kept for the dashboard's plot
 def plot_samples(samples, result) -> dict:
     """A subsample of S_d and S_s with the model's value at each: theta_h, theta_d, the measured
     intensity and the model's (the dashboard plots samples against model along theta_h)."""
-    import numpy as np
-
-    from carpaint.frame import half_diff
-
     rng = np.random.default_rng(0)
     out = {"theta_h_rad": [], "theta_d_rad": [], "intensity": [], "model": [], "set": []}
     for name, subset in (("S_d", samples.diffuse), ("S_s", samples.gloss)):
@@ -269,11 +250,6 @@ def plot_samples(samples, result) -> dict:
 @job_kind("pipeline.difference", timeout_s=1800, after=after_difference)
 def difference(context) -> dict:
     """The difference (flake) BTF: measured BTF minus f_hom per texel, RGB, signed (DESIGN.md, step 6)."""
-    from carpaint import bundle as bundle_io
-    from carpaint.difference import difference_bundle
-    from carpaint.fit.result import FitResult
-    from workers.files import blob_store, get_bytes, get_directory, put_directory
-
     p = context.payload
     blobs = blob_store()
     out = context.output_dir
@@ -290,7 +266,5 @@ def difference(context) -> dict:
 @job_kind("pipeline.record", timeout_s=600, after=after_record)
 def record(context) -> dict:
     """The new FittedModel version with its provenance, the artifacts, and the measurement completed."""
-    from workers.pipeline import record_fit
-
     with context.sessions() as session:
         return record_fit(session, context.payload, job_id=context.job_id, job_key=context.key)

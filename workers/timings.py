@@ -18,6 +18,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from store import db
+from store.models import Material, Measurement, Rig
+from workers import pipeline
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -28,10 +32,6 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="paintlab-timings-"))
     os.environ.update(PAINTLAB_DATA_DIR=str(tmp / "data"), PAINTLAB_DATABASE_URL=f"sqlite:///{tmp}/paintlab.db",
                       PAINTLAB_ENVIRONMENT="test", PAINTLAB_REDIS_URL="")
-    from store import db
-    from store.models import Material, Measurement, Rig
-    from workers import pipeline
-
     db.upgrade(os.environ["PAINTLAB_DATABASE_URL"])
     sessions = db.session_factory(db.make_engine(os.environ["PAINTLAB_DATABASE_URL"]))
     with sessions() as session:

@@ -19,7 +19,14 @@ import time
 
 from sqlalchemy import func, select
 
+from store.models import Job
 from workers.config import worker_settings
+from workers.execute import WorkerStopping, run_job, worker_name
+from workers.pipeline import resume_stalled
+from workers.queue.rq import resend_orphans, work
+from workers.reaper import reap
+from workers.registry import load_kinds
+from workers.runtime import runtime
 
 log = logging.getLogger("paintlab.workers")
 
@@ -32,19 +39,12 @@ class _Stop:
 def _stop_handler(signum, frame) -> None:
     _Stop.requested = True
     if _Stop.running_job:
-        from workers.execute import WorkerStopping
-
         _Stop.running_job = False
         raise WorkerStopping()
 
 
 def embedded_process(burst: bool) -> None:
     """One embedded worker: claim the oldest queued job, run it, repeat."""
-    from store.models import Job
-    from workers.execute import WorkerStopping, run_job, worker_name
-    from workers.registry import load_kinds
-    from workers.runtime import runtime
-
     signal.signal(signal.SIGTERM, _stop_handler)
     signal.signal(signal.SIGINT, _stop_handler)
     load_kinds()
@@ -78,19 +78,12 @@ def embedded_process(burst: bool) -> None:
 
 
 def rq_process(burst: bool) -> None:
-    from workers.queue.rq import work
-    from workers.registry import load_kinds
-
     load_kinds()
     work(worker_settings(), burst=burst)
 
 
 def supervise(processes: int = 1, *, burst: bool = False, grace_s: float = 30.0) -> int:
     """Run ``processes`` workers until SIGTERM / Ctrl-C (or, with ``burst``, until there is no work)."""
-    from workers.pipeline import resume_stalled
-    from workers.reaper import reap
-    from workers.runtime import runtime
-
     settings = worker_settings()
     target = rq_process if settings.backend == "rq" else embedded_process
     context = multiprocessing.get_context("spawn")
@@ -116,8 +109,6 @@ def supervise(processes: int = 1, *, burst: bool = False, grace_s: float = 30.0)
                     with sessions() as session:
                         resume_stalled(session, quiet_s=settings.job_stale_s)
                 if settings.backend == "rq":
-                    from workers.queue.rq import resend_orphans
-
                     resend_orphans(sessions, settings)
             except Exception as error:  # the database or Redis away for a moment: try again next round
                 log.warning("reaper: %s", error)
