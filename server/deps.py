@@ -12,7 +12,7 @@ import hashlib
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Path, Request, Response, Security
+from fastapi import Depends, Path, Query, Request, Response, Security
 from fastapi.security import APIKeyCookie, APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel
 from sqlalchemy.orm import Session
@@ -42,6 +42,8 @@ def get_blobs(request: Request) -> BlobStore:
 SessionDep = Annotated[Session, Depends(get_session)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+Limit = Annotated[int, Query(ge=1, le=200, description="at most this many items (one page)")]
+Offset = Annotated[int, Query(ge=0, le=MAX_ID, description="skip this many items")]
 
 _api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="ApiKeyHeader",
                                description="an API key `pl_<prefix>_<secret>` (`paintlab apikey create`)")

@@ -63,7 +63,7 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
             assert client.get("/api/v1/rigs").status_code == 401  # a credential is needed
             reply = client.post("/api/v1/login", json={"name": user, "password": password})
             assert reply.status_code == 200, reply.text
-            rigs = client.get("/api/v1/rigs").json()
+            rigs = client.get("/api/v1/rigs").json()["items"]
             assert len(rigs) == 1
             rig = rigs[0]
             assert rig["simulated"]

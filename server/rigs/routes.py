@@ -6,10 +6,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Response
 
-from server.deps import MAX_ID, SessionDep, SettingsDep, requires
+from server.deps import MAX_ID, Limit, Offset, SessionDep, SettingsDep, requires
 from server.errors import ApiError, error_responses
 from server.rigs import service
-from server.rigs.schemas import RigCreate, RigPublic, RigStatus, RigUpdate
+from server.rigs.schemas import RigCreate, RigPage, RigPublic, RigStatus, RigUpdate
 from store.models import Rig
 
 router = APIRouter(prefix="/rigs", tags=["rigs"])
@@ -36,9 +36,10 @@ def create_rig(data: RigCreate, session: SessionDep, response: Response) -> RigP
     return RigPublic.from_row(rig)
 
 
-@router.get("", summary="Every rig", responses=error_responses(401, 403), **READ)
-def list_rigs(session: SessionDep) -> list[RigPublic]:
-    return [RigPublic.from_row(r) for r in service.list_rigs(session)]
+@router.get("", summary="The rigs, by id", responses=error_responses(401, 403, 422), **READ)
+def list_rigs(session: SessionDep, limit: Limit = 50, offset: Offset = 0) -> RigPage:
+    rows, total = service.list_rigs(session, limit=limit, offset=offset)
+    return RigPage(items=[RigPublic.from_row(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{rig_id}", summary="One rig", responses=error_responses(401, 403, 404), **READ)

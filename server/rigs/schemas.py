@@ -53,6 +53,13 @@ class RigPublic(RigBase):
                    simulated=rig.simulated, notes=rig.notes, created_at=rig.created_at)
 
 
+class RigPage(BaseModel):
+    items: list[RigPublic]
+    total: int = Field(description="how many rigs there are, over all pages")
+    limit: int
+    offset: int
+
+
 class RigStatus(BaseModel):
     """What the rig daemon says now (``status``), with the interlocks that hold a capture."""
 

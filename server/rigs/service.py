@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import delete, exists, select
+from sqlalchemy import delete, exists, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -27,8 +27,10 @@ def create_rig(session: Session, *, data: RigCreate) -> Rig:
     return rig
 
 
-def list_rigs(session: Session) -> list[Rig]:
-    return list(session.scalars(select(Rig).order_by(Rig.id)))
+def list_rigs(session: Session, *, limit: int = 50, offset: int = 0) -> tuple[list[Rig], int]:
+    """A page of the rigs, by id, and how many there are."""
+    total = session.scalar(select(func.count(Rig.id))) or 0
+    return list(session.scalars(select(Rig).order_by(Rig.id).limit(limit).offset(offset))), total
 
 
 def update_rig(session: Session, *, rig: Rig, data: RigUpdate) -> Rig:

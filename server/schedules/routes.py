@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Query, Response
+from fastapi import APIRouter, Depends, Path, Response
 
-from server.deps import MAX_ID, SessionDep, requires
+from server.deps import MAX_ID, Limit, Offset, SessionDep, requires
 from server.errors import error_responses
 from server.schedules import service
 from server.schedules.schemas import (
     ScheduleCreate,
+    SchedulePage,
     SchedulePublic,
     ScheduleRunPage,
     ScheduleRunPublic,
@@ -46,9 +47,10 @@ def create_schedule(data: ScheduleCreate, session: SessionDep, response: Respons
     return SchedulePublic.from_row(row)
 
 
-@router.get("/schedules", summary="Every schedule", responses=error_responses(401, 403), **RUN)
-def list_schedules(session: SessionDep) -> list[SchedulePublic]:
-    return [SchedulePublic.from_row(row) for row in service.list_schedules(session)]
+@router.get("/schedules", summary="The schedules, by id", responses=error_responses(401, 403, 422), **RUN)
+def list_schedules(session: SessionDep, limit: Limit = 50, offset: Offset = 0) -> SchedulePage:
+    rows, total = service.list_schedules(session, limit=limit, offset=offset)
+    return SchedulePage(items=[SchedulePublic.from_row(row) for row in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/schedules/{schedule_id}", summary="One schedule", responses=error_responses(401, 403, 404), **RUN)
@@ -70,8 +72,7 @@ def delete_schedule(schedule: ScheduleDep, session: SessionDep) -> None:
 
 @router.get("/schedules/{schedule_id}/runs", summary="A schedule's runs, newest first",
             responses=error_responses(401, 403, 404, 422), **RUN)
-def list_runs(schedule: ScheduleDep, session: SessionDep, limit: Annotated[int, Query(ge=1, le=200)] = 50,
-              offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0) -> ScheduleRunPage:
+def list_runs(schedule: ScheduleDep, session: SessionDep, limit: Limit = 50, offset: Offset = 0) -> ScheduleRunPage:
     rows, total = service.list_runs(session, schedule_id=schedule.id, limit=limit, offset=offset)
     return ScheduleRunPage(items=[ScheduleRunSummary.from_row(row) for row in rows], total=total, limit=limit,
                            offset=offset)

@@ -78,6 +78,13 @@ class SchedulePublic(ScheduleBase):
 RUN_STATES = "queued | running | succeeded | partial (some materials failed) | failed"
 
 
+class SchedulePage(BaseModel):
+    items: list[SchedulePublic]
+    total: int = Field(description="how many schedules there are, over all pages")
+    limit: int
+    offset: int
+
+
 class ScheduleRunSummary(BaseModel):
     id: int
     schedule_id: int | None = Field(description="null for a one-off run (paintlab reprocess) or a deleted schedule")

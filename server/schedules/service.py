@@ -66,8 +66,10 @@ def delete_schedule(session: Session, *, schedule: Schedule) -> None:
     session.commit()
 
 
-def list_schedules(session: Session) -> list[Schedule]:
-    return list(session.scalars(select(Schedule).order_by(Schedule.id)))
+def list_schedules(session: Session, *, limit: int = 50, offset: int = 0) -> tuple[list[Schedule], int]:
+    """A page of the schedules, by id, and how many there are."""
+    total = session.scalar(select(func.count(Schedule.id))) or 0
+    return list(session.scalars(select(Schedule).order_by(Schedule.id).limit(limit).offset(offset))), total
 
 
 def get_schedule(session: Session, *, schedule_id: int) -> Schedule:

@@ -22,7 +22,8 @@ def test_admins_create_change_and_delete_rigs_readers_see_them(api):
     assert created.headers["Location"] == f"/api/v1/rigs/{rig['id']}"
     assert {k: rig[k] for k in DOME} == DOME
     assert api.client.post("/api/v1/rigs", json=DOME, headers=api.headers("technician")).status_code == 403
-    assert api.client.get("/api/v1/rigs", headers=api.headers("viewer")).json() == [rig]
+    assert api.client.get("/api/v1/rigs", headers=api.headers("viewer")).json() == {
+        "items": [rig], "total": 1, "limit": 50, "offset": 0}
     assert api.client.get(f"/api/v1/rigs/{rig['id']}", headers=api.headers("technician")).json() == rig
 
     duplicate = api.client.post("/api/v1/rigs", json=DOME, headers=api.as_admin())

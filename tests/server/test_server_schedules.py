@@ -53,7 +53,7 @@ def test_create_returns_the_schedule_with_its_next_run(api):
     assert (following.hour, following.minute, following.second) == (3, 0, 0)
     assert body["enabled"] is True and body["last_run_at"] is None
     listed = api.client.get(URL, headers=api.headers("technician")).json()
-    assert [s["id"] for s in listed] == [body["id"]]
+    assert listed == {"items": [body], "total": 1, "limit": 50, "offset": 0}
     assert api.client.get(f"{URL}/{body['id']}", headers=api.headers("technician")).json() == body
 
 

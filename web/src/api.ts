@@ -149,9 +149,3 @@ export interface MaterialDetail extends Material {
   versions: { version: number; pipeline_version: string; created_at: string }[];
   artifacts: Artifact[];
 }
-
-/** A list endpoint's answer: a page {items, total} or a bare array. */
-export function itemsOf<T>(body: Page<T> | T[] | { items?: T[] }): T[] {
-  if (Array.isArray(body)) return body;
-  return body.items ?? [];
-}

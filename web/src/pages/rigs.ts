@@ -1,6 +1,6 @@
 // Rigs: each one's state and interlocks (GET /api/v1/rigs, /rigs/{id}/status); a rig's page starts a measurement.
 
-import { ApiError, describe, get, itemsOf, type Material, type Page, post } from "../api";
+import { ApiError, describe, get, type Material, type Page, post } from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
@@ -69,7 +69,7 @@ export async function rigsPage(root: HTMLElement): Promise<Cleanup | void> {
   root.append(h("h1", {}, "Rigs"));
   let rigs: Rig[];
   try {
-    rigs = await get<Rig[]>("/rigs");
+    rigs = (await get<Page<Rig>>("/rigs", { limit: 200 })).items;
   } catch (error) {
     root.append(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
                        describe(error, "cannot list rigs")));
@@ -162,8 +162,7 @@ async function calibrations(rigId: number): Promise<HTMLElement> {
 
 async function recentMeasurements(rigId: number): Promise<HTMLElement> {
   try {
-    const page = await get<Page<Measurement>>("/measurements", { rig_id: rigId, limit: 10 });
-    const items = itemsOf(page);
+    const { items } = await get<Page<Measurement>>("/measurements", { rig_id: rigId, limit: 10 });
     if (!items.length) return h("p", { class: "hint" }, "No measurement on this rig yet.");
     return table(["Measurement", "Material", "State", "Progress", "Operator", "Created"], items.map((m) => [
       link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, `material ${m.material_id}`),
