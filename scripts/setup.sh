@@ -40,7 +40,7 @@ fi
 # The dashboard (web/): npm ci + npm run build into web/dist, which `paintlab serve` serves at /. Skipped at once
 # when the lockfile and the sources are those of the last build; without Node.js the server says how to build it.
 if command -v npm >/dev/null; then
-    web_hash=$(cd web && find package.json package-lock.json index.html tsconfig.json vite.config.ts src scripts -type f \
+    web_hash=$(cd web && find package.json package-lock.json openapi.json index.html tsconfig.json vite.config.ts src scripts -type f \
         -print0 | sort -z | xargs -0 sha256sum | sha256sum | cut -d' ' -f1)
     if [ ! -f web/dist/index.html ] || [ "$(cat web/dist/.paintlab-build 2>/dev/null)" != "$web_hash" ]; then
         lock_hash=$(sha256sum web/package-lock.json | cut -d' ' -f1)

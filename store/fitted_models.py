@@ -39,6 +39,8 @@ class ProvenanceCreate(BaseModel):
 
 
 class FittedModelBase(BaseModel):
+    model_config = ConfigDict(json_schema_serialization_defaults_required=True)  # answers always carry them
+
     parameters: JsonObject = Field(description="the fitted model, as paintlab fit writes it")
     diagnostics: JsonObject = Field(default_factory=dict, description="fit error, residuals, quality")
     pipeline_version: Text = Field(min_length=1, max_length=64, description="version of the pipeline that fitted")

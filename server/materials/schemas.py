@@ -27,7 +27,7 @@ class MaterialCreate(MaterialBase):
 
 
 class MaterialPublic(MaterialBase):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+    model_config = ConfigDict(json_schema_serialization_defaults_required=True, json_schema_extra={"examples": [{
         "id": 7, "name": "Silver metallic, panel 3", "paint_code": "LY7W", "manufacturer": "Reflex Coatings",
         "tags": ["metallic", "silver"], "notes": "fine aluminium flakes, 2K clear coat",
         "created_at": "2025-12-13T10:00:00Z", "latest_version": 2}]})

@@ -1,11 +1,17 @@
-"""Every collection answers one page shape, {items, total, limit, offset} (docs/api.md, "Lists"): read off the
-OpenAPI schema, so a new list route that answers a bare array fails here."""
+"""The OpenAPI schema: every collection answers one page shape, {items, total, limit, offset} (docs/api.md,
+"Lists"), read off the schema so that a new list route answering a bare array fails here; and web/openapi.json,
+which the dashboard's types are generated from where no Python is at hand (the Docker image), is the current one."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import pytest
 
 from server.openapi_dump import openapi_schema
+
+COMMITTED = Path(__file__).resolve().parents[2] / "web" / "openapi.json"
 
 # Read whole (small, per parent): a material's models and artifacts, a rig's calibrations.
 ARRAYS = {"/api/v1/materials/{material_id}/models", "/api/v1/materials/{material_id}/artifacts",
@@ -36,3 +42,9 @@ def test_every_list_route_answers_a_page(schema):
         assert page["properties"]["items"]["type"] == "array", path
         parameters = {p["name"] for p in schema["paths"][path]["get"].get("parameters", [])}
         assert {"limit", "offset"} <= parameters, path
+
+
+def test_the_committed_schema_of_the_dashboard_is_current(schema):
+    assert json.loads(COMMITTED.read_text(encoding="utf-8")) == schema, \
+        "web/openapi.json is behind the server: run `.venv/bin/python -m server.openapi_dump web/openapi.json` " \
+        "(npm run build does) and commit it"

@@ -4,6 +4,8 @@
 // password), sent by the browser itself; or an API key pasted on the login page, kept in
 // sessionStorage (gone when the tab closes) and sent as X-API-Key.
 
+import type { components } from "../generated/api";
+
 export const API = "/api/v1";
 const KEY_STORAGE = "paintlab.api_key";
 // A browser session must send this header on requests that change something (server/sessions.py: against
@@ -92,60 +94,23 @@ export function describe(error: unknown, what: string): string {
   return `${what}: ${(error as Error).message ?? String(error)}`;
 }
 
-// The shapes the dashboard reads (server/materials/schemas.py; the rest as docs/api.md describes them).
+// The shapes the dashboard reads: the API's own schemas, generated from its OpenAPI document into
+// generated/api.d.ts by `npm run build` (scripts/api-types.mjs), so they cannot drift from the server.
 
-export interface Me {
-  user: string;
-  role: string;
-  scopes: string[];
-}
-
-export interface Material {
-  id: number;
-  name: string;
-  paint_code: string | null;
-  manufacturer: string | null;
-  tags: string[];
-  notes: string;
-  created_at: string;
-  latest_version: number | null;
-}
-
-export interface Page<T> {
-  items: T[];
-  total: number;
-  limit: number;
-  offset: number;
-}
-
-export interface FittedModel {
-  id: number;
-  material_id: number;
-  version: number;
-  parameters: Record<string, unknown>;
-  diagnostics: Record<string, unknown>;
-  pipeline_version: string;
-  provenance: { inputs: { role: string; sha256: string; artifact_id: number | null }[];
-                options: Record<string, unknown>; producer: string | null;
-                parameters_sha256: string; inputs_sha256: string };
-  created_at: string;
-}
-
-export interface Artifact {
-  id: number;
-  material_id: number;
-  model_version: number | null;
-  kind: string;
-  sha256: string;
-  size_bytes: number;
-  media_type: string;
-  filename: string;
-  created_at: string;
-  download_url: string;
-}
-
-export interface MaterialDetail extends Material {
-  latest_model: FittedModel | null;
-  versions: { version: number; pipeline_version: string; created_at: string }[];
-  artifacts: Artifact[];
-}
+export type Schemas = components["schemas"];
+export type Me = Schemas["Me"];
+export type Material = Schemas["MaterialPublic"];
+export type MaterialPage = Schemas["MaterialPage"];
+export type MaterialDetail = Schemas["MaterialDetail"];
+export type FittedModel = Schemas["FittedModelPublic"];
+export type Artifact = Schemas["ArtifactPublic"];
+export type Rig = Schemas["RigPublic"];
+export type RigPage = Schemas["RigPage"];
+export type RigStatus = Schemas["RigStatus"];
+export type Calibration = Schemas["CalibrationPublic"];
+export type Measurement = Schemas["MeasurementPublic"];
+export type MeasurementPage = Schemas["MeasurementPage"];
+export type MeasurementDetail = Schemas["MeasurementDetail"];
+export type Job = Schemas["JobPublic"];
+export type JobPage = Schemas["JobPage"];
+export type JobDetail = Schemas["JobDetail"];

@@ -1,34 +1,10 @@
 // Jobs: the list with failures first to hand, a job's log and error, retry and cancel (GET/POST /api/v1/jobs).
 
-import { ApiError, describe, get, type Page, post } from "../api";
+import { ApiError, describe, get, type Job, type JobDetail, type JobPage, post } from "../api";
 import { fill, fmtDate, h, link, notice, table } from "../dom";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
 import { subscribe } from "../sse";
-
-interface Job {
-  id: number;
-  kind: string;
-  state: string;
-  progress: number;
-  attempts: number;
-  max_attempts: number;
-  timeout_s: number;
-  measurement_id: number | null;
-  material_id: number | null;
-  parent_id: number | null;
-  worker: string | null;
-  error: string | null;
-  created_at: string;
-  started_at: string | null;
-  finished_at: string | null;
-}
-
-interface JobDetail extends Job {
-  payload: Record<string, unknown>;
-  result: Record<string, unknown> | null;
-  log: string;
-}
 
 const STATES = ["", "failed", "running", "queued", "succeeded", "cancelled"];
 const RETRYABLE = new Set(["failed", "cancelled"]);
@@ -65,9 +41,9 @@ export async function jobsPage(root: HTMLElement, _params: Params, query: URLSea
   root.append(h("h1", {}, "Jobs"), h("p", {}, h("label", {}, "Show ", filter)), message, list);
 
   async function load(): Promise<boolean> {
-    let page: Page<Job>;
+    let page: JobPage;
     try {
-      page = await get<Page<Job>>("/jobs", { state, limit: 100 });
+      page = await get<JobPage>("/jobs", { state, limit: 100 });
     } catch (error) {
       list.replaceChildren(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
                                   describe(error, "cannot list jobs")));

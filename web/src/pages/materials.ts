@@ -1,6 +1,6 @@
 // The material list with search: text, tag, paint code, manufacturer (GET /api/v1/materials), paginated.
 
-import { describe, get, type Material, type Page } from "../api";
+import { describe, get, type MaterialPage } from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
 import { navigate, type Params } from "../router";
 
@@ -34,9 +34,9 @@ export async function materialsPage(root: HTMLElement, _params: Params, query: U
   const results = h("div", { id: "material-results" }, h("p", { class: "hint" }, "Loading..."));
   root.append(h("h1", {}, "Materials"), form, results);
 
-  let page: Page<Material>;
+  let page: MaterialPage;
   try {
-    page = await get<Page<Material>>("/materials", {
+    page = await get<MaterialPage>("/materials", {
       q: query.get("q"), tag: query.getAll("tag"), paint_code: query.get("paint_code"),
       manufacturer: query.get("manufacturer"), limit: PAGE_SIZE, offset,
     });

@@ -3,26 +3,11 @@
 // The stream: measurement:<id> replayed from its first event (so the grid is whole after a reload), and
 // rig:<id> live only (interlocks, the daemon's connection).
 
-import { describe, get, post } from "../api";
+import { describe, get, type Measurement, type MeasurementDetail, post } from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
 import type { Cleanup, Params } from "../router";
 import { can } from "../session";
 import { type StreamEvent, subscribe } from "../sse";
-import type { Measurement } from "./rigs";
-
-interface Job {
-  id: number;
-  kind: string;
-  state: string;
-  progress: number;
-  attempts: number;
-  error: string | null;
-}
-
-interface MeasurementDetail extends Measurement {
-  manifest: Record<string, unknown>;
-  jobs: Job[];
-}
 
 const ENDED = new Set(["completed", "failed", "aborted"]);
 const MAX_LOG = 200;

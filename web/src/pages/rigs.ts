@@ -1,45 +1,13 @@
 // Rigs: each one's state and interlocks (GET /api/v1/rigs, /rigs/{id}/status); a rig's page starts a measurement.
 
-import { ApiError, describe, get, type Material, type Page, post } from "../api";
+import {
+  ApiError, type Calibration, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
+  post, type Rig, type RigPage, type RigStatus,
+} from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
 import { subscribe } from "../sse";
-
-export interface Rig {
-  id: number;
-  name: string;
-  daemon_host: string;
-  daemon_port: number;
-  simulated: boolean;
-  notes: string;
-}
-
-export interface RigStatus {
-  rig_id: number;
-  daemon: string;
-  state: string;
-  done: number | null;
-  total: number | null;
-  interlocks: string[];
-  message: string | null;
-}
-
-export interface Measurement {
-  id: number;
-  material_id: number;
-  rig_id: number | null;
-  plan: Record<string, unknown>;
-  state: string;
-  progress: number;
-  operator: string | null;
-  error: string | null;
-  fitted_model_id: number | null;
-  created_at: string;
-  started_at: string | null;
-  captured_at: string | null;
-  finished_at: string | null;
-}
 
 const STATUS_POLL_MS = 5000;
 
@@ -69,7 +37,7 @@ export async function rigsPage(root: HTMLElement): Promise<Cleanup | void> {
   root.append(h("h1", {}, "Rigs"));
   let rigs: Rig[];
   try {
-    rigs = (await get<Page<Rig>>("/rigs", { limit: 200 })).items;
+    rigs = (await get<RigPage>("/rigs", { limit: 200 })).items;
   } catch (error) {
     root.append(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
                        describe(error, "cannot list rigs")));
@@ -95,7 +63,7 @@ export async function rigsPage(root: HTMLElement): Promise<Cleanup | void> {
 
 /** Find the material by exact name, or create it (POST /api/v1/materials). */
 async function materialFor(name: string, paintCode: string): Promise<Material> {
-  const page = await get<Page<Material>>("/materials", { q: name, limit: 200 });
+  const page = await get<MaterialPage>("/materials", { q: name, limit: 200 });
   const same = page.items.find((m) => m.name === name);
   if (same) return same;
   return post<Material>("/materials", { name, paint_code: paintCode || null });
@@ -136,14 +104,6 @@ function startForm(rig: Rig): HTMLElement {
   return h("div", {}, form, message);
 }
 
-interface Calibration {
-  id: number;
-  kind: string;
-  version: number;
-  valid_from: string;
-  summary: Record<string, unknown>;
-}
-
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
 async function calibrations(rigId: number): Promise<HTMLElement> {
   let rows: Calibration[];
@@ -162,7 +122,7 @@ async function calibrations(rigId: number): Promise<HTMLElement> {
 
 async function recentMeasurements(rigId: number): Promise<HTMLElement> {
   try {
-    const { items } = await get<Page<Measurement>>("/measurements", { rig_id: rigId, limit: 10 });
+    const { items } = await get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 10 });
     if (!items.length) return h("p", { class: "hint" }, "No measurement on this rig yet.");
     return table(["Measurement", "Material", "State", "Progress", "Operator", "Created"], items.map((m) => [
       link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, `material ${m.material_id}`),
