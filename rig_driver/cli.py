@@ -21,6 +21,7 @@ from rig_driver.sim.cameras import RenderPool, VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
 from rig_driver.sim.session import simulate_session
+from rig_driver.states import RigState
 
 log = logging.getLogger("paintlab.rig")
 USER_ERRORS = (ControllerError, LinkError)
@@ -116,7 +117,7 @@ async def _run(args) -> int:
         engine.controller.close()
     print(f"capture {args.capture}: {report.status} - {report.message} ({report.steps_this_run} steps this run, "
           f"{report.retries} retries, {report.suspensions} suspensions, {report.seconds:.1f} s)")
-    return 0 if report.status == "complete" else 1
+    return 0 if report.status == RigState.complete else 1
 
 
 async def _daemon(args) -> int:

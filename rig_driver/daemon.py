@@ -26,6 +26,7 @@ from rig_driver.cameras import CameraArray
 from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerClient
 from rig_driver.engine import Engine, EngineOptions, RunReport
+from rig_driver.states import RigState
 
 log = logging.getLogger(__name__)
 SLOW_CLIENT_BYTES = 1 << 20  # a client this far behind on events is dropped, not waited for
@@ -42,7 +43,7 @@ class RigDaemon:
         self.engine: Engine | None = None
         self.run_task: asyncio.Task | None = None
         self.last_report: RunReport | None = None
-        self.last_event: dict = {"event": "state", "state": "idle"}
+        self.last_event: dict = {"event": "state", "state": RigState.idle}
         self._clients: set[asyncio.StreamWriter] = set()
 
     def publish(self, event: dict) -> None:
@@ -83,11 +84,11 @@ class RigDaemon:
             self.last_report = await engine.run()
         except Exception as error:  # the engine reports expected failures itself; this is the rest
             log.exception("capture run crashed")
-            self.publish({"event": "state", "state": "failed", "message": f"internal error: {error}"})
+            self.publish({"event": "state", "state": RigState.failed, "message": f"internal error: {error}"})
 
     def status(self) -> dict:
         report = self.last_report
-        return {"state": self.engine.state if self.engine else "idle", "last_event": self.last_event,
+        return {"state": self.engine.state if self.engine else RigState.idle, "last_event": self.last_event,
                 "last_report": None if report is None else {"status": report.status, "message": report.message,
                                                              "steps_done": report.steps_done,
                                                              "steps_total": report.steps_total}}

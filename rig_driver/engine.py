@@ -44,6 +44,7 @@ from rig_driver.controller import ControllerClient, ControllerError, LinkLost
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, Interlock, State
+from rig_driver.states import RigState
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +76,7 @@ class EngineOptions:
 
 @dataclass
 class RunReport:
-    status: str  # "complete", "aborted", "failed"
+    status: RigState  # complete, aborted or failed (:data:`rig_driver.states.RUN_ENDS`)
     steps_total: int
     steps_done: int
     steps_this_run: int
@@ -98,7 +99,7 @@ class Engine:
         self.rig = rig or {}
         self.options = options
         self.emit = emit or (lambda event: None)
-        self.state = "idle"
+        self.state = RigState.idle
         self._pause = asyncio.Event()
         self._resume = asyncio.Event()
         self._abort = False
@@ -120,7 +121,7 @@ class Engine:
         self._abort = True
         self._resume.set()
 
-    def _set_state(self, state: str, **extra) -> None:
+    def _set_state(self, state: RigState, **extra) -> None:
         self.state = state
         self.emit({"event": "state", "state": state, **extra})
 
@@ -129,18 +130,18 @@ class Engine:
             raise RunAborted("aborted by request")
         if self._pause.is_set():
             await self._drain()  # paused means every captured step is on disk
-            self._set_state("paused")
+            self._set_state(RigState.paused)
             await self._resume.wait()
             if self._abort:
                 raise RunAborted("aborted by request")
-            self._set_state("running")
+            self._set_state(RigState.running)
 
     # ------------------------------------------------------------------ running
     async def run(self) -> RunReport:
         started = time.monotonic()
         self.store.begin(self.plan, cameras=list(self.cameras.camera_ids), rig=self.rig)
         done = self.store.completed_steps()
-        report = RunReport("failed", len(self.plan.steps), len(done), 0, 0, 0)
+        report = RunReport(RigState.failed, len(self.plan.steps), len(done), 0, 0, 0)
         if done:
             self.store.log("resume", completed=len(done))
             log.info("resuming %s: %d of %d steps already complete", self.store.root, len(done), report.steps_total)
@@ -151,31 +152,31 @@ class Engine:
             await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
             heartbeat = asyncio.create_task(self._heartbeat())
             await self._make_ready(status, report)
-            self._set_state("running", done=len(done), total=report.steps_total)
+            self._set_state(RigState.running, done=len(done), total=report.steps_total)
             for step in self.plan.steps:
                 if step.index in done:
                     continue
                 await self._checkpoint()
                 await self._run_step(step, report)
             await self._drain()
-            report.status, report.message = "complete", f"{report.steps_total} steps complete"
+            report.status, report.message = RigState.complete, f"{report.steps_total} steps complete"
         except RunAborted as error:
-            report.status, report.message = "aborted", str(error)
+            report.status, report.message = RigState.aborted, str(error)
         except (ControllerError, LinkError, StepProblem, OSError) as error:
-            report.status, report.message = "failed", str(error)
+            report.status, report.message = RigState.failed, str(error)
             log.error("run failed: %s", error)
             link_lost = isinstance(error, (LinkLost, LinkError))
         finally:
             if heartbeat:
                 heartbeat.cancel()
-            if report.status == "failed" and link_lost:  # nobody to tell: its watchdog disarms the flash
+            if report.status == RigState.failed and link_lost:  # nobody to tell: its watchdog disarms the flash
                 self.store.log("unsafe", message="the link is lost; the controller's watchdog disarms it")
             else:
                 await self._make_safe()
             try:
                 await self._drain()
             except OSError as error:  # the frames of the last steps could not be written
-                report.status, report.message = "failed", str(error)
+                report.status, report.message = RigState.failed, str(error)
             report.seconds = time.monotonic() - started
             self.store.log("end", status=report.status, message=report.message)
             self.store.write_manifest(status=report.status)
@@ -227,7 +228,7 @@ class Engine:
         """Wait until the interlocks clear, then reset the fault (suspender)."""
         report.suspensions += 1
         reason = status.fault.name if status.fault != Fault.NONE else ",".join(status.to_json()["interlocks"])
-        self._set_state("suspended", reason=reason)
+        self._set_state(RigState.suspended, reason=reason)
         self.store.log("suspended", reason=reason)
         deadline = time.monotonic() + self.options.suspend_timeout_s
         while True:
@@ -242,7 +243,7 @@ class Engine:
         if status.state == State.FAULT:
             await self.controller.reset()
         self.store.log("resumed", reason=reason)
-        self._set_state("running")
+        self._set_state(RigState.running)
 
     async def _wait_for_link(self, report: RunReport, error: LinkLost) -> None:
         """The controller stopped answering: wait (bounded) until it answers again, then bring it
@@ -250,7 +251,7 @@ class Engine:
         report.suspensions += 1
         reason = f"link lost: {error}"
         log.warning("suspended: %s", reason)
-        self._set_state("suspended", reason=reason)
+        self._set_state(RigState.suspended, reason=reason)
         self.store.log("suspended", reason=reason)
         timeout_s = self.options.link_lost_timeout_s
         deadline = time.monotonic() + timeout_s
@@ -272,7 +273,7 @@ class Engine:
         if status.state == State.FAULT or status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
             await self._suspend(report, status)
         await self.controller.heartbeat()
-        self._set_state("running")
+        self._set_state(RigState.running)
 
     async def _run_step(self, step: Step, report: RunReport) -> None:
         attempt = 0

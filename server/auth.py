@@ -24,6 +24,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
+from store.enums import Role
 from store.models import ApiKey, User
 
 SCOPES: dict[str, str] = {
@@ -36,10 +37,10 @@ SCOPES: dict[str, str] = {
 }
 
 ROLE_SCOPES: dict[str, frozenset[str]] = {
-    "viewer": frozenset({"materials:read"}),
-    "designer": frozenset({"materials:read", "variants:write"}),
-    "technician": frozenset({"materials:read", "materials:write", "jobs:run", "rig:control"}),
-    "admin": frozenset(SCOPES),
+    Role.viewer: frozenset({"materials:read"}),
+    Role.designer: frozenset({"materials:read", "variants:write"}),
+    Role.technician: frozenset({"materials:read", "materials:write", "jobs:run", "rig:control"}),
+    Role.admin: frozenset(SCOPES),
 }
 ROLES = tuple(ROLE_SCOPES)
 

@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import argparse
 
+from store.enums import Role
+
 
 class ServerCommandError(Exception):
     """A user-facing failure of a server command: printed as one line, exit status 2."""
 
 
 USER_ERRORS = (ServerCommandError,)
-ROLES = ("viewer", "designer", "technician", "admin")  # server.auth.ROLES, repeated to keep imports light
+ROLES = [role.value for role in Role]
 
 
 def _positive_days(text: str) -> float:

@@ -29,3 +29,40 @@ class JobState(StrEnum):
 
 
 FINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.cancelled})  # a job in one never runs again
+OPEN_STATES = frozenset({JobState.queued, JobState.running})  # a job in one may still run
+
+
+class MeasurementState(StrEnum):
+    """A measurement's state (``measurements.state``): pending -> capturing (paused) -> processing -> completed,
+    or failed / aborted."""
+
+    pending = "pending"
+    capturing = "capturing"
+    paused = "paused"
+    processing = "processing"
+    completed = "completed"
+    failed = "failed"
+    aborted = "aborted"
+
+
+ENDED_MEASUREMENT_STATES = frozenset({MeasurementState.completed, MeasurementState.failed,
+                                      MeasurementState.aborted})  # nothing changes it after
+
+
+class ScheduleRunState(StrEnum):
+    """A scheduled reprocessing run's state (``schedule_runs.state``)."""
+
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    partial = "partial"  # some materials failed
+    failed = "failed"
+
+
+class Role(StrEnum):
+    """A user's role; it decides their scopes (``server.auth.ROLE_SCOPES``)."""
+
+    viewer = "viewer"
+    designer = "designer"
+    technician = "technician"
+    admin = "admin"

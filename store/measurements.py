@@ -10,6 +10,7 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
+from store.enums import MeasurementState
 from store.events import publish
 from store.models import Measurement
 
@@ -20,10 +21,10 @@ def set_state(session: Session, measurement: Measurement, state: str, *, stage: 
     measurement.state = state
     if progress is not None:
         measurement.progress = max(0.0, min(1.0, progress))
-    if state == "failed":
+    if state == MeasurementState.failed:
         measurement.error = error
         measurement.finished_at = utcnow()
-    elif state == "completed":
+    elif state == MeasurementState.completed:
         measurement.error, measurement.finished_at, measurement.progress = None, utcnow(), 1.0
     publish(session, f"measurement:{measurement.id}", "measurement",
             {"measurement_id": measurement.id, "state": state, "stage": stage,

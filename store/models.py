@@ -15,6 +15,7 @@ from sqlalchemy import Integer as sa_Integer
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from store.db import Base, UTCDateTime, utcnow
+from store.enums import JobState, MeasurementState, ScheduleRunState
 
 JsonObject = dict[str, Any]
 
@@ -189,7 +190,7 @@ class Measurement(Base):
     material_id: Mapped[int] = mapped_column(ForeignKey("materials.id", ondelete="CASCADE"), index=True)
     rig_id: Mapped[int | None] = mapped_column(ForeignKey("rigs.id", ondelete="SET NULL"), index=True)
     plan: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # {"name": "measurement", "lights": [...]}
-    state: Mapped[str] = mapped_column(String(16), default="pending", index=True)
+    state: Mapped[str] = mapped_column(String(16), default=MeasurementState.pending, index=True)
     progress: Mapped[float] = mapped_column(default=0.0)
     operator_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
     capture_path: Mapped[str | None] = mapped_column(String(1000))
@@ -218,7 +219,7 @@ class Job(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     key: Mapped[str] = mapped_column(String(64), unique=True)
     kind: Mapped[str] = mapped_column(String(32), index=True)
-    state: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    state: Mapped[str] = mapped_column(String(16), default=JobState.queued, index=True)
     progress: Mapped[float] = mapped_column(default=0.0)
     attempts: Mapped[int] = mapped_column(default=0)
     max_attempts: Mapped[int] = mapped_column(default=3)
@@ -282,7 +283,7 @@ class ScheduleRun(Base):
     schedule_id: Mapped[int | None] = mapped_column(ForeignKey("schedules.id", ondelete="SET NULL"), index=True)
     stage: Mapped[str] = mapped_column(String(32))
     filter: Mapped[JsonObject] = mapped_column(JSON, default=dict)
-    state: Mapped[str] = mapped_column(String(16), default="running")
+    state: Mapped[str] = mapped_column(String(16), default=ScheduleRunState.running)
     report: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # per material: version and error before/after
     started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)

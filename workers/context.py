@@ -17,6 +17,7 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from store.db import utcnow
+from store.enums import JobState
 from store.models import Job
 from workers.events import job_event
 
@@ -52,7 +53,7 @@ class JobContext:
         return path
 
     def owned(self):
-        return (Job.id == self.job_id, Job.state == "running", Job.worker == self.worker,
+        return (Job.id == self.job_id, Job.state == JobState.running, Job.worker == self.worker,
                 Job.attempts == self.attempt)
 
     def log(self, message: str) -> None:
@@ -84,7 +85,7 @@ class JobContext:
                 session.rollback()
                 raise JobLost(f"job {self.job_id} was cancelled or handed to another worker")
             job = session.get(Job, self.job_id)
-            job_event(session, job, message=message, state="running", progress=fraction)
+            job_event(session, job, message=message, state=JobState.running, progress=fraction)
             session.commit()
 
     def check(self) -> None:

@@ -20,6 +20,7 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from store.db import utcnow
+from store.enums import JobState
 from store.models import Job
 from workers.config import worker_settings
 from workers.context import Heartbeat, JobContext, JobLost
@@ -70,8 +71,8 @@ def claim(sessions: sessionmaker[Session], job_id: int, worker: str) -> Job | No
     now = utcnow()
     with sessions() as session:
         claimed = session.execute(
-            update(Job).where(Job.id == job_id, Job.state == "queued")
-            .values(state="running", worker=worker, attempts=Job.attempts + 1, started_at=now, heartbeat_at=now,
+            update(Job).where(Job.id == job_id, Job.state == JobState.queued)
+            .values(state=JobState.running, worker=worker, attempts=Job.attempts + 1, started_at=now, heartbeat_at=now,
                     progress=0.0, error=None)).rowcount == 1
         if not claimed:
             session.rollback()
@@ -96,7 +97,7 @@ def run_job(sessions: sessionmaker[Session], job_id: int, *, worker: str, data_d
                          progress_interval_s=settings.progress_interval_s)
     heartbeat = Heartbeat(context, settings.job_heartbeat_s)
     heartbeat.start()
-    state, result, error, trace = "failed", None, None, ""
+    state, result, error, trace = JobState.failed, None, None, ""
     try:
         try:
             kind = get_kind(job.kind)
@@ -104,7 +105,7 @@ def run_job(sessions: sessionmaker[Session], job_id: int, *, worker: str, data_d
             raise UnknownKind(str(exc.args[0])) from None
         with deadline(job.timeout_s) if enforce_timeout else _nothing():
             result = kind.run(context)
-        state = "succeeded"
+        state = JobState.succeeded
         if result is not None and not isinstance(result, dict):
             result = {"value": result}
     except JobLost as lost:
@@ -141,7 +142,7 @@ def _finish(sessions, context: JobContext, *, state: str, result, error: str | N
         if error:
             text += f"[{utcnow():%H:%M:%S}] failed: {error}\n"
         values = {"state": state, "result": result, "error": error, "finished_at": utcnow(),
-                  "progress": 1.0 if state == "succeeded" else Job.progress, "log": Job.log + text}
+                  "progress": 1.0 if state == JobState.succeeded else Job.progress, "log": Job.log + text}
         if session.execute(update(Job).where(*context.owned()).values(**values)).rowcount != 1:
             session.rollback()
             log.warning("job %s was cancelled or handed to another worker before it ended", context.job_id)
@@ -163,7 +164,7 @@ def _finish(sessions, context: JobContext, *, state: str, result, error: str | N
 
 def _requeue_own(sessions, context: JobContext, why: str) -> None:
     with sessions() as session:
-        values = {"state": "queued", "worker": None, "attempts": Job.attempts - 1, "heartbeat_at": utcnow(),
+        values = {"state": JobState.queued, "worker": None, "attempts": Job.attempts - 1, "heartbeat_at": utcnow(),
                   "log": Job.log + context.take_log() + f"[{utcnow():%H:%M:%S}] {why}\n"}
         if session.execute(update(Job).where(*context.owned()).values(**values)).rowcount == 1:
             job = session.get(Job, context.job_id)

@@ -26,7 +26,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
-from store.enums import ArtifactKind
+from store.enums import ENDED_MEASUREMENT_STATES, OPEN_STATES, ArtifactKind, JobState, MeasurementState
 from store.fitted_models import FittedModelCreate, add_fitted_model
 from store.measurements import set_state
 from store.models import Artifact, FittedModel, Job, Material, Measurement
@@ -78,8 +78,8 @@ def _advance(session: Session, job: Job, stage: str, progress: float) -> Measure
     if job.measurement_id is None:
         return None
     measurement = session.get(Measurement, job.measurement_id)
-    if measurement is not None and measurement.state not in ("failed", "aborted", "completed"):
-        set_state(session, measurement, "processing", stage=stage, progress=progress)
+    if measurement is not None and measurement.state not in ENDED_MEASUREMENT_STATES:
+        set_state(session, measurement, MeasurementState.processing, stage=stage, progress=progress)
     return measurement
 
 
@@ -87,12 +87,12 @@ def _fail(session: Session, job: Job, report: str) -> None:
     if job.measurement_id is None:
         return
     measurement = session.get(Measurement, job.measurement_id)
-    if measurement is not None and measurement.state != "failed":
-        set_state(session, measurement, "failed", stage=job.kind, error=report)
+    if measurement is not None and measurement.state != MeasurementState.failed:
+        set_state(session, measurement, MeasurementState.failed, stage=job.kind, error=report)
 
 
 def _stage_failed(session: Session, job: Job) -> bool:
-    if job.state == "succeeded":
+    if job.state == JobState.succeeded:
         return False
     _fail(session, job, f"{job.kind} failed (job {job.id}): {job.error}; retry job {job.id} to run it again")
     return True
@@ -144,7 +144,7 @@ def after_view(session: Session, job: Job) -> None:
     prepare = session.get(Job, job.parent_id)
     views = list(session.scalars(select(Job).where(Job.parent_id == prepare.id, Job.kind == "pipeline.view")
                                  .order_by(Job.id)))
-    done = [v for v in views if v.state == "succeeded"]
+    done = [v for v in views if v.state == JobState.succeeded]
     ended = [v for v in views if v.state in queue.FINAL_STATES]
     expected = len(prepare.result["cameras"])
     if len(ended) < expected:
@@ -152,7 +152,7 @@ def after_view(session: Session, job: Job) -> None:
         _advance(session, job, f"views {len(done)} of {expected}", PROGRESS["pipeline.view"] + span * len(done)
                  / expected)
         return
-    failed = [v for v in views if v.state != "succeeded"]
+    failed = [v for v in views if v.state != JobState.succeeded]
     if failed:
         lines = [f"{v.payload['camera']} (job {v.id}): {v.error}" for v in failed]
         _fail(session, job, f"{len(failed)} of {expected} views failed: " + "; ".join(lines)
@@ -248,7 +248,7 @@ def record_fit(session: Session, payload: dict, *, job_id: int, job_key: str) ->
         measurement = session.get(Measurement, payload["measurement_id"])
         if measurement is not None:
             measurement.fitted_model_id = model.id
-            set_state(session, measurement, "completed", stage="record", progress=1.0)
+            set_state(session, measurement, MeasurementState.completed, stage="record", progress=1.0)
     session.commit()
     return {"fitted_model_id": model.id, "version": model.version, "artifacts": artifacts,
             "recorded_at": utcnow().isoformat(), "job_id": job_id}
@@ -296,19 +296,20 @@ def resume_stalled(session: Session, *, quiet_s: float) -> list[int]:
     Returns the measurements resumed."""
     cutoff = utcnow() - dt.timedelta(seconds=quiet_s)
     resumed = []
-    for measurement in list(session.scalars(select(Measurement).where(Measurement.state == "processing"))):
+    processing = select(Measurement).where(Measurement.state == MeasurementState.processing)
+    for measurement in list(session.scalars(processing)):
         jobs = measurement_jobs(session, measurement.id)
         finished = [job.finished_at for job in jobs if job.finished_at is not None]
-        if any(job.state in ("queued", "running") for job in jobs) or not finished or max(finished) > cutoff:
+        if any(job.state in OPEN_STATES for job in jobs) or not finished or max(finished) > cutoff:
             continue
         for job in jobs:
-            if job.kind.startswith("pipeline.") and job.state in ("succeeded", "failed"):
+            if job.kind.startswith("pipeline.") and job.state in (JobState.succeeded, JobState.failed):
                 hook = get_kind(job.kind).after
                 if hook is not None:
                     hook(session, job)
         new = len(measurement_jobs(session, measurement.id)) - len(jobs)
         session.refresh(measurement)
-        if new or measurement.state != "processing":
+        if new or measurement.state != MeasurementState.processing:
             log.warning("measurement %s had stalled; resumed (%d new job(s))", measurement.id, new)
             resumed.append(measurement.id)
     return resumed

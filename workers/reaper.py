@@ -13,6 +13,7 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from store.db import utcnow
+from store.enums import JobState
 from store.models import Job
 from workers.config import worker_settings
 from workers.events import job_event
@@ -29,16 +30,16 @@ def reap(sessions: sessionmaker[Session], *, stale_s: float | None = None) -> li
     cutoff = now - dt.timedelta(seconds=stale_s)
     acted = []
     with sessions() as session:
-        stale = list(session.scalars(select(Job).where(Job.state == "running", Job.heartbeat_at < cutoff)))
+        stale = list(session.scalars(select(Job).where(Job.state == JobState.running, Job.heartbeat_at < cutoff)))
         for job in stale:
             silent = f"worker {job.worker} silent since {job.heartbeat_at:%H:%M:%S}"
-            where = (Job.id == job.id, Job.state == "running", Job.heartbeat_at < cutoff)
+            where = (Job.id == job.id, Job.state == JobState.running, Job.heartbeat_at < cutoff)
             if job.attempts >= job.max_attempts:
                 why = f"lost its worker on all {job.attempts} attempts (last: {silent})"
-                values = {"state": "failed", "error": why, "finished_at": now}
+                values = {"state": JobState.failed, "error": why, "finished_at": now}
             else:
                 why = f"requeued: {silent}"
-                values = {"state": "queued", "worker": None, "heartbeat_at": now}
+                values = {"state": JobState.queued, "worker": None, "heartbeat_at": now}
             values["log"] = Job.log + f"[{now:%Y-%m-%d %H:%M:%S}] {why}\n"
             if session.execute(update(Job).where(*where).values(**values)).rowcount != 1:
                 session.rollback()
@@ -48,7 +49,7 @@ def reap(sessions: sessionmaker[Session], *, stale_s: float | None = None) -> li
             session.commit()
             log.warning("job %s (%s): %s", job.id, job.kind, why)
             acted.append(job.id)
-            if job.state == "queued":
+            if job.state == JobState.queued:
                 enqueue(job)
             else:
                 try:

@@ -31,7 +31,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from store.cron import next_time
 from store.db import utcnow
-from store.enums import FINAL_STATES
+from store.enums import FINAL_STATES, JobState, ScheduleRunState
 from store.event_settings import EventSettings
 from store.events import prune_events, publish
 from store.models import FittedModel, Job, Schedule, ScheduleRun
@@ -149,8 +149,8 @@ def run_schedule(session_factory: sessionmaker[Session], schedule_or_filter: Sch
         if run_id is None:
             schedule_id, stage_name, filter_json = _resolve(session, schedule_or_filter, stage)
             get_stage(stage_name)
-            run = ScheduleRun(schedule_id=schedule_id, stage=stage_name, filter=filter_json, state="running",
-                              report={}, started_at=utcnow())
+            run = ScheduleRun(schedule_id=schedule_id, stage=stage_name, filter=filter_json,
+                              state=ScheduleRunState.running, report={}, started_at=utcnow())
             session.add(run)
             session.flush()
         else:
@@ -166,7 +166,7 @@ def run_schedule(session_factory: sessionmaker[Session], schedule_or_filter: Sch
         except Exception as error:  # noqa: BLE001 - the run records why it failed, then the caller sees it
             session.rollback()
             log.exception("schedule run %s failed", run.id)
-            run.state, run.finished_at = "failed", utcnow()
+            run.state, run.finished_at = ScheduleRunState.failed, utcnow()
             run.report = {**(run.report or {}), "error": f"{type(error).__name__}: {error}"}
             _publish_run(session, run, error=str(error))
             session.commit()
@@ -210,17 +210,17 @@ def _chain(session: Session, root_id: int) -> list[Job]:
 def _chain_state(stage: Stage, jobs: list[Job], *, now: dt.datetime) -> tuple[str, str | None]:
     """("succeeded" | "failed" | "running", error) of a stage's chain of jobs."""
     for job in jobs:
-        if job.state in ("failed", "cancelled"):
-            return "failed", f"{job.kind} job {job.id} {job.state}: {job.error}"
+        if job.state in (JobState.failed, JobState.cancelled):
+            return JobState.failed, f"{job.kind} job {job.id} {job.state}: {job.error}"
     final_kind = stage.final_kind or jobs[0].kind
-    if any(job.kind == final_kind and job.state == "succeeded" for job in jobs):
-        return "succeeded", None
+    if any(job.kind == final_kind and job.state == JobState.succeeded for job in jobs):
+        return JobState.succeeded, None
     if jobs and all(job.state in FINAL_STATES for job in jobs):
         # each job submits the next when it ends; a chain that ends short of its final kind has stopped
         last = max(jobs, key=lambda job: job.finished_at or now)
         if (now - (last.finished_at or now)).total_seconds() > STALL_S:
-            return "failed", f"the chain stopped after {last.kind} job {last.id}: no {final_kind} job followed"
-    return "running", None
+            return JobState.failed, f"the chain stopped after {last.kind} job {last.id}: no {final_kind} job followed"
+    return JobState.running, None
 
 
 def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, wait_s: float, poll_s: float,
@@ -236,7 +236,7 @@ def _wait(session: Session, run: ScheduleRun, entries: list[dict[str, Any]], *, 
             jobs = _chain(session, entry["job_id"])
             entry["jobs"] = [{"id": job.id, "kind": job.kind, "state": job.state} for job in jobs]
             entry["job_state"], entry["error"] = _chain_state(stage, jobs, now=now)
-            if entry["job_state"] != "running":
+            if entry["job_state"] != JobState.running:
                 pending.remove(entry)
         if time.monotonic() - last_beat >= HEARTBEAT_S:  # progress for readers of the run, and a heartbeat
             run.report = _progress_report(entries, now)
@@ -264,7 +264,7 @@ def _finish(session: Session, run: ScheduleRun, entries: list[dict[str, Any]]) -
             counts["skipped"] += 1
             continue
         entry["after"] = snapshot(latest_model(session, material_id=entry["material_id"]))
-        if entry["job_state"] == "succeeded":
+        if entry["job_state"] == JobState.succeeded:
             changed = entry["after"] is not None and (entry["before"] is None
                                                       or entry["after"]["version"] != entry["before"]["version"])
             entry["outcome"] = "refitted" if changed else "unchanged"
@@ -273,12 +273,13 @@ def _finish(session: Session, run: ScheduleRun, entries: list[dict[str, Any]]) -
                 entry["change"] += f" (job {entry['job_id']} had run on these inputs already)"
         else:
             entry["outcome"] = "failed"
-            if entry["job_state"] == "running":
+            if entry["job_state"] == JobState.running:
                 entry["error"] = f"job {entry['job_id']} had not finished when the run stopped waiting"
             entry["change"] = f"failed: {entry['error']}"
         counts[entry["outcome"]] += 1
     failed = counts["failed"]
-    run.state = "succeeded" if failed == 0 else ("failed" if failed == len(entries) else "partial")
+    run.state = (ScheduleRunState.succeeded if failed == 0
+                 else ScheduleRunState.failed if failed == len(entries) else ScheduleRunState.partial)
     run.report = {"materials": entries, "summary": counts}
     run.finished_at = utcnow()
     _publish_run(session, run, summary=counts)
@@ -316,10 +317,11 @@ def claim_schedule(session: Session, *, schedule_id: int, seen_next_run_at: dt.d
 def claim_queued_runs(session: Session) -> list[int]:
     """The queued runs ("run now") this scheduler claimed, each turned ``running``."""
     claimed = []
-    for run_id in list(session.scalars(select(ScheduleRun.id).where(ScheduleRun.state == "queued")
+    for run_id in list(session.scalars(select(ScheduleRun.id).where(ScheduleRun.state == ScheduleRunState.queued)
                                        .order_by(ScheduleRun.id))):
-        result = session.execute(update(ScheduleRun).where(ScheduleRun.id == run_id, ScheduleRun.state == "queued")
-                                 .values(state="running", started_at=utcnow()))
+        result = session.execute(update(ScheduleRun)
+                                 .where(ScheduleRun.id == run_id, ScheduleRun.state == ScheduleRunState.queued)
+                                 .values(state=ScheduleRunState.running, started_at=utcnow()))
         session.commit()
         if result.rowcount == 1:
             claimed.append(run_id)
@@ -329,12 +331,12 @@ def claim_queued_runs(session: Session) -> list[int]:
 def recover_stale_runs(session: Session, *, now: dt.datetime, stale_s: float = STALE_RUN_S) -> list[int]:
     """Fail the runs whose scheduler stopped (no heartbeat for ``stale_s``); their jobs go on on the workers."""
     failed = []
-    for run in list(session.scalars(select(ScheduleRun).where(ScheduleRun.state == "running"))):
+    for run in list(session.scalars(select(ScheduleRun).where(ScheduleRun.state == ScheduleRunState.running))):
         beat = (run.report or {}).get("heartbeat_at")
         last = dt.datetime.fromisoformat(beat) if beat else run.started_at
         if (now - last).total_seconds() <= stale_s:
             continue
-        run.state, run.finished_at = "failed", now
+        run.state, run.finished_at = ScheduleRunState.failed, now
         run.report = {**(run.report or {}), "error": f"the scheduler running it stopped: no heartbeat since "
                                                      f"{last.isoformat()}; its jobs go on on the workers"}
         _publish_run(session, run, error=run.report["error"])

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from store import db
+from store.enums import MeasurementState
 from store.models import Material, Measurement, Rig
 from workers import pipeline
 
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             total = sum((j.finished_at - j.started_at).total_seconds() for j in group)
             span = (max(j.finished_at for j in group) - min(j.started_at for j in group)).total_seconds()
             print(f"{kind:22s} jobs {len(group):3d}  job time {total:6.1f} s  span {span:6.1f} s")
-    return 0 if state == "completed" else 1
+    return 0 if state == MeasurementState.completed else 1
 
 
 if __name__ == "__main__":

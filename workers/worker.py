@@ -19,6 +19,7 @@ import time
 
 from sqlalchemy import func, select
 
+from store.enums import OPEN_STATES, JobState
 from store.models import Job
 from workers.config import worker_settings
 from workers.execute import WorkerStopping, run_job, worker_name
@@ -53,7 +54,8 @@ def embedded_process(burst: bool) -> None:
     name = worker_name("embedded")
     while not _Stop.requested:
         with sessions() as session:
-            candidates = list(session.scalars(select(Job.id).where(Job.state == "queued").order_by(Job.id).limit(20)))
+            queued = select(Job.id).where(Job.state == JobState.queued).order_by(Job.id).limit(20)
+            candidates = list(session.scalars(queued))
         ran = False
         for job_id in candidates:
             if _Stop.requested:
@@ -71,7 +73,7 @@ def embedded_process(burst: bool) -> None:
             continue
         if burst:
             with sessions() as session:
-                busy = session.scalar(select(func.count(Job.id)).where(Job.state.in_(("queued", "running"))))
+                busy = session.scalar(select(func.count(Job.id)).where(Job.state.in_(OPEN_STATES)))
             if not busy:
                 return
         time.sleep(settings.job_poll_s)

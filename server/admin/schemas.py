@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.materials.schemas import Text
+from store.enums import Role
 from store.models import ApiKey, User
-
-Role = Literal["viewer", "designer", "technician", "admin"]
 
 
 class UserCreate(BaseModel):

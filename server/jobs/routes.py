@@ -9,7 +9,8 @@ from fastapi import APIRouter, Path, Query
 from server.deps import MAX_ID, Reader, SessionDep, requires
 from server.errors import error_responses
 from server.jobs import service
-from server.jobs.schemas import JobDetail, JobPage, JobPublic, JobState
+from server.jobs.schemas import JobDetail, JobPage, JobPublic
+from store.enums import JobState
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 

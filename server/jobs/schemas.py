@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
+from store.enums import JobState
 from store.models import Job
-
-JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
 class JobPublic(BaseModel):

@@ -17,8 +17,8 @@ from server.measurements.schemas import (
     MeasurementDetail,
     MeasurementPage,
     MeasurementPublic,
-    MeasurementState,
 )
+from store.enums import MeasurementState
 from store.models import Measurement
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])

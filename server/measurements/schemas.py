@@ -7,11 +7,12 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
+from rig_driver.plan import PLANS
 from server.jobs.schemas import JobPublic
+from store.enums import MeasurementState
 from store.models import Measurement
 
-MeasurementState = Literal["pending", "capturing", "paused", "processing", "completed", "failed", "aborted"]
-PlanName = Literal["measurement", "led-board", "exposure-series"]  # rig_driver.plan.PLANS
+PlanName = Literal[tuple(PLANS)]  # the rig daemon's plans, by name
 EXAMPLE_TIMES = {"created_at": "2025-12-13T10:00:00Z", "started_at": "2025-12-13T10:00:01Z", "captured_at": None,
                  "finished_at": None}
 

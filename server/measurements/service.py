@@ -21,19 +21,23 @@ from pydantic import JsonValue
 from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 
+from rig_driver.states import RUN_ENDS, RigState
 from server import rig_client
 from server.errors import ApiError
 from server.measurements.schemas import MeasurementCreate
 from store.db import utcnow
+from store.enums import MeasurementState
 from store.events import publish
 from store.models import Job, Material, Measurement, Rig, User
 from workers import queue
 
 log = logging.getLogger("paintlab.server.measurements")
 
-ACTIVE_STATES = ("pending", "capturing", "paused")
-ENDED_BY_RIG = {"aborted": "aborted", "failed": "failed"}  # daemon state -> measurement state
-CONTROL_STATES = {"pause": ("capturing",), "resume": ("paused", "failed"), "abort": ACTIVE_STATES}
+ACTIVE_STATES = (MeasurementState.pending, MeasurementState.capturing, MeasurementState.paused)
+ENDED_BY_RIG = {RigState.aborted: MeasurementState.aborted,  # the daemon's end state -> the measurement's
+                RigState.failed: MeasurementState.failed}
+CONTROL_STATES = {"pause": (MeasurementState.capturing,), "resume": (MeasurementState.paused, MeasurementState.failed),
+                  "abort": ACTIVE_STATES}
 
 
 def capture_name(measurement_id: int) -> str:
@@ -72,7 +76,7 @@ def create_measurement(session: Session, *, data: MeasurementCreate, operator_id
         raise ApiError(409, f"rig {rig.id} is busy with measurement {busy.id} ({busy.state}); pause, resume or "
                             f"abort it first")
     plan = data.plan.model_dump(exclude_none=True)
-    measurement = Measurement(material_id=data.material_id, rig_id=rig.id, plan=plan, state="pending",
+    measurement = Measurement(material_id=data.material_id, rig_id=rig.id, plan=plan, state=MeasurementState.pending,
                               operator_id=operator_id)
     session.add(measurement)
     session.commit()
@@ -83,11 +87,12 @@ def create_measurement(session: Session, *, data: MeasurementCreate, operator_id
         session.commit()
         raise
     except rig_client.RigError as error:
-        _end(session, measurement, state="failed", error=f"the rig did not start: {error.message}")
+        _end(session, measurement, state=MeasurementState.failed, error=f"the rig did not start: {error.message}")
         raise
     # Conditional: the monitor may have applied the capture's first events (or its end) already.
-    session.execute(update(Measurement).where(Measurement.id == measurement.id, Measurement.state == "pending")
-                    .values(state="capturing"))
+    session.execute(update(Measurement)
+                    .where(Measurement.id == measurement.id, Measurement.state == MeasurementState.pending)
+                    .values(state=MeasurementState.capturing))
     session.execute(update(Measurement).where(Measurement.id == measurement.id)
                     .values(capture_path=str(reply.get("capture") or "") or None))
     session.commit()
@@ -106,7 +111,7 @@ def start_request(measurement: Measurement) -> dict[str, JsonValue]:
 
 def _rig_runs_a_capture(rig: Rig, *, timeout_s: float) -> bool:
     reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": "status"}, timeout_s=timeout_s)
-    return reply.get("state") in ("running", "paused", "suspended")
+    return reply.get("state") in (RigState.running, RigState.paused, RigState.suspended)
 
 
 def control(session: Session, *, measurement: Measurement, command: str, timeout_s: float) -> str:
@@ -124,7 +129,7 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
     rig = session.get(Rig, measurement.rig_id) if measurement.rig_id is not None else None
     if rig is None:
         raise ApiError(409, f"measurement {measurement.id} has no rig any more")
-    if measurement.state == "failed":
+    if measurement.state == MeasurementState.failed:
         return _resume_failed_capture(session, measurement, rig, timeout_s=timeout_s)
     try:
         reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": command}, timeout_s=timeout_s)
@@ -132,17 +137,18 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
         if command == "pause" or _rig_runs_a_capture(rig, timeout_s=timeout_s):
             raise ApiError(409, error.message, code="rig_refused") from None
         if command == "abort":
-            _end(session, measurement, state="aborted", error="aborted; the rig was not running its capture"
-                 if measurement.state != "pending" else "aborted before the rig started it")
-            return "idle"
+            _end(session, measurement, state=MeasurementState.aborted,
+                 error="aborted; the rig was not running its capture" if measurement.state != MeasurementState.pending
+                 else "aborted before the rig started it")
+            return RigState.idle
         reply = rig_client.command(rig.daemon_host, rig.daemon_port, start_request(measurement), timeout_s=timeout_s)
-        measurement.state, measurement.error = "capturing", None
+        measurement.state, measurement.error = MeasurementState.capturing, None
         measurement.capture_path = str(reply.get("capture") or measurement.capture_path)
         session.commit()
-        return "running"
+        return RigState.running
     rig_state = str(reply.get("state") or "unknown")
-    if command == "resume" and rig_state == "running":
-        measurement.state = "capturing"
+    if command == "resume" and rig_state == RigState.running:
+        measurement.state = MeasurementState.capturing
         session.commit()
     return rig_state
 
@@ -163,10 +169,10 @@ def _resume_failed_capture(session: Session, measurement: Measurement, rig: Rig,
     except rig_client.RigRefused as error:  # e.g. the capture directory holds another plan's journal
         raise ApiError(409, f"the rig cannot continue measurement {measurement.id}: {error.message}",
                        code="rig_refused") from None
-    measurement.state, measurement.error, measurement.finished_at = "capturing", None, None
+    measurement.state, measurement.error, measurement.finished_at = MeasurementState.capturing, None, None
     measurement.capture_path = str(reply.get("capture") or measurement.capture_path)
     session.commit()
-    return "running"
+    return RigState.running
 
 
 def _filtered(query: Select, *, state: str | None, material_id: int | None, rig_id: int | None) -> Select:
@@ -212,8 +218,8 @@ def _submit_processing(session: Session, measurement: Measurement) -> None:
     except Exception as error:  # the pipeline's refusal is the measurement's failure, not the monitor's
         log.exception("queueing the processing of measurement %s failed", measurement.id)
         session.rollback()
-        _end(session, measurement, state="failed", error=f"the capture completed but its processing could not be "
-                                                         f"queued: {error}")
+        _end(session, measurement, state=MeasurementState.failed,
+             error=f"the capture completed but its processing could not be queued: {error}")
 
 
 def _progress(event: dict, current: float) -> float:
@@ -243,7 +249,7 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
     measurement = active_measurement(session, rig_id=rig_id)
     kind, state = event.get("event"), event.get("state") if event.get("event") == "state" else None
     if measurement is None or kind not in ("state", "progress", "fault", "connection") or \
-            (replayed and state in ("complete", "aborted", "failed", "idle") and measurement.started_at is None):
+            (replayed and state in (*RUN_ENDS, RigState.idle) and measurement.started_at is None):
         session.commit()
         return None
     publish(session, f"measurement:{measurement.id}", "measurement", {**event, "measurement_id": measurement.id})
@@ -251,26 +257,26 @@ def apply_rig_event(session: Session, *, rig_id: int, event: dict[str, JsonValue
         session.commit()
         return measurement
     measurement.progress = _progress(event, measurement.progress)
-    if kind == "progress" or state in ("running", "suspended"):
+    if kind == "progress" or state in (RigState.running, RigState.suspended):
         measurement.started_at = measurement.started_at or now
-        if measurement.state == "pending":
+        if measurement.state == MeasurementState.pending:
             measurement.error = None  # its start was not confirmed, but here it runs
-        if measurement.state == "pending" or state == "running":
-            measurement.state = "capturing"
-    if state == "paused":
-        measurement.state = "paused"
-    elif state == "idle" and replayed:  # a daemon that restarted mid-capture: the journal on disk is intact
-        measurement.state = "paused"
+        if measurement.state == MeasurementState.pending or state == RigState.running:
+            measurement.state = MeasurementState.capturing
+    if state == RigState.paused:
+        measurement.state = MeasurementState.paused
+    elif state == RigState.idle and replayed:  # a daemon that restarted mid-capture: the journal on disk is intact
+        measurement.state = MeasurementState.paused
         measurement.error = ("the rig daemon restarted and is not running this capture; resume continues it from "
                              "its journal at the first step not yet captured, abort ends it")
     elif state in ENDED_BY_RIG:
         measurement.state, measurement.finished_at = ENDED_BY_RIG[state], now
         measurement.error = str(event.get("message") or f"the capture was {state} on the rig")
-    elif state == "complete":
-        measurement.state, measurement.captured_at, measurement.progress = "processing", now, 1.0
-    if state in ("complete", "aborted", "failed"):  # the daemon writes the manifest before it says so
+    elif state == RigState.complete:
+        measurement.state, measurement.captured_at, measurement.progress = MeasurementState.processing, now, 1.0
+    if state in RUN_ENDS:  # the daemon writes the manifest before it says so
         measurement.manifest = read_manifest(measurement.capture_path)
     session.commit()
-    if state == "complete":
+    if state == RigState.complete:
         _submit_processing(session, measurement)
     return measurement

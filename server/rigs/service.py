@@ -6,6 +6,7 @@ from sqlalchemy import delete, exists, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from rig_driver.states import RigState
 from server import rig_client
 from server.errors import ApiError
 from server.rigs.schemas import RigCreate, RigStatus, RigUpdate
@@ -61,7 +62,7 @@ def delete_rig(session: Session, *, rig: Rig) -> None:
 
 def interlocks_of(event: dict) -> list[str]:
     """The interlocks or fault named by a ``suspended`` state event (``reason`` is comma-separated)."""
-    if event.get("state") != "suspended":
+    if event.get("state") != RigState.suspended:
         return []
     return [part for part in str(event.get("reason") or "").split(",") if part]
 

@@ -15,6 +15,7 @@ from server.commands import checked_engine, checked_settings
 from server.schedules.cli import ScheduleCommandError
 from server.schedules.schemas import STAGE_NAMES, MaterialFilter, ScheduleRunPublic
 from store.db import session_factory
+from store.enums import ScheduleRunState
 from workers.scheduler import SchedulerError, run_schedule, serve
 
 
@@ -78,4 +79,4 @@ def reprocess(args) -> int:
     else:
         print(format_report(run))
     sys.stdout.flush()
-    return 0 if run.state == "succeeded" else 1
+    return 0 if run.state == ScheduleRunState.succeeded else 1

@@ -18,6 +18,7 @@ from server.errors import ApiError
 from server.schedules.schemas import ScheduleCreate, ScheduleUpdate
 from store.cron import next_time
 from store.db import utcnow
+from store.enums import ScheduleRunState
 from store.events import publish
 from store.models import Schedule, ScheduleRun
 from store.schedules import CHANNEL, fit_error, latest_model, select_materials
@@ -99,9 +100,9 @@ def get_run(session: Session, *, run_id: int) -> ScheduleRun:
 def queue_run(session: Session, *, schedule: Schedule) -> ScheduleRun:
     """A queued run of ``schedule``, for a scheduler process to pick up ("run now")."""
     run = ScheduleRun(schedule_id=schedule.id, stage=schedule.stage, filter=dict(schedule.filter or {}),
-                      state="queued", report={}, started_at=utcnow())
+                      state=ScheduleRunState.queued, report={}, started_at=utcnow())
     session.add(run)
     session.flush()
-    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": "queued"})
+    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": ScheduleRunState.queued})
     session.commit()
     return run

@@ -26,7 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from store.db import utcnow
-from store.enums import FINAL_STATES
+from store.enums import FINAL_STATES, JobState, MeasurementState
 from store.models import Job, Measurement
 from workers.events import job_event
 from workers.queue.backends import enqueue
@@ -83,7 +83,7 @@ def submit(session: Session, kind: str, payload: dict, *, measurement_id: int | 
     timeout = int(timeout_s if timeout_s is not None else spec.timeout_s)
     if timeout < 1:
         raise JobError("timeout_s must be at least 1 second")
-    job = Job(key=key, kind=kind, state="queued", payload=payload, measurement_id=measurement_id,
+    job = Job(key=key, kind=kind, state=JobState.queued, payload=payload, measurement_id=measurement_id,
               material_id=material_id, parent_id=parent_id, timeout_s=timeout, max_attempts=max_attempts,
               attempts=0, progress=0.0, log="", heartbeat_at=utcnow())
     session.add(job)
@@ -110,8 +110,8 @@ def retry(session: Session, job_id: int) -> Job:
     job = get_job(session, job_id)
     now = utcnow()
     retried = session.execute(
-        update(Job).where(Job.id == job_id, Job.state.in_(("failed", "cancelled")))
-        .values(state="queued", error=None, result=None, progress=0.0, attempts=0, worker=None, finished_at=None,
+        update(Job).where(Job.id == job_id, Job.state.in_((JobState.failed, JobState.cancelled)))
+        .values(state=JobState.queued, error=None, result=None, progress=0.0, attempts=0, worker=None, finished_at=None,
                 heartbeat_at=now, log=func.coalesce(Job.log, "") + f"[{now:%Y-%m-%d %H:%M:%S}] retried (was: "
                 + func.coalesce(Job.error, "") + ")\n")
         .execution_options(synchronize_session=False))
@@ -121,8 +121,9 @@ def retry(session: Session, job_id: int) -> Job:
                        f"retried")
     session.refresh(job)
     if job.measurement_id is not None:
-        session.execute(update(Measurement).where(Measurement.id == job.measurement_id, Measurement.state == "failed")
-                        .values(state="processing", error=None, finished_at=None)
+        session.execute(update(Measurement)
+                        .where(Measurement.id == job.measurement_id, Measurement.state == MeasurementState.failed)
+                        .values(state=MeasurementState.processing, error=None, finished_at=None)
                         .execution_options(synchronize_session=False))
         measurement = session.get(Measurement, job.measurement_id)
         if measurement is not None:
@@ -146,7 +147,7 @@ def cancel(session: Session, job_id: int) -> Job:
     job = get_job(session, job_id)
     cancelled = session.execute(
         update(Job).where(Job.id == job_id, Job.state.not_in(FINAL_STATES))
-        .values(state="cancelled", finished_at=utcnow(), error="cancelled on request")
+        .values(state=JobState.cancelled, finished_at=utcnow(), error="cancelled on request")
         .execution_options(synchronize_session=False))
     if cancelled.rowcount != 1:
         session.rollback()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
+from store.enums import MeasurementState
 from store.measurements import set_state
 from store.models import Job, Measurement
 from workers.queue.jobs import JobError, JobNotFound, find_job, submit
@@ -43,7 +44,7 @@ def submit_measurement(session: Session, measurement_id: int, *, resolution: tup
     existing = find_job(session, "pipeline.calibrate", payload)
     if existing is not None:
         return existing
-    if measurement.state not in ("completed",):
-        set_state(session, measurement, "processing", stage="queued", progress=0.0)
+    if measurement.state not in (MeasurementState.completed,):
+        set_state(session, measurement, MeasurementState.processing, stage="queued", progress=0.0)
     return submit(session, "pipeline.calibrate", payload, measurement_id=measurement.id,
                   material_id=measurement.material_id)

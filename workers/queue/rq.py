@@ -28,6 +28,7 @@ from redis import Redis
 from sqlalchemy import select, update
 
 from store.db import utcnow
+from store.enums import JobState
 from store.models import Job
 from workers.config import WorkerSettings, worker_settings
 
@@ -89,7 +90,7 @@ def resend_orphans(sessions, settings: WorkerSettings | None = None) -> list[int
     settings = settings or worker_settings()
     cutoff = utcnow() - dt.timedelta(seconds=settings.job_stale_s)
     with sessions() as session:
-        waiting = list(session.scalars(select(Job).where(Job.state == "queued", Job.heartbeat_at < cutoff)))
+        waiting = list(session.scalars(select(Job).where(Job.state == JobState.queued, Job.heartbeat_at < cutoff)))
         if not waiting:
             return []
         pending = pending_message_job_ids(settings)
@@ -97,7 +98,8 @@ def resend_orphans(sessions, settings: WorkerSettings | None = None) -> list[int
         for job in waiting:
             if job.id in pending:
                 continue
-            if session.execute(update(Job).where(Job.id == job.id, Job.state == "queued", Job.heartbeat_at < cutoff)
+            if session.execute(update(Job)
+                               .where(Job.id == job.id, Job.state == JobState.queued, Job.heartbeat_at < cutoff)
                                .values(heartbeat_at=utcnow())).rowcount == 1:
                 session.commit()
                 enqueue(job, settings)
