@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from carpaint import rig_layout
-from carpaint.board_detect import BoardNotFound, detect_board
+from carpaint.board import BoardNotFound, detect_board
 
 log = logging.getLogger(__name__)
 
@@ -411,7 +411,7 @@ def calibrate_dome(detections: Mapping[str, Sequence], image_size: tuple[int, in
     """Calibrate every camera from its board detections.
 
     ``detections[camera]`` is a list over board poses (pose 0 first: the flat board that
-    defines the sample frame) of ``board_detect.BoardDetection`` or ``None`` where the
+    defines the sample frame) of ``carpaint.board.BoardDetection`` or ``None`` where the
     board was not found (:func:`calibrate_from_captures` adds the detector's reasons to
     the failures).
     """

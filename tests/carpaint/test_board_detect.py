@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from carpaint.board_detect import BoardDetection, BoardNotFound, detect_board
+from carpaint.board import BoardDetection, BoardNotFound, detect_board
 from carpaint.rig_layout import BOARD_LEDS_M
 from rig_driver.registers import FlashQuantity
 from rig_driver.sim.cameras import VirtualCameraArray, board_poses

@@ -56,7 +56,7 @@ def test_too_few_points_per_view_is_refused():
 
 # --------------------------------------------------------------------------- the dome
 @dataclass
-class Detection:  # what board_detect.detect_board returns, made from the truth
+class Detection:  # what carpaint.board.detect_board returns, made from the truth
     points_px: np.ndarray
     ids: np.ndarray
     board_m: np.ndarray
