@@ -85,7 +85,6 @@ MAX_CLIPPED_FRACTION = 0.25
 GLOSS_SHARE = {"highlights": 0.25, "edge-highlights": 0.25, "near-specular": 0.5}
 STATISTICS_SAMPLES = 150_000  # S_d samples for the floor and the camera check (of ~700k on a full dome)
 MIN_LIT_FRACTION = 0.01  # black: fewer S_d samples than this above 1e-9 1/sr
-STRATEGIES = ("staged", "joint")
 
 
 @dataclass(frozen=True)
@@ -163,133 +162,175 @@ def _rms(objective: RelativeError, x_free: np.ndarray) -> float:
     return float(np.sqrt(np.mean(objective.residuals(x_free) ** 2))) if objective.size else 0.0
 
 
+@dataclass(frozen=True)
+class _Problem:
+    """What :func:`fit_intensity` gives a strategy: the sample sets, the intensity scale, the parameter slots
+    (``diffuse``: the base and every lobe but the last, ``gloss``: the last lobe) and random starts for them."""
+
+    s_d: SampleSet
+    s_s: SampleSet
+    both: SampleSet  # S_d and S_s, balanced
+    lobe_count: int
+    scale: float
+    rng: np.random.Generator
+    p95: float  # of the scaled S_d intensities
+    p10: float
+    gloss_peak: float  # the largest scaled S_s intensity
+    strata: np.ndarray  # edges of the diffuse lobes' disjoint strata of log m
+    warm_start: np.ndarray | None  # the one-lobe-fewer fit plus a random lobe (scaled), if given
+
+    @property
+    def n(self) -> int:
+        return 1 + 3 * self.lobe_count
+
+    @property
+    def gloss(self) -> np.ndarray:
+        return np.arange(self.n - 3, self.n)
+
+    @property
+    def diffuse(self) -> np.ndarray:
+        return np.arange(0, self.n - 3)
+
+    def d_start(self) -> np.ndarray:
+        """A random start of every parameter, the diffuse lobes each in its stratum; the gloss lobe a placeholder."""
+        x = np.zeros(self.n)
+        x[0] = np.pi * self.p10 * self.rng.uniform(0.3, 1.0)
+        for k in range(self.lobe_count - 1):
+            x[1 + 3 * k: 4 + 3 * k] = _random_lobe(self.rng, peak=self.p95 / (self.lobe_count - 1),
+                                                   m_range=(self.strata[k], self.strata[k + 1]))
+        x[self.gloss] = [0.0, 0.05, 0.04]
+        return x
+
+    def s_start(self) -> np.ndarray:
+        """A random start of the gloss lobe."""
+        return _random_lobe(self.rng, peak=self.gloss_peak, m_range=GLOSS_M_RANGE)
+
+
+# A strategy: the problem and the options -> the scaled parameter vector, iterations, success, message.
+Strategy = Callable[[_Problem, FitOptions], tuple[np.ndarray, int, bool, str]]
+
+
+def _joint(problem: _Problem, options: FitOptions) -> tuple[np.ndarray, int, bool, str]:
+    """Every parameter at once, from J x K random starts (and the warm start)."""
+    starts = [] if problem.warm_start is None else [problem.warm_start]
+    while len(starts) < options.starts_diffuse * options.starts_gloss:
+        x = problem.d_start()
+        x[problem.gloss] = problem.s_start()
+        starts.append(x)
+    objective = RelativeError.build(problem.both, scale=problem.scale, template=starts[0], error=options.error)
+    starts = [objective.solve_linear(x0) for x0 in starts]
+    best, iterations = _best_of(objective, starts, options.method, options.max_iterations)
+    return best.x, iterations, best.success, best.message
+
+
+def _staged(problem: _Problem, options: FitOptions) -> tuple[np.ndarray, int, bool, str]:
+    """X_d on S_d away from the peak, X_s on S_s, both by turns, then jointly (module docstring)."""
+    s_d, s_s, both, n, scale, rng = problem.s_d, problem.s_s, problem.both, problem.n, problem.scale, problem.rng
+    diffuse, gloss, d_start, s_start = problem.diffuse, problem.gloss, problem.d_start, problem.s_start
+    lobe_count, p95, strata, warm_start = problem.lobe_count, problem.p95, problem.strata, problem.warm_start
+    iterations = 0
+    theta_cut = np.deg2rad(10.0)
+    if s_s.size:
+        theta_cut = np.clip(np.percentile(s_s.theta_h, 90), np.deg2rad(5.0), np.deg2rad(25.0))
+    far = s_d.theta_h > theta_cut
+    far_set = s_d.subset(far) if far.sum() >= 10 * n else s_d
+    # Stage 1: X_d on S_d away from the peak, gloss lobe absent.
+    template = d_start()
+    obj = RelativeError.build(far_set, scale=scale, template=template, free=diffuse, error=options.error)
+    starts = [obj.solve_linear(d_start()[diffuse]) for _ in range(options.starts_diffuse)]
+    if warm_start is not None:
+        starts[0] = warm_start[diffuse]
+    best, its = _best_of(obj, starts, options.method, options.max_iterations)
+    iterations += its
+    x = obj.full(best.x)
+    # Stage 2: X_s on S_s with X_d fixed.
+    obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
+    starts = [obj_s.solve_linear(s_start()) for _ in range(options.starts_gloss)]
+    if warm_start is not None:
+        starts[0] = warm_start[gloss]
+    best, its = _best_of(obj_s, starts, options.method, options.max_iterations)
+    iterations += its
+    x = obj_s.full(best.x)
+    # Stage 3: correct both by turns.
+    previous = np.inf
+    success, message = best.success, best.message
+    for _ in range(options.rounds):
+        obj_d = RelativeError.build(s_d, scale=scale, template=x, free=diffuse, error=options.error)
+        res = optimiser(options.method)(obj_d, x[diffuse], max_iterations=options.max_iterations)
+        iterations += res.iterations
+        if obj_d.value(res.x) <= obj_d.value(x[diffuse]):
+            x = obj_d.full(res.x)
+        obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
+        res = optimiser(options.method)(obj_s, x[gloss], max_iterations=options.max_iterations)
+        iterations += res.iterations
+        if obj_s.value(res.x) <= obj_s.value(x[gloss]):
+            x = obj_s.full(res.x)
+        success, message = res.success, res.message
+        total = replace(obj_d, template=x).value(x[diffuse]) + obj_s.value(x[gloss])  # current gloss
+        if previous - total <= 1e-6 * previous:
+            break
+        previous = total
+    # Stage 4: joint refinement from the staged solution.
+    obj = RelativeError.build(both, scale=scale, template=x, error=options.error)
+    res = optimiser(options.method)(obj, x, max_iterations=options.max_iterations)
+    iterations += res.iterations
+    if obj.value(res.x) <= obj.value(x):
+        x, success, message = res.x, res.success, res.message
+    if warm_start is not None:
+        # The one-lobe-fewer fit plus a new lobe, refined jointly: stage 1 ranks its
+        # starts on the far samples only, so the warm start can lose there and still be
+        # the better fit overall. Keeping the better of the two makes adding a lobe
+        # never raise the training error.
+        res = optimiser(options.method)(obj, obj.solve_linear(warm_start), max_iterations=options.max_iterations)
+        iterations += res.iterations
+        if obj.value(res.x) < obj.value(x):
+            x, success, message = res.x, res.success, res.message
+    # A weak lobe sharper than the gloss lobe (the lobe of the highest peak, ks F0 / m^2)
+    # is a sliver on the peak: a local minimum of the free stages (5 of 20 seeds of the
+    # stability test). The gloss lobe goes back to the gloss slot, each sliver starts again
+    # in its diffuse stratum, and the joint refinement is kept only if its error falls.
+    lobes = x[1:].reshape(lobe_count, 3).copy()
+    peak = int(np.argmax(lobes[:, 0] * lobes[:, 2] / lobes[:, 1] ** 2))
+    lobes[[peak, -1]] = lobes[[-1, peak]]
+    slivers = [k for k in range(lobe_count - 1) if lobes[k, 1] < lobes[-1, 1]]
+    if slivers:
+        for k in slivers:
+            lobes[k] = _random_lobe(rng, peak=p95 / (lobe_count - 1), m_range=(strata[k], strata[k + 1]))
+        restart = np.concatenate([x[:1], lobes.ravel()])
+        res = optimiser(options.method)(obj, obj.solve_linear(restart), max_iterations=options.max_iterations)
+        iterations += res.iterations
+        if obj.value(res.x) < obj.value(x):
+            x, success, message = res.x, res.success, res.message
+    return x, iterations, success, message
+
+
+STRATEGIES: dict[str, Strategy] = {"staged": _staged, "joint": _joint}
+
+
 def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitOptions,
                   rng: np.random.Generator, *, warm: np.ndarray | None = None,
                   gloss_share: float = GLOSS_SHARE["highlights"]) -> IntensityFit:
-    """Fit f_CT with ``lobe_count`` lobes to the intensities of S_d and S_s.
+    """Fit f_CT with ``lobe_count`` lobes to the intensities of S_d and S_s, by ``options.strategy``
+    (:data:`STRATEGIES`).
 
     ``warm`` is an optional fit with one lobe fewer (physical parameters): one start
     then is that fit plus a new random lobe, so adding a lobe never makes the fit worse.
     """
     scale = typical_intensity(s_d.intensity)
-    n = 1 + 3 * lobe_count
-    gloss = np.arange(n - 3, n)
-    diffuse = np.arange(0, n - 3)
     i_d = s_d.intensity / scale
     i_s = s_s.intensity / scale
-    p95 = float(np.percentile(i_d, 95))
-    p10 = float(np.percentile(i_d, 10))
-    gloss_peak = float(np.max(i_s))
-
     # The diffuse lobes start in disjoint strata of log m, so no two start alike (two
     # alike lobes converge together and one of them dies).
     strata = np.exp(np.linspace(np.log(DIFFUSE_M_RANGE[0]), np.log(DIFFUSE_M_RANGE[1]), lobe_count))
-
-    def d_start():
-        x = np.zeros(n)
-        x[0] = np.pi * p10 * rng.uniform(0.3, 1.0)
-        for k in range(lobe_count - 1):
-            x[1 + 3 * k: 4 + 3 * k] = _random_lobe(rng, peak=p95 / (lobe_count - 1),
-                                                   m_range=(strata[k], strata[k + 1]))
-        x[gloss] = [0.0, 0.05, 0.04]
-        return x
-
-    def s_start():
-        return _random_lobe(rng, peak=gloss_peak, m_range=GLOSS_M_RANGE)
-
-    warm_start = None
+    problem = _Problem(s_d, s_s, balanced(s_d, s_s, gloss_share), lobe_count, scale, rng,
+                       float(np.percentile(i_d, 95)), float(np.percentile(i_d, 10)), float(np.max(i_s)), strata, None)
     if warm is not None:
         warm_scaled = scale_vector(warm, scale)
-        warm_start = d_start()
+        warm_start = problem.d_start()
         warm_start[: warm.size - 3] = warm_scaled[:-3]
-        warm_start[gloss] = warm_scaled[-3:]
-
-    iterations = 0
-    both = balanced(s_d, s_s, gloss_share)
-    if options.strategy == "joint":
-        starts = [] if warm_start is None else [warm_start]
-        while len(starts) < options.starts_diffuse * options.starts_gloss:
-            x = d_start()
-            x[gloss] = s_start()
-            starts.append(x)
-        objective = RelativeError.build(both, scale=scale, template=starts[0], error=options.error)
-        starts = [objective.solve_linear(x0) for x0 in starts]
-        best, iterations = _best_of(objective, starts, options.method, options.max_iterations)
-        x = best.x
-        success, message = best.success, best.message
-    else:
-        theta_cut = np.deg2rad(10.0)
-        if s_s.size:
-            theta_cut = np.clip(np.percentile(s_s.theta_h, 90), np.deg2rad(5.0), np.deg2rad(25.0))
-        far = s_d.theta_h > theta_cut
-        far_set = s_d.subset(far) if far.sum() >= 10 * n else s_d
-        # Stage 1: X_d on S_d away from the peak, gloss lobe absent.
-        template = d_start()
-        obj = RelativeError.build(far_set, scale=scale, template=template, free=diffuse, error=options.error)
-        starts = [obj.solve_linear(d_start()[diffuse]) for _ in range(options.starts_diffuse)]
-        if warm_start is not None:
-            starts[0] = warm_start[diffuse]
-        best, its = _best_of(obj, starts, options.method, options.max_iterations)
-        iterations += its
-        x = obj.full(best.x)
-        # Stage 2: X_s on S_s with X_d fixed.
-        obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
-        starts = [obj_s.solve_linear(s_start()) for _ in range(options.starts_gloss)]
-        if warm_start is not None:
-            starts[0] = warm_start[gloss]
-        best, its = _best_of(obj_s, starts, options.method, options.max_iterations)
-        iterations += its
-        x = obj_s.full(best.x)
-        # Stage 3: correct both by turns.
-        previous = np.inf
-        success, message = best.success, best.message
-        for _ in range(options.rounds):
-            obj_d = RelativeError.build(s_d, scale=scale, template=x, free=diffuse, error=options.error)
-            res = optimiser(options.method)(obj_d, x[diffuse], max_iterations=options.max_iterations)
-            iterations += res.iterations
-            if obj_d.value(res.x) <= obj_d.value(x[diffuse]):
-                x = obj_d.full(res.x)
-            obj_s = RelativeError.build(s_s, scale=scale, template=x, free=gloss, error=options.error)
-            res = optimiser(options.method)(obj_s, x[gloss], max_iterations=options.max_iterations)
-            iterations += res.iterations
-            if obj_s.value(res.x) <= obj_s.value(x[gloss]):
-                x = obj_s.full(res.x)
-            success, message = res.success, res.message
-            total = replace(obj_d, template=x).value(x[diffuse]) + obj_s.value(x[gloss])  # current gloss
-            if previous - total <= 1e-6 * previous:
-                break
-            previous = total
-        # Stage 4: joint refinement from the staged solution.
-        obj = RelativeError.build(both, scale=scale, template=x, error=options.error)
-        res = optimiser(options.method)(obj, x, max_iterations=options.max_iterations)
-        iterations += res.iterations
-        if obj.value(res.x) <= obj.value(x):
-            x, success, message = res.x, res.success, res.message
-        if warm_start is not None:
-            # The one-lobe-fewer fit plus a new lobe, refined jointly: stage 1 ranks its
-            # starts on the far samples only, so the warm start can lose there and still be
-            # the better fit overall. Keeping the better of the two makes adding a lobe
-            # never raise the training error.
-            res = optimiser(options.method)(obj, obj.solve_linear(warm_start), max_iterations=options.max_iterations)
-            iterations += res.iterations
-            if obj.value(res.x) < obj.value(x):
-                x, success, message = res.x, res.success, res.message
-        # A weak lobe sharper than the gloss lobe (the lobe of the highest peak, ks F0 / m^2)
-        # is a sliver on the peak: a local minimum of the free stages (5 of 20 seeds of the
-        # stability test). The gloss lobe goes back to the gloss slot, each sliver starts again
-        # in its diffuse stratum, and the joint refinement is kept only if its error falls.
-        lobes = x[1:].reshape(lobe_count, 3).copy()
-        peak = int(np.argmax(lobes[:, 0] * lobes[:, 2] / lobes[:, 1] ** 2))
-        lobes[[peak, -1]] = lobes[[-1, peak]]
-        slivers = [k for k in range(lobe_count - 1) if lobes[k, 1] < lobes[-1, 1]]
-        if slivers:
-            for k in slivers:
-                lobes[k] = _random_lobe(rng, peak=p95 / (lobe_count - 1), m_range=(strata[k], strata[k + 1]))
-            restart = np.concatenate([x[:1], lobes.ravel()])
-            res = optimiser(options.method)(obj, obj.solve_linear(restart), max_iterations=options.max_iterations)
-            iterations += res.iterations
-            if obj.value(res.x) < obj.value(x):
-                x, success, message = res.x, res.success, res.message
+        warm_start[problem.gloss] = warm_scaled[-3:]
+        problem = replace(problem, warm_start=warm_start)
+    x, iterations, success, message = STRATEGIES[options.strategy](problem, options)
     physical = CookTorrance.from_vector(unscale(x, scale)).sorted().vector
     scaled = scale_vector(physical, scale)
     errors = {}
