@@ -18,6 +18,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from store import db
+from store.enums import MeasurementState
+from store.models import Material, Measurement, Rig
+from workers import pipeline
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -28,10 +33,6 @@ def main(argv: list[str] | None = None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="paintlab-timings-"))
     os.environ.update(PAINTLAB_DATA_DIR=str(tmp / "data"), PAINTLAB_DATABASE_URL=f"sqlite:///{tmp}/paintlab.db",
                       PAINTLAB_ENVIRONMENT="test", PAINTLAB_REDIS_URL="")
-    from store import db
-    from store.models import Material, Measurement, Rig
-    from workers import pipeline
-
     db.upgrade(os.environ["PAINTLAB_DATABASE_URL"])
     sessions = db.session_factory(db.make_engine(os.environ["PAINTLAB_DATABASE_URL"]))
     with sessions() as session:
@@ -60,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             total = sum((j.finished_at - j.started_at).total_seconds() for j in group)
             span = (max(j.finished_at for j in group) - min(j.started_at for j in group)).total_seconds()
             print(f"{kind:22s} jobs {len(group):3d}  job time {total:6.1f} s  span {span:6.1f} s")
-    return 0 if state == "completed" else 1
+    return 0 if state == MeasurementState.completed else 1
 
 
 if __name__ == "__main__":

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from sqlalchemy import delete, exists, select
+from sqlalchemy import delete, exists, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from rig_driver.states import RigState
 from server import rig_client
 from server.errors import ApiError
 from server.rigs.schemas import RigCreate, RigStatus, RigUpdate
@@ -27,8 +28,10 @@ def create_rig(session: Session, *, data: RigCreate) -> Rig:
     return rig
 
 
-def list_rigs(session: Session) -> list[Rig]:
-    return list(session.scalars(select(Rig).order_by(Rig.id)))
+def list_rigs(session: Session, *, limit: int = 50, offset: int = 0) -> tuple[list[Rig], int]:
+    """A page of the rigs, by id, and how many there are."""
+    total = session.scalar(select(func.count(Rig.id))) or 0
+    return list(session.scalars(select(Rig).order_by(Rig.id).limit(limit).offset(offset))), total
 
 
 def update_rig(session: Session, *, rig: Rig, data: RigUpdate) -> Rig:
@@ -59,7 +62,7 @@ def delete_rig(session: Session, *, rig: Rig) -> None:
 
 def interlocks_of(event: dict) -> list[str]:
     """The interlocks or fault named by a ``suspended`` state event (``reason`` is comma-separated)."""
-    if event.get("state") != "suspended":
+    if event.get("state") != RigState.suspended:
         return []
     return [part for part in str(event.get("reason") or "").split(",") if part]
 

@@ -18,6 +18,7 @@ from server.errors import ApiError
 from server.schedules.schemas import ScheduleCreate, ScheduleUpdate
 from store.cron import next_time
 from store.db import utcnow
+from store.enums import ScheduleRunState
 from store.events import publish
 from store.models import Schedule, ScheduleRun
 from store.schedules import CHANNEL, fit_error, latest_model, select_materials
@@ -66,8 +67,10 @@ def delete_schedule(session: Session, *, schedule: Schedule) -> None:
     session.commit()
 
 
-def list_schedules(session: Session) -> list[Schedule]:
-    return list(session.scalars(select(Schedule).order_by(Schedule.id)))
+def list_schedules(session: Session, *, limit: int = 50, offset: int = 0) -> tuple[list[Schedule], int]:
+    """A page of the schedules, by id, and how many there are."""
+    total = session.scalar(select(func.count(Schedule.id))) or 0
+    return list(session.scalars(select(Schedule).order_by(Schedule.id).limit(limit).offset(offset))), total
 
 
 def get_schedule(session: Session, *, schedule_id: int) -> Schedule:
@@ -97,9 +100,9 @@ def get_run(session: Session, *, run_id: int) -> ScheduleRun:
 def queue_run(session: Session, *, schedule: Schedule) -> ScheduleRun:
     """A queued run of ``schedule``, for a scheduler process to pick up ("run now")."""
     run = ScheduleRun(schedule_id=schedule.id, stage=schedule.stage, filter=dict(schedule.filter or {}),
-                      state="queued", report={}, started_at=utcnow())
+                      state=ScheduleRunState.queued, report={}, started_at=utcnow())
     session.add(run)
     session.flush()
-    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": "queued"})
+    publish(session, CHANNEL, "run", {"run_id": run.id, "schedule_id": schedule.id, "state": ScheduleRunState.queued})
     session.commit()
     return run
