@@ -64,13 +64,12 @@ async def _sim(args) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    task = asyncio.create_task(server.serve_forever())
+    await server.serve_forever(background=True)  # returns once it listens: the line below means "ready"
     print(f"simulated dome: {args.cameras} cameras, controller at {where}, frames to {args.spool}", flush=True)
     await stop.wait()
     if args.truth:
         (Path(args.truth) / "simulator-truth.json").write_text(json.dumps(cameras.truth(), indent=1))
     await server.shutdown()
-    task.cancel()
     if pool is not None:
         pool.close()
     return 0

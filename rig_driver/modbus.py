@@ -42,7 +42,7 @@ class Rejected(Exception):
     """The controller answered with a Modbus exception code."""
 
     NAMES = {1: "illegal function", 2: "illegal address", 3: "illegal value", 4: "device failure",
-             6: "device busy"}
+             6: "device busy", 11: "gateway target device failed to respond (another unit id)"}
 
     def __init__(self, code: int):
         self.code = code

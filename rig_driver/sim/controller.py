@@ -114,6 +114,7 @@ class SimulatedController:
         self._watchdog_value = 0
         self._task: asyncio.Task | None = None
         self._armed: dict | None = None
+        self._accepted_block: list[int] | None = None  # registers 0..6 of the last accepted command
 
     # ------------------------------------------------------------------ registers
     def input_registers(self) -> list[int]:
@@ -137,32 +138,43 @@ class SimulatedController:
         return regs
 
     def write_holding(self, address: int, values: list[int]) -> int | None:
-        """Apply a host write; returns a Modbus exception code, or None when accepted."""
-        if address < 0 or address + len(values) > HOLDING_COUNT:
+        """Apply a host write; returns a Modbus exception code, or None when accepted.
+
+        The holding registers always show what the controller holds: COMMAND and SEQUENCE of the
+        last accepted command, the parameters of the last accepted ARM (what is armed, while ARMED),
+        and the last WATCHDOG value. Nothing that is refused, or that is a retransmission, is stored.
+        """
+        end = address + len(values)
+        if address < 0 or end > HOLDING_COUNT:
             return ILLEGAL_ADDRESS
-        new = list(self.holding)
-        new[address: address + len(values)] = values
-        if address <= Holding.WATCHDOG < address + len(values):
-            self._watchdog_value = new[Holding.WATCHDOG]
+        written = dict(zip(range(address, end), values, strict=True))
+        if Holding.WATCHDOG in written:
+            self._watchdog_value = self.holding[Holding.WATCHDOG] = written[Holding.WATCHDOG]
             self.last_watchdog = time.monotonic()
-        touches_command = address <= Holding.SEQUENCE < address + len(values)
-        if not touches_command:
-            self.holding = new
-            return None
+        block = range(Holding.COMMAND, Holding.EXPOSURE_US_LO + 1)
+        touched = [register in written for register in block]
+        if not any(touched):
+            return None  # the heartbeat alone
+        if not all(touched):
+            return ILLEGAL_ADDRESS  # the command block is written whole, in one write, or not at all
         self.command_writes += 1
         if self.command_writes in self.faults.busy_writes:
             return DEVICE_BUSY
-        sequence = new[Holding.SEQUENCE]
+        new = [written[register] for register in block]
+        sequence, code = new[Holding.SEQUENCE], new[Holding.COMMAND]
         if sequence == 0:
             return ILLEGAL_VALUE
-        if sequence == self.accepted_sequence:
-            self.holding = new  # a retransmission of the command already accepted: no effect
-            return None
-        error = self._accept(Command(new[Holding.COMMAND]) if new[Holding.COMMAND] in Command._value2member_map_
-                             else None, new)
+        if sequence == self.accepted_sequence and code != Command.ABORT:
+            # The same number again: a retransmission of the accepted block is acknowledged and does
+            # nothing; a different block under a used number is refused.
+            return None if new == self._accepted_block else ILLEGAL_VALUE
+        error = self._accept(Command(code) if code in Command._value2member_map_ else None, new)
         if error is None:
-            self.holding = new
+            self._accepted_block = new
             self.accepted_sequence = sequence
+            self.holding[Holding.COMMAND], self.holding[Holding.SEQUENCE] = code, sequence
+            if code == Command.ARM:
+                self.holding[Holding.LIGHT: Holding.EXPOSURE_US_LO + 1] = new[Holding.LIGHT:]
         return error
 
     # ------------------------------------------------------------------ behaviour

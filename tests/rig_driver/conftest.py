@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
@@ -20,15 +22,15 @@ def free_port_fixture() -> int:
     return net.free_port()
 
 
-@pytest.fixture
-def pty_pair(tmp_path):
+@contextlib.contextmanager
+def socat_ptys(log_dir: Path):
     """Two connected pseudo-terminals, (a, b): bytes written to one are read from the other.
 
     socat logs to a file, not a pipe, so a long test can never block it on a full pipe.
     """
     if shutil.which("socat") is None:
         pytest.skip("socat is not installed (apt-get install socat)")
-    log_path = tmp_path / "socat.log"
+    log_path = log_dir / "socat.log"
     with open(log_path, "wb") as log_file:
         proc = subprocess.Popen(["socat", "-d", "-d", "pty,raw,echo=0", "pty,raw,echo=0"],
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log_file)
@@ -53,3 +55,17 @@ def pty_pair(tmp_path):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=5)
+
+
+@pytest.fixture
+def pty_pair(tmp_path):
+    """A socat pty pair for one test."""
+    with socat_ptys(tmp_path) as pair:
+        yield pair
+
+
+@pytest.fixture(scope="module")
+def module_pty_pair(tmp_path_factory):
+    """A socat pty pair shared by one module's tests."""
+    with socat_ptys(tmp_path_factory.mktemp("ptys")) as pair:
+        yield pair

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,3 +56,42 @@ async def running_dome(tmp: Path, *, cameras: int = 6, frame=(24, 18), timing_sc
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+def wait_for_port(port: int, timeout_s: float = 5.0) -> None:
+    """Block until something accepts TCP connections on 127.0.0.1:port."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing listens on port {port} after {timeout_s} s") from None
+            time.sleep(0.02)
+
+
+@contextlib.contextmanager
+def simulator(make_server):
+    """Serve ``make_server()`` (built inside the loop, which its asyncio objects belong to) from a thread's own
+    event loop; yields the server."""
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="simulator", daemon=True)
+    thread.start()
+
+    async def start():
+        server = make_server()
+        await server.serve_forever(background=True)  # returns once it listens (or has the port open)
+        return server
+
+    server = None
+    try:
+        server = asyncio.run_coroutine_threadsafe(start(), loop).result(timeout=5)
+        yield server
+    finally:
+        if server is not None:
+            asyncio.run_coroutine_threadsafe(server.shutdown(), loop).result(timeout=5)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout=5)
+        if not thread.is_alive():
+            loop.close()

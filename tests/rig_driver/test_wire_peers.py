@@ -12,16 +12,14 @@ from __future__ import annotations
 import asyncio
 import re
 import shutil
-import socket
 import subprocess
-import threading
-import time
 from contextlib import contextmanager
 
 import modbus_tk.defines as cst
 import pytest
 import serial
 from modbus_tk import modbus_rtu, modbus_tcp
+from simdome import simulator, wait_for_port
 
 from rig_driver.modbus import ModbusLink, Rejected
 from rig_driver.registers import (
@@ -52,19 +50,6 @@ needs_mbpoll = pytest.mark.skipif(
     shutil.which("mbpoll") is None,
     reason="mbpoll (libmodbus's Modbus master) is not installed: apt-get install mbpoll "
            "(scripts/setup.sh does it when run as root)")
-
-
-def wait_for_port(port: int, timeout_s: float = 5.0) -> None:
-    """Block until something accepts TCP connections on 127.0.0.1:port."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return
-        except OSError:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"nothing listens on port {port} after {timeout_s} s") from None
-            time.sleep(0.02)
 
 
 # ---------------------------------------------------------------------------------------- our client vs modbus-tk
@@ -145,31 +130,6 @@ def test_our_client_against_modbus_tk_rtu(pty_pair):
 
 
 # ---------------------------------------------------------------------------------------- mbpoll vs our simulator
-@contextmanager
-def simulator(make_server):
-    """Serve ``make_server()`` (built inside the loop, as pymodbus requires) from a thread's own event loop."""
-    loop = asyncio.new_event_loop()
-    thread = threading.Thread(target=loop.run_forever, name="simulator", daemon=True)
-    thread.start()
-
-    async def start():
-        server = make_server()
-        await server.serve_forever(background=True)  # returns once it listens (or has the port open)
-        return server
-
-    server = None
-    try:
-        server = asyncio.run_coroutine_threadsafe(start(), loop).result(timeout=5)
-        yield
-    finally:
-        if server is not None:
-            asyncio.run_coroutine_threadsafe(server.shutdown(), loop).result(timeout=5)
-        loop.call_soon_threadsafe(loop.stop)
-        thread.join(timeout=5)
-        if not thread.is_alive():
-            loop.close()
-
-
 def mbpoll(target: list[str], *options: str) -> subprocess.CompletedProcess:
     """One mbpoll request (-1: poll once; -o 1: one-second reply timeout), slave 1, 1-based references.
 
