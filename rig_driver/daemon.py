@@ -12,6 +12,11 @@ connection, every event the daemon publishes:
     -> {"id": 3, "cmd": "resume"} | {"cmd": "abort"} | {"cmd": "status"}
 
 Starting a capture whose directory already holds a journal of the same plan resumes it.
+
+Every line is validated at the boundary (:data:`Request`, pydantic, strict): a line that is
+not one well-formed command gets ``{"ok": false, "error": ...}`` and changes nothing, and
+the connection stays usable. Lines are at most :data:`MAX_LINE_BYTES`; a longer one is
+answered with an error and skipped to its end.
 """
 
 from __future__ import annotations
@@ -20,6 +25,20 @@ import asyncio
 import json
 import logging
 from pathlib import Path
+from typing import Annotated, Literal
+
+import pydantic_core
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    TypeAdapter,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from rig_driver import plan as plans
 from rig_driver.cameras import CameraArray
@@ -29,6 +48,84 @@ from rig_driver.engine import Engine, EngineOptions, RunReport
 
 log = logging.getLogger(__name__)
 SLOW_CLIENT_BYTES = 1 << 20  # a client this far behind on events is dropped, not waited for
+MAX_LINE_BYTES = 1 << 16  # a command line longer than this is refused (and skipped to its newline)
+COMMANDS = ("start", "pause", "resume", "abort", "status")
+PlanName = Literal[tuple(plans.PLANS)]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    id: int | str | None = None
+
+
+class StartRequest(_Request):
+    cmd: Literal["start"]
+    plan: PlanName
+    lights: list[Annotated[int, Field(ge=0)]] | None = Field(default=None, min_length=1)
+    capture: Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")]
+
+    @field_validator("lights")
+    @classmethod
+    def _lights_of_the_dome(cls, lights: list[int] | None, info: ValidationInfo) -> list[int] | None:
+        count = (info.context or {}).get("light_count")
+        if lights is None or count is None:
+            return lights
+        outside = sorted({light for light in lights if light >= count})
+        if outside:
+            raise ValueError(f"the dome has lights 0..{count - 1}, not {', '.join(map(str, outside))}")
+        if len(set(lights)) != len(lights):
+            raise ValueError("each light at most once")
+        return lights
+
+    @model_validator(mode="after")
+    def _lights_for_a_measurement(self) -> StartRequest:
+        if self.lights is not None and self.plan != "measurement":
+            raise ValueError(f"lights apply to the measurement plan only, not to {self.plan}")
+        return self
+
+
+class ControlRequest(_Request):
+    cmd: Literal["pause", "resume", "abort", "status"]
+
+
+Request = TypeAdapter(Annotated[StartRequest | ControlRequest, Field(discriminator="cmd")])
+
+
+class BadRequest(ValueError):
+    """A line that is not a well-formed command: the reply's error says why, in one sentence."""
+
+
+def parse_request(line: bytes, *, light_count: int) -> StartRequest | ControlRequest:
+    """One command line, validated: JSON (no NaN or Infinity, nesting bounded), then :data:`Request`."""
+    try:
+        data = pydantic_core.from_json(line, allow_inf_nan=False)
+    except ValueError as error:
+        raise BadRequest(f"not JSON: {error}") from None
+    if not isinstance(data, dict):
+        raise BadRequest("a command is a JSON object")
+    try:
+        return Request.validate_python(data, context={"light_count": light_count})
+    except ValidationError as error:
+        problems = []
+        for problem in error.errors(include_url=False):
+            if problem["type"] in ("union_tag_invalid", "union_tag_not_found"):
+                what = f"unknown command {data['cmd']!r}" if "cmd" in data else "no cmd"
+                raise BadRequest(f"{what}; valid: {', '.join(COMMANDS)}") from None
+            where = ".".join(str(part) for part in problem["loc"][1:]) or "request"
+            problems.append(f"{where}: {problem['msg']}")
+        raise BadRequest(f"{data['cmd']}: {'; '.join(problems)}") from None
+
+
+def _request_id(line: bytes) -> int | str | None:
+    """The ``id`` of a line that fails validation, for its error reply (None if it has none usable). NaN is
+    parsed here, so that a request refused for a NaN still gets its own id back."""
+    try:
+        data = pydantic_core.from_json(line)
+    except ValueError:
+        return None
+    request_id = data.get("id") if isinstance(data, dict) else None
+    return request_id if isinstance(request_id, int | str) and not isinstance(request_id, bool) else None
 
 
 class RigDaemon:
@@ -60,12 +157,9 @@ class RigDaemon:
                 self._clients.discard(writer)
 
     def start(self, *, plan_name: str, lights: list[int] | None, capture: str) -> Path:
+        """Start (or resume) a validated request (:class:`StartRequest`)."""
         if self.run_task and not self.run_task.done():
             raise ValueError("a capture is already running; pause, resume or abort it first")
-        if plan_name not in plans.PLANS:
-            raise ValueError(f"unknown plan {plan_name!r}; valid: {', '.join(plans.PLANS)}")
-        if not capture or "/" in capture or capture.startswith("."):
-            raise ValueError(f"capture must be a plain name, got {capture!r}")
         if plan_name == "measurement":
             plan = plans.measurement(lights if lights is not None else range(len(self.cameras.camera_ids)))
         else:
@@ -92,36 +186,57 @@ class RigDaemon:
                                                              "steps_done": report.steps_done,
                                                              "steps_total": report.steps_total}}
 
-    async def handle(self, request: dict) -> dict:
-        cmd = request.get("cmd")
-        if cmd == "start":
-            root = self.start(plan_name=request.get("plan", "measurement"), lights=request.get("lights"),
-                              capture=request.get("capture", ""))
+    async def handle(self, request: StartRequest | ControlRequest) -> dict:
+        cmd = request.cmd
+        if isinstance(request, StartRequest):
+            root = self.start(plan_name=request.plan, lights=request.lights, capture=request.capture)
             return {"capture": str(root)}
         if cmd in ("pause", "resume", "abort"):
             if self.run_task is None or self.run_task.done():
                 raise ValueError(f"nothing to {cmd}: no capture is running")
             {"pause": self.engine.request_pause, "resume": self.engine.resume, "abort": self.engine.abort}[cmd]()
             return {"state": self.engine.state}
-        if cmd == "status":
-            return self.status()
-        raise ValueError(f"unknown command {cmd!r}; valid: start, pause, resume, abort, status")
+        return self.status()
+
+    async def reply(self, line: bytes) -> dict:
+        """The reply to one command line: ``ok`` with the command's result, or ``ok: false`` with why not."""
+        try:
+            request = parse_request(line, light_count=len(self.cameras.camera_ids))
+        except BadRequest as error:
+            return {"id": _request_id(line), "ok": False, "error": str(error)}
+        try:
+            return {"id": request.id, "ok": True, **(await self.handle(request))}
+        except (ValueError, OSError) as error:  # refused now (a capture runs, another plan's journal), or the disk
+            return {"id": request.id, "ok": False, "error": str(error)}
 
     async def serve_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._clients.add(writer)
         writer.write((json.dumps(self.last_event) + "\n").encode())
+        skipping = False  # inside a line that was too long: its rest is dropped up to its newline
         try:
-            while line := await reader.readline():
-                request = None
+            while True:
                 try:
-                    request = json.loads(line)
-                    if not isinstance(request, dict):
-                        raise ValueError("a command is a JSON object")
-                    reply = {"id": request.get("id"), "ok": True, **(await self.handle(request))}
-                except (ValueError, json.JSONDecodeError) as error:
-                    reply = {"id": request.get("id") if isinstance(request, dict) else None, "ok": False,
-                             "error": str(error)}
-                writer.write((json.dumps(reply) + "\n").encode())
+                    line = await reader.readuntil(b"\n")
+                except asyncio.IncompleteReadError as end:
+                    if end.partial.strip() and not skipping:
+                        writer.write((json.dumps(await self.reply(end.partial)) + "\n").encode())
+                        await writer.drain()
+                    return
+                except asyncio.LimitOverrunError as overrun:
+                    await reader.readexactly(overrun.consumed)
+                    if not skipping:
+                        skipping = True
+                        writer.write((json.dumps({"id": None, "ok": False,
+                                                  "error": f"line longer than {MAX_LINE_BYTES} bytes: skipped"})
+                                      + "\n").encode())
+                        await writer.drain()
+                    continue
+                if skipping:
+                    skipping = False  # the newline that ends the long line
+                    continue
+                if not line.strip():
+                    continue
+                writer.write((json.dumps(await self.reply(line)) + "\n").encode())
                 await writer.drain()
         except (ConnectionError, asyncio.CancelledError):
             pass  # the client went away, or the daemon is stopping: either way this connection ends here
@@ -135,4 +250,4 @@ class RigDaemon:
             writer.close()
 
     async def serve(self, host: str, port: int) -> asyncio.Server:
-        return await asyncio.start_server(self.serve_client, host, port)
+        return await asyncio.start_server(self.serve_client, host, port, limit=MAX_LINE_BYTES)

@@ -131,14 +131,13 @@ class ModbusTcpServer(_Server):
         super().__init__()
         self.device, self.host, self.port = device, host, port
         self._server: asyncio.Server | None = None
-        self._connections: set[asyncio.Task] = set()
+        self._connections: set[asyncio.StreamWriter] = set()
 
     async def _listen(self) -> None:
         self._server = await asyncio.start_server(self._serve, self.host, self.port)
 
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        task = asyncio.current_task()
-        self._connections.add(task)
+        self._connections.add(writer)
         try:
             while True:
                 header = await reader.readexactly(7)
@@ -155,16 +154,16 @@ class ModbusTcpServer(_Server):
                     writer.write(struct.pack(">HHHB", transaction, 0, len(reply) + 1, unit) + reply)
                     await writer.drain()
         except (asyncio.IncompleteReadError, ConnectionError):
-            pass  # the master hung up
+            pass  # the master hung up, or the server is shutting down
         finally:
-            self._connections.discard(task)
+            self._connections.discard(writer)
             writer.close()
 
     async def _close(self) -> None:
         if self._server is not None:
             self._server.close()
-        for task in list(self._connections):
-            task.cancel()
+        for writer in list(self._connections):
+            writer.transport.abort()  # the connection's reader sees the end at once
         if self._server is not None:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self._server.wait_closed(), 2)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 
 from simdome import running_dome
 
@@ -38,7 +39,8 @@ def test_daemon_start_pause_resume_status_and_errors(tmp_path):
             nothing = await _send(writer, reader, {"id": 2, "cmd": "pause"}, events)
             started = await _send(writer, reader, {"id": 3, "cmd": "start", "plan": "measurement",
                                                    "lights": [0, 1], "capture": "m-1"}, events)
-            again = await _send(writer, reader, {"id": 4, "cmd": "start", "capture": "m-2"}, events)
+            again = await _send(writer, reader, {"id": 4, "cmd": "start", "plan": "measurement", "capture": "m-2"},
+                                events)
             await _send(writer, reader, {"id": 5, "cmd": "pause"}, events)
             while not any(e.get("state") == "paused" for e in events):
                 events.append(json.loads(await asyncio.wait_for(reader.readline(), 10)))
@@ -75,3 +77,80 @@ def test_engine_over_modbus_rtu_on_a_serial_pty(tmp_path, pty_pair):
     assert flashes == 16
     steps = [r for r in CaptureStore(tmp_path / "cap").records() if r["type"] == "step"]
     assert [r["step"]["index"] for r in steps] == list(range(16))
+
+
+BAD_STARTS = [  # (request, what the error must say)
+    ({"cmd": "start", "plan": "measurement", "capture": 7}, "capture: Input should be a valid string"),
+    ({"cmd": "start", "plan": "measurement", "lights": "abc", "capture": "m-2"}, "lights: Input should be a valid"),
+    ({"cmd": "start", "plan": "measurement", "lights": [-1], "capture": "m-3"}, "greater than or equal to 0"),
+    ({"cmd": "start", "plan": "measurement", "lights": [0, 999], "capture": "m-4"}, "lights 0..3, not 999"),
+    ({"cmd": "start", "plan": "measurement", "lights": [70000], "capture": "m-5"}, "lights 0..3, not 70000"),
+    ({"cmd": "start", "plan": "measurement", "lights": [1, 1], "capture": "m-6"}, "each light at most once"),
+    ({"cmd": "start", "plan": "measurement", "lights": [], "capture": "m-7"}, "at least 1 item"),
+    ({"cmd": "start", "plan": "measurement", "lights": [1.0], "capture": "m-8"}, "valid integer"),
+    ({"cmd": "start", "plan": "measurement", "lights": [True], "capture": "m-8b"}, "valid integer"),
+    ({"cmd": "start", "capture": "m-9"}, "plan: Field required"),
+    ({"cmd": "start", "plan": "paint-it-black", "capture": "m-10"}, "plan: Input should be 'measurement'"),
+    ({"cmd": "start", "plan": "led-board", "lights": [0], "capture": "m-11"}, "measurement plan only"),
+    ({"cmd": "start", "plan": "measurement", "capture": "../m-12"}, "capture: String should match pattern"),
+    ({"cmd": "start", "plan": "measurement", "capture": "m-13", "light": [0]}, "light: Extra inputs are not permitted"),
+    ({"cmd": "pause", "now": True}, "now: Extra inputs are not permitted"),
+]
+
+
+def test_daemon_refuses_malformed_requests_with_a_reason_and_stays_usable(tmp_path, capfd, caplog):
+    captures = tmp_path / "captures"
+
+    async def scenario():
+        async with running_dome(tmp_path, cameras=4) as dome:
+            daemon = RigDaemon(dome.client, dome.cameras, captures, options=FAST)
+            server = await daemon.serve("127.0.0.1", 0)
+            port = server.sockets[0].getsockname()[1]
+            reader, writer = await asyncio.open_connection("127.0.0.1", port, limit=1 << 20)
+            events = [json.loads(await reader.readline())]
+
+            async def raw(line: bytes) -> dict:
+                writer.write(line + b"\n")
+                await writer.drain()
+                while "event" in (message := json.loads(await asyncio.wait_for(reader.readline(), 20))):
+                    events.append(message)
+                return message
+
+            replies = [await _send(writer, reader, {**request, "id": n}, events)
+                       for n, (request, _) in enumerate(BAD_STARTS)]
+            specials = {
+                "nan": await raw(b'{"id": 100, "cmd": "start", "plan": "measurement", "lights": [NaN], '
+                                 b'"capture": "n"}'),
+                "nan id": await raw(b'{"id": NaN, "cmd": "status"}'),
+                "not an object": await raw(b"[1, 2]"),
+                "not json": await raw(b'{"cmd": "status"'),
+                "no cmd": await raw(b'{"id": 101}'),
+                "nested": await raw(b"[" * 5000 + b"]" * 5000),
+                "nested object": await raw(b'{"id": 102, "cmd": "start", "plan": ' + b'{"a": ' * 5000 + b"1"
+                                           + b"}" * 5000 + b"}"),
+                "1 MB": await raw(b'{"cmd": "status", "pad": "' + b"x" * (1 << 20) + b'"}'),
+                "16 MB": await raw(b"[" * (16 << 20)),
+            }
+            status = await _send(writer, reader, {"id": 200, "cmd": "status"}, events)  # the connection still works
+            writer.close()
+            server.close()
+            return replies, specials, status
+
+    replies, specials, status = asyncio.run(asyncio.wait_for(scenario(), 60))
+    for n, ((request, message), reply) in enumerate(zip(BAD_STARTS, replies, strict=True)):
+        assert reply["id"] == n and reply["ok"] is False, (request, reply)
+        assert message in reply["error"], (request, reply)
+    assert specials["nan"] == {"id": 100, "ok": False, "error": specials["nan"]["error"]}
+    assert specials["nan"]["error"].startswith("not JSON")
+    assert specials["nan id"]["ok"] is False and specials["nan id"]["id"] is None
+    assert specials["not an object"]["error"] == "a command is a JSON object"
+    assert specials["not json"]["error"].startswith("not JSON")
+    assert specials["no cmd"] == {"id": 101, "ok": False, "error": "no cmd; valid: start, pause, resume, abort, status"}
+    assert "recursion limit" in specials["nested"]["error"]
+    assert "recursion limit" in specials["nested object"]["error"]
+    for size in ("1 MB", "16 MB"):
+        assert specials[size] == {"id": None, "ok": False, "error": "line longer than 65536 bytes: skipped"}
+    assert status["ok"] is True and status["state"] == "idle"
+    assert not captures.exists() or not any(captures.iterdir())  # nothing refused left a directory behind
+    assert "Traceback" not in capfd.readouterr().err
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
