@@ -76,7 +76,7 @@ async def overhead(transport: str, workdir: Path, lights: int) -> dict:
     spool = workdir / f"spool-{transport}"
     virtual = VirtualCameraArray(cameras=CAMERAS, frame_size=(16, 12), spool=spool, texture_resolution=64)
     controller = SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0),
-                                     on_trigger=virtual.on_trigger)
+                                     on_trigger=virtual.on_trigger, on_abort=virtual.discard)
     socat = None
     if transport == "tcp":
         port = free_port()

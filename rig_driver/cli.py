@@ -50,7 +50,7 @@ async def _sim(args) -> int:
         await asyncio.to_thread(pool.start)  # the workers build their arrays before the controller serves
         cameras.attach(pool)
     controller = SimulatedController(light_count=args.cameras, timing=TimingModel(scale=args.timing_scale),
-                                     on_trigger=cameras.on_trigger)
+                                     on_trigger=cameras.on_trigger, on_abort=cameras.discard)
     if args.rtu:
         server = rtu_server(controller, args.rtu, args.baudrate)
         where = f"rtu://{args.rtu}?baudrate={args.baudrate}"

@@ -17,6 +17,7 @@ import asyncio
 import json
 import multiprocessing
 import os
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -381,13 +382,26 @@ class VirtualCameraArray:
             return
         faults = {kind: {f for f in found if f[0] == event.sequence} for kind, found in self.faults.items()}
         if self.pool is not None:
-            meta = await self.pool.render(event, energy, self.board_pose, len(self._chunks), faults)
+            render = asyncio.ensure_future(self.pool.render(event, energy, self.board_pose, len(self._chunks), faults))
         else:
-            meta = await asyncio.to_thread(self.spool_frames, event, energy, list(range(len(self._chunks))), faults)
+            render = asyncio.ensure_future(asyncio.to_thread(self.spool_frames, event, energy,
+                                                             list(range(len(self._chunks))), faults))
+        try:
+            meta = await asyncio.shield(render)
+        except asyncio.CancelledError:
+            # Aborted while rendering: the renderers cannot be stopped mid-frame, so let them finish and
+            # then remove what they wrote. complete.json is never written for an aborted trigger.
+            render.add_done_callback(lambda _: self.discard(event.sequence))
+            raise
         directory = self.spool / str(event.sequence)
         ordered = {cam.id: meta[cam.id] for cam in self.cameras if cam.id in meta}
         (directory / "complete.json.tmp").write_text(json.dumps({"frames": ordered}))
         os.replace(directory / "complete.json.tmp", directory / "complete.json")
+
+    def discard(self, sequence: int) -> None:
+        """Remove the spool entry of an aborted trigger (the controller's ``on_abort``)."""
+        if self.spool is not None:
+            shutil.rmtree(self.spool / str(sequence), ignore_errors=True)
 
     def attach(self, pool: RenderPool) -> None:
         self.pool = pool

@@ -91,11 +91,13 @@ class SimulatedController:
 
     def __init__(self, *, light_count: int = 151, timing: TimingModel = TimingModel(),
                  faults: FaultPlan | None = None,
-                 on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None):
+                 on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None,
+                 on_abort: Callable[[int], None] | None = None):
         self.light_count = light_count
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
+        self.on_abort = on_abort  # a trigger of this sequence was cancelled after the cameras were triggered
         self.holding = [0] * HOLDING_COUNT
         self.state = State.IDLE
         self.fault = Fault.NONE
@@ -114,6 +116,7 @@ class SimulatedController:
         self._watchdog_value = 0
         self._task: asyncio.Task | None = None
         self._armed: dict | None = None
+        self._triggered = 0  # the sequence of the last trigger that reached the cameras
         self._accepted_block: list[int] | None = None  # registers 0..6 of the last accepted command
 
     # ------------------------------------------------------------------ registers
@@ -242,6 +245,7 @@ class SimulatedController:
                 self.active_light = armed["light"]
                 self.charged_at = time.monotonic() + t.seconds(t.charge_s[armed["fq"]])
             self.state = State.READING_OUT
+            self._triggered = sequence
             if self.on_trigger is not None:
                 await self.on_trigger(event)
             await asyncio.sleep(t.seconds(t.readout_s))
@@ -253,6 +257,8 @@ class SimulatedController:
                 self.trip(trip, clear_after_s=self.faults.interlock_clear_after_s)
         except asyncio.CancelledError:
             self._disarm()
+            if self._triggered == sequence and self.on_abort is not None:
+                self.on_abort(sequence)  # an aborted trigger never completes, and delivers no spool entry
             raise
 
     def trip(self, interlock: Interlock, *, clear_after_s: float = 0.0) -> None:

@@ -37,7 +37,7 @@ async def running_dome(tmp: Path, *, cameras: int = 6, frame=(24, 18), timing_sc
     virtual = VirtualCameraArray(cameras=cameras, frame_size=frame, spool=tmp / "spool", paint=paint,
                                  texture_resolution=64)
     controller = SimulatedController(light_count=cameras, timing=TimingModel(scale=timing_scale), faults=faults,
-                                     on_trigger=virtual.on_trigger)
+                                     on_trigger=virtual.on_trigger, on_abort=virtual.discard)
     if rtu is None:
         port = free_port()
         server = tcp_server(controller, "127.0.0.1", port)
