@@ -104,6 +104,7 @@ class SimulatedController:
         self.accepted_sequence = 0
         self.completed_sequence = 0
         self.interlocks = Interlock.NONE
+        self.trips: list[tuple[float, Interlock, bool]] = []  # every trip: (unix time, interlock, first-out)
         self.charged_at = 0.0  # monotonic time the capacitor is full again
         self.temperature_c = 31.5
         self.flash_count = 0
@@ -269,10 +270,14 @@ class SimulatedController:
         self.led_board = False
         if self._task and not self._task.done():
             self._task.cancel()
-        self.state = State.FAULT
-        self.fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
+        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
             interlock, Fault.NOT_CHARGED)
-        log.warning("interlock %s tripped", interlock.name)
+        first = self.state != State.FAULT
+        self.trips.append((time.time(), interlock, first))
+        if first:  # first-out: the latched code is the first cause; a later trip does not overwrite it
+            self.state, self.fault = State.FAULT, fault
+        log.warning("interlock %s tripped%s", interlock.name,
+                    "" if first else f" (in FAULT already: the latched fault stays {self.fault.name})")
         if clear_after_s > 0:
             asyncio.get_running_loop().call_later(clear_after_s, self.clear, interlock)
 

@@ -17,7 +17,7 @@ from modbus_tk.utils import calculate_crc
 from simdome import simulator, wait_for_port
 
 from paintlab.net import free_port
-from rig_driver.registers import HOLDING_COUNT, INPUT_COUNT, UNIT_ID, Command, Holding, Input, State
+from rig_driver.registers import HOLDING_COUNT, INPUT_COUNT, UNIT_ID, Command, Fault, Holding, Input, Interlock, State
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
 
@@ -243,6 +243,22 @@ def test_light_count_is_the_domes_camera_count(master, controller):
     assert master.request(write_pdu(0, arm(1, LIGHTS))) == exception(16, ILLEGAL_VALUE)
     assert master.request(write_pdu(0, arm(1, LIGHTS - 1))) == bytes([16, 0, 0, 0, 7])
     assert controller.state == State.ARMED
+
+
+def test_interlock_first_out_keeps_the_first_cause(wire, controller):
+    master = wire[1]
+    controller.trip(Interlock.DOOR_OPEN)
+    controller.trip(Interlock.OVER_TEMPERATURE)  # a second trip while in FAULT
+    inputs = registers(master.request(read_pdu(4, 0, INPUT_COUNT)))
+    assert inputs[Input.STATE] == State.FAULT and inputs[Input.FAULT] == Fault.DOOR_OPEN  # the first cause
+    assert inputs[Input.INTERLOCKS] == Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE  # both live
+    assert [(interlock, first) for _, interlock, first in controller.trips] == [
+        (Interlock.DOOR_OPEN, True), (Interlock.OVER_TEMPERATURE, False)]  # the later trip, recorded on its own
+    controller.clear(Interlock.DOOR_OPEN)
+    controller.clear(Interlock.OVER_TEMPERATURE)
+    assert master.request(write_pdu(0, [int(Command.RESET), 1, 0, 0, 50, 0, 5000])) == bytes([16, 0, 0, 0, 7])
+    controller.trip(Interlock.OVER_TEMPERATURE)  # after RESET, a new first cause
+    assert registers(master.request(read_pdu(4, Input.FAULT, 1))) == [Fault.OVER_TEMPERATURE]
 
 
 # ---------------------------------------------------------------------------------------- RTU framing
