@@ -91,17 +91,20 @@ class SimulatedController:
 
     def __init__(self, *, light_count: int = 151, timing: TimingModel = TimingModel(),
                  faults: FaultPlan | None = None,
-                 on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None):
+                 on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None,
+                 on_abort: Callable[[int], None] | None = None):
         self.light_count = light_count
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
+        self.on_abort = on_abort  # a trigger of this sequence was cancelled after the cameras were triggered
         self.holding = [0] * HOLDING_COUNT
         self.state = State.IDLE
         self.fault = Fault.NONE
         self.accepted_sequence = 0
         self.completed_sequence = 0
         self.interlocks = Interlock.NONE
+        self.trips: list[tuple[float, Interlock, bool]] = []  # every trip: (unix time, interlock, first-out)
         self.charged_at = 0.0  # monotonic time the capacitor is full again
         self.temperature_c = 31.5
         self.flash_count = 0
@@ -114,6 +117,8 @@ class SimulatedController:
         self._watchdog_value = 0
         self._task: asyncio.Task | None = None
         self._armed: dict | None = None
+        self._triggered = 0  # the sequence of the last trigger that reached the cameras
+        self._accepted_block: list[int] | None = None  # registers 0..6 of the last accepted command
 
     # ------------------------------------------------------------------ registers
     def input_registers(self) -> list[int]:
@@ -137,32 +142,43 @@ class SimulatedController:
         return regs
 
     def write_holding(self, address: int, values: list[int]) -> int | None:
-        """Apply a host write; returns a Modbus exception code, or None when accepted."""
-        if address < 0 or address + len(values) > HOLDING_COUNT:
+        """Apply a host write; returns a Modbus exception code, or None when accepted.
+
+        The holding registers always show what the controller holds: COMMAND and SEQUENCE of the
+        last accepted command, the parameters of the last accepted ARM (what is armed, while ARMED),
+        and the last WATCHDOG value. Nothing that is refused, or that is a retransmission, is stored.
+        """
+        end = address + len(values)
+        if address < 0 or end > HOLDING_COUNT:
             return ILLEGAL_ADDRESS
-        new = list(self.holding)
-        new[address: address + len(values)] = values
-        if address <= Holding.WATCHDOG < address + len(values):
-            self._watchdog_value = new[Holding.WATCHDOG]
+        written = dict(zip(range(address, end), values, strict=True))
+        if Holding.WATCHDOG in written:
+            self._watchdog_value = self.holding[Holding.WATCHDOG] = written[Holding.WATCHDOG]
             self.last_watchdog = time.monotonic()
-        touches_command = address <= Holding.SEQUENCE < address + len(values)
-        if not touches_command:
-            self.holding = new
-            return None
+        block = range(Holding.COMMAND, Holding.EXPOSURE_US_LO + 1)
+        touched = [register in written for register in block]
+        if not any(touched):
+            return None  # the heartbeat alone
+        if not all(touched):
+            return ILLEGAL_ADDRESS  # the command block is written whole, in one write, or not at all
         self.command_writes += 1
         if self.command_writes in self.faults.busy_writes:
             return DEVICE_BUSY
-        sequence = new[Holding.SEQUENCE]
+        new = [written[register] for register in block]
+        sequence, code = new[Holding.SEQUENCE], new[Holding.COMMAND]
         if sequence == 0:
             return ILLEGAL_VALUE
-        if sequence == self.accepted_sequence:
-            self.holding = new  # a retransmission of the command already accepted: no effect
-            return None
-        error = self._accept(Command(new[Holding.COMMAND]) if new[Holding.COMMAND] in Command._value2member_map_
-                             else None, new)
+        if sequence == self.accepted_sequence and code != Command.ABORT:
+            # The same number again: a retransmission of the accepted block is acknowledged and does
+            # nothing; a different block under a used number is refused.
+            return None if new == self._accepted_block else ILLEGAL_VALUE
+        error = self._accept(Command(code) if code in Command._value2member_map_ else None, new)
         if error is None:
-            self.holding = new
+            self._accepted_block = new
             self.accepted_sequence = sequence
+            self.holding[Holding.COMMAND], self.holding[Holding.SEQUENCE] = code, sequence
+            if code == Command.ARM:
+                self.holding[Holding.LIGHT: Holding.EXPOSURE_US_LO + 1] = new[Holding.LIGHT:]
         return error
 
     # ------------------------------------------------------------------ behaviour
@@ -230,6 +246,7 @@ class SimulatedController:
                 self.active_light = armed["light"]
                 self.charged_at = time.monotonic() + t.seconds(t.charge_s[armed["fq"]])
             self.state = State.READING_OUT
+            self._triggered = sequence
             if self.on_trigger is not None:
                 await self.on_trigger(event)
             await asyncio.sleep(t.seconds(t.readout_s))
@@ -241,6 +258,8 @@ class SimulatedController:
                 self.trip(trip, clear_after_s=self.faults.interlock_clear_after_s)
         except asyncio.CancelledError:
             self._disarm()
+            if self._triggered == sequence and self.on_abort is not None:
+                self.on_abort(sequence)  # an aborted trigger never completes, and delivers no spool entry
             raise
 
     def trip(self, interlock: Interlock, *, clear_after_s: float = 0.0) -> None:
@@ -251,10 +270,14 @@ class SimulatedController:
         self.led_board = False
         if self._task and not self._task.done():
             self._task.cancel()
-        self.state = State.FAULT
-        self.fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
+        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
             interlock, Fault.NOT_CHARGED)
-        log.warning("interlock %s tripped", interlock.name)
+        first = self.state != State.FAULT
+        self.trips.append((time.time(), interlock, first))
+        if first:  # first-out: the latched code is the first cause; a later trip does not overwrite it
+            self.state, self.fault = State.FAULT, fault
+        log.warning("interlock %s tripped%s", interlock.name,
+                    "" if first else f" (in FAULT already: the latched fault stays {self.fault.name})")
         if clear_after_s > 0:
             asyncio.get_running_loop().call_later(clear_after_s, self.clear, interlock)
 
