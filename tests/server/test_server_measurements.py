@@ -9,10 +9,12 @@ from collections.abc import Callable, Iterator
 import pytest
 from api_client import Api, make_keys
 from fastapi.testclient import TestClient
+from polling import wait_until
 from rig_processes import RigProcesses, start_rig
 from sqlalchemy import select
 
 from paintlab.net import free_port
+from rig_driver.capture import CaptureStore
 from server.app import create_app
 from store import db
 from store.models import Event, Measurement
@@ -257,7 +259,10 @@ def test_a_capture_failed_by_a_lost_link_resumes_from_its_journal(monitored_api,
         rig_id = register(api, rig.host, rig.port)
         mid = api.client.post("/api/v1/measurements", json={"material_id": material(api, sample_materials),
                                                             "rig_id": rig_id}, headers=tech).json()["id"]
-        wait_for(api, mid, lambda m: m["progress"] >= 0.25)
+        # Freeze at the first committed step, read off the daemon's journal itself: the API's progress lags by
+        # the monitor's poll, and on a loaded machine the 16 steps were once all done before it showed a quarter.
+        wait_until(lambda: any(CaptureStore(d).completed_steps() for d in rig.captures.glob("*")
+                               if (d / "journal.jsonl").exists()), 60, "a first committed step")
         rig.freeze_controller()
         failed = wait_for(api, mid, lambda m: m["state"] == "failed", timeout_s=60)
         assert "did not answer for 1 s" in failed["error"] and "resumed" in failed["error"], failed["error"]
