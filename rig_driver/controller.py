@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from rig_driver.modbus import LinkError, ModbusLink, Rejected
 from rig_driver.registers import (
     INPUT_COUNT,
+    PROTOCOL_VERSION,
     Command,
     FlashQuantity,
     Holding,
@@ -58,6 +59,9 @@ class ControllerClient:
     async def connect(self) -> Status:
         await self.link.connect()
         status = await self.status()
+        if status.protocol_version != PROTOCOL_VERSION:  # its registers would mean something else
+            raise ControllerError(f"the controller speaks protocol version {status.protocol_version}; this host "
+                                  f"speaks {PROTOCOL_VERSION} (docs/rig-protocol.md)")
         # Never reuse a sequence number the controller has already seen.
         self.sequence = max(self.sequence, status.accepted_sequence)
         return status

@@ -43,7 +43,7 @@ from rig_driver.capture import CaptureStore, Frame
 from rig_driver.controller import ControllerClient, ControllerError, LinkLost
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
-from rig_driver.registers import Fault, Interlock, State
+from rig_driver.registers import Fault, State
 from rig_driver.states import RigState
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ MAX_PENDING_WRITES = 2  # steps whose frames are being written while the next on
 MISFIRE_DN = 8  # a flash step is dark when no camera has more than MISFIRE_FRACTION of its pixels above this
 # (5 sigma of the read noise: dark noise alone practically never reaches it, a dim flash loop does)
 MISFIRE_FRACTION = 0.001
-SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.WATCHDOG}
+SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.CAPACITOR_FAULT, Fault.WATCHDOG}
 
 
 class StepProblem(Exception):
@@ -214,7 +214,7 @@ class Engine:
         """Bring the controller to IDLE: abort leftovers of a crashed run, wait out interlocks."""
         if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
             await self.controller.abort()
-        if status.state == State.FAULT or status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+        if status.state == State.FAULT or status.interlocks:
             await self._suspend(report, status)
 
     async def _make_safe(self) -> None:
@@ -235,7 +235,7 @@ class Engine:
             if self._abort:
                 raise RunAborted(f"aborted while suspended ({reason})")
             status = await self.controller.status()
-            if not status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+            if not status.interlocks:  # every interlock closed: RESET can clear the fault
                 break
             if time.monotonic() > deadline:
                 raise ControllerError(f"interlock {reason} did not clear within {self.options.suspend_timeout_s} s")
@@ -270,7 +270,7 @@ class Engine:
         self.store.log("resumed", reason="link")
         if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
             await self.controller.abort()
-        if status.state == State.FAULT or status.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+        if status.state == State.FAULT or status.interlocks:
             await self._suspend(report, status)
         await self.controller.heartbeat()
         self._set_state(RigState.running)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
 UNIT_ID = 1
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100)
 
 
 class Command(IntEnum):
@@ -38,17 +38,20 @@ class Fault(IntEnum):
     NONE = 0
     DOOR_OPEN = 1
     OVER_TEMPERATURE = 2
-    NOT_CHARGED = 3
+    CAPACITOR_FAULT = 3  # the capacitor interlock tripped (not: recharging, which is no fault)
     WATCHDOG = 4
     FLASH_FAILED = 5
     CAMERA_TRIGGER = 6
 
 
 class Interlock(IntFlag):
+    """INTERLOCKS: the interlocks that are open (tripped) now. Never a status: the capacitor's recharge
+    after a flash is CHARGE_PERCENT < 100 (:attr:`Status.recharging`), not a bit here."""
+
     NONE = 0
     DOOR_OPEN = 1
     OVER_TEMPERATURE = 2
-    CAPACITOR_NOT_CHARGED = 4
+    CAPACITOR_FAULT = 4  # the flash capacitor's interlock tripped (charging circuit, bleeder, ...)
 
 
 class FlashQuantity(IntEnum):
@@ -168,11 +171,16 @@ class Status:
             watchdog_echo=regs[Input.WATCHDOG_ECHO],
         )
 
+    @property
+    def recharging(self) -> bool:
+        """The flash capacitor is recharging after a flash: a status (FIRE waits), not an interlock."""
+        return self.charge_percent < 100
+
     def to_json(self) -> dict:
         return {
             "state": self.state.name, "fault": self.fault.name, "accepted_sequence": self.accepted_sequence,
             "completed_sequence": self.completed_sequence,
             "interlocks": [flag.name for flag in Interlock if flag and flag in self.interlocks],
-            "charge_percent": self.charge_percent, "temperature_c": self.temperature_c,
+            "charge_percent": self.charge_percent, "recharging": self.recharging, "temperature_c": self.temperature_c,
             "flash_count": self.flash_count, "active_light": self.active_light, "led_board": self.led_board,
         }

@@ -94,6 +94,7 @@ class SimulatedController:
                  on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None,
                  on_abort: Callable[[int], None] | None = None):
         self.light_count = light_count
+        self.protocol_version = PROTOCOL_VERSION
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
@@ -124,20 +125,19 @@ class SimulatedController:
     def input_registers(self) -> list[int]:
         regs = [0] * INPUT_COUNT
         self._check_watchdog()
-        charged = time.monotonic() >= self.charged_at
-        interlocks = self.interlocks | (Interlock.NONE if charged else Interlock.CAPACITOR_NOT_CHARGED)
+        charged = time.monotonic() >= self.charged_at  # recharging is CHARGE_PERCENT < 100, not an interlock
         regs[Input.STATE] = int(self.state)
         regs[Input.FAULT] = int(self.fault)
         regs[Input.ACCEPTED_SEQUENCE] = self.accepted_sequence
         regs[Input.COMPLETED_SEQUENCE] = self.completed_sequence
-        regs[Input.INTERLOCKS] = int(interlocks)
+        regs[Input.INTERLOCKS] = int(self.interlocks)
         regs[Input.CHARGE_PERCENT] = 100 if charged else 50
         regs[Input.TEMPERATURE_DECI_C] = int(round(self.temperature_c * 10))
         regs[Input.FLASH_COUNT_HI], regs[Input.FLASH_COUNT_LO] = split_u32(self.flash_count % 2**32)
         regs[Input.ACTIVE_LIGHT] = self.active_light
         regs[Input.LED_BOARD] = int(self.led_board)
         regs[Input.LIGHT_COUNT] = self.light_count
-        regs[Input.PROTOCOL_VERSION] = PROTOCOL_VERSION
+        regs[Input.PROTOCOL_VERSION] = self.protocol_version
         regs[Input.WATCHDOG_ECHO] = self._watchdog_value
         return regs
 
@@ -197,7 +197,7 @@ class SimulatedController:
         if command == Command.RESET:
             if self.state != State.FAULT:
                 return None
-            if self.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+            if self.interlocks:  # any interlock still open (door, temperature, capacitor): the fault stays
                 return DEVICE_FAILURE
             self.state, self.fault = State.IDLE, Fault.NONE
             self.last_watchdog = time.monotonic()
@@ -270,8 +270,8 @@ class SimulatedController:
         self.led_board = False
         if self._task and not self._task.done():
             self._task.cancel()
-        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
-            interlock, Fault.NOT_CHARGED)
+        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE,
+                 Interlock.CAPACITOR_FAULT: Fault.CAPACITOR_FAULT}[interlock]
         first = self.state != State.FAULT
         self.trips.append((time.time(), interlock, first))
         if first:  # first-out: the latched code is the first cause; a later trip does not overwrite it

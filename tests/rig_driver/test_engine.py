@@ -108,9 +108,10 @@ def test_deferred_pause_resume_and_abort(tmp_path):
     assert records[-1]["type"] == "end" and records[-1]["status"] == "aborted"
 
 
-def test_interlock_suspends_and_the_run_resumes(tmp_path):
+@pytest.mark.parametrize("interlock", [Interlock.DOOR_OPEN, Interlock.CAPACITOR_FAULT])
+def test_interlock_suspends_and_the_run_resumes(tmp_path, interlock):
     plan = plans.measurement(range(CAMERAS))
-    faults = FaultPlan(interlock_after_fires={5: Interlock.DOOR_OPEN}, interlock_clear_after_s=0.3)
+    faults = FaultPlan(interlock_after_fires={5: interlock}, interlock_clear_after_s=0.3)
 
     async def scenario():
         async with running_dome(tmp_path, faults=faults) as dome:
