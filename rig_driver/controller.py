@@ -64,6 +64,8 @@ class ControllerClient:
                                   f"speaks {PROTOCOL_VERSION} (docs/rig-protocol.md)")
         # Never reuse a sequence number the controller has already seen.
         self.sequence = max(self.sequence, status.accepted_sequence)
+        # Only a changed WATCHDOG value feeds the watchdog: carry on from the value the controller holds.
+        self._watchdog = status.watchdog_echo
         return status
 
     def close(self) -> None:

@@ -152,9 +152,12 @@ class SimulatedController:
         if address < 0 or end > HOLDING_COUNT:
             return ILLEGAL_ADDRESS
         written = dict(zip(range(address, end), values, strict=True))
+        self._check_watchdog()  # on every write too: a command that arrives after expiry meets the FAULT
         if Holding.WATCHDOG in written:
-            self._watchdog_value = self.holding[Holding.WATCHDOG] = written[Holding.WATCHDOG]
-            self.last_watchdog = time.monotonic()
+            value = written[Holding.WATCHDOG]
+            if value != self._watchdog_value:  # only a changed value feeds it: a stuck writer does not
+                self.last_watchdog = time.monotonic()
+            self._watchdog_value = self.holding[Holding.WATCHDOG] = value
         block = range(Holding.COMMAND, Holding.EXPOSURE_US_LO + 1)
         touched = [register in written for register in block]
         if not any(touched):
@@ -216,8 +219,8 @@ class SimulatedController:
                 return ILLEGAL_VALUE
             if not 10 <= exposure <= 10_000_000:
                 return ILLEGAL_VALUE
-            if self.interlocks:
-                return DEVICE_FAILURE
+            if self.interlocks or self._watchdog_expired():
+                return DEVICE_FAILURE  # an open interlock, or a host whose heartbeat has stopped
             self._armed = {"light": light, "fq": FlashQuantity(fq), "iso": iso, "exposure_us": exposure}
             self.state = State.ARMED
             return None
@@ -289,8 +292,11 @@ class SimulatedController:
         self._armed = None
         self.led_board = False if self.state == State.FAULT else self.led_board
 
+    def _watchdog_expired(self) -> bool:
+        return time.monotonic() - self.last_watchdog > self.timing.watchdog_s
+
     def _check_watchdog(self) -> None:
-        if self.state in (State.ARMED,) and time.monotonic() - self.last_watchdog > self.timing.watchdog_s:
+        if self.state == State.ARMED and self._watchdog_expired():
             self._disarm()
             self.led_board = False
             self.state, self.fault = State.FAULT, Fault.WATCHDOG

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -14,6 +15,7 @@ from paintlab.net import free_port
 from rig_driver.cameras import SpoolCameraArray
 from rig_driver.controller import ControllerClient
 from rig_driver.modbus import ModbusLink
+from rig_driver.registers import UNIT_ID
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import FaultPlan, SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
@@ -95,3 +97,47 @@ def simulator(make_server):
         thread.join(timeout=5)
         if not thread.is_alive():
             loop.close()
+
+
+class TcpMaster:
+    """A Modbus TCP master of the test's own: a raw socket and MBAP framing, no pymodbus."""
+
+    def __init__(self, port: int):
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=2)
+        self.transaction = 0
+
+    def request(self, pdu: bytes, unit: int = UNIT_ID) -> bytes:
+        self.transaction += 1
+        self.sock.sendall(struct.pack(">HHHB", self.transaction, 0, len(pdu) + 1, unit) + pdu)
+        header = self._exactly(7)
+        transaction, protocol, length, echoed_unit = struct.unpack(">HHHB", header)
+        assert (transaction, protocol, echoed_unit) == (self.transaction, 0, unit)
+        return self._exactly(length - 1)
+
+    def _exactly(self, n: int) -> bytes:
+        data = b""
+        while len(data) < n:
+            chunk = self.sock.recv(n - len(data))
+            assert chunk, "the controller closed the connection"
+            data += chunk
+        return data
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def write_pdu(address: int, values: list[int]) -> bytes:
+    return struct.pack(f">BHHB{len(values)}H", 16, address, len(values), 2 * len(values), *values)
+
+
+def read_pdu(function_code: int, address: int, count: int) -> bytes:
+    return struct.pack(">BHH", function_code, address, count)
+
+
+def exception(function_code: int, code: int) -> bytes:
+    return bytes([function_code | 0x80, code])
+
+
+def registers(reply: bytes) -> list[int]:
+    assert reply[1] == len(reply) - 2, reply.hex()
+    return list(struct.unpack(f">{reply[1] // 2}H", reply[2:]))

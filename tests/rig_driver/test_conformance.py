@@ -7,14 +7,13 @@ simulator (19200 baud) serve the whole module; every test gets a fresh controlle
 
 from __future__ import annotations
 
-import socket
 import struct
 import time
 
 import pytest
 import serial
 from modbus_tk.utils import calculate_crc
-from simdome import simulator, wait_for_port
+from simdome import TcpMaster, exception, read_pdu, registers, simulator, wait_for_port, write_pdu
 
 from paintlab.net import free_port
 from rig_driver.registers import HOLDING_COUNT, INPUT_COUNT, UNIT_ID, Command, Fault, Holding, Input, Interlock, State
@@ -30,31 +29,6 @@ ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET_FAILED = 1, 2, 
 
 def crc(frame: bytes) -> bytes:
     return struct.pack(">H", calculate_crc(frame))
-
-
-class TcpMaster:
-    def __init__(self, port: int):
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=2)
-        self.transaction = 0
-
-    def request(self, pdu: bytes, unit: int = UNIT_ID) -> bytes:
-        self.transaction += 1
-        self.sock.sendall(struct.pack(">HHHB", self.transaction, 0, len(pdu) + 1, unit) + pdu)
-        header = self._exactly(7)
-        transaction, protocol, length, echoed_unit = struct.unpack(">HHHB", header)
-        assert (transaction, protocol, echoed_unit) == (self.transaction, 0, unit)
-        return self._exactly(length - 1)
-
-    def _exactly(self, n: int) -> bytes:
-        data = b""
-        while len(data) < n:
-            chunk = self.sock.recv(n - len(data))
-            assert chunk, "the controller closed the connection"
-            data += chunk
-        return data
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class RtuMaster:
@@ -126,25 +100,8 @@ def master(request, wire, controller):
     return wire[1] if request.param == "tcp" else wire[3]
 
 
-def write_pdu(address: int, values: list[int]) -> bytes:
-    return struct.pack(f">BHHB{len(values)}H", 16, address, len(values), 2 * len(values), *values)
-
-
-def read_pdu(function_code: int, address: int, count: int) -> bytes:
-    return struct.pack(">BHH", function_code, address, count)
-
-
-def exception(function_code: int, code: int) -> bytes:
-    return bytes([function_code | 0x80, code])
-
-
 def arm(sequence: int, light: int) -> list[int]:
     return [int(Command.ARM), sequence, light, 2, 50, 0, 5000]
-
-
-def registers(reply: bytes) -> list[int]:
-    assert reply[1] == len(reply) - 2, reply.hex()
-    return list(struct.unpack(f">{reply[1] // 2}H", reply[2:]))
 
 
 # Requests of function codes outside the protocol, each well formed for its own function code.

@@ -4,16 +4,24 @@ socket (docs/rig-protocol.md, sections 7 and 8): interlocks apart from the recha
 from __future__ import annotations
 
 import asyncio
+import time
 
 import pytest
-from simdome import running_dome
+from simdome import TcpMaster, exception, read_pdu, registers, running_dome, simulator, wait_for_port, write_pdu
 
-from rig_driver.controller import ControllerError
-from rig_driver.registers import Fault, FlashQuantity, Input, Interlock, State
+from paintlab.net import free_port
+from rig_driver.controller import ControllerClient, ControllerError
+from rig_driver.modbus import ModbusLink
+from rig_driver.registers import INPUT_COUNT, Command, Fault, FlashQuantity, Holding, Input, Interlock, State
+from rig_driver.sim.controller import DEVICE_FAILURE, SimulatedController, TimingModel
+from rig_driver.sim.server import tcp_server
 
 pytestmark = pytest.mark.timeout(60)
 
 ARM = {"light": 1, "flash_quantity": FlashQuantity.FQ0, "iso": 50, "exposure_us": 5000}
+WATCHDOG_S = 0.3  # the tests' controllers expire after 0.3 s instead of 3 s
+PAST_EXPIRY_S = 0.45
+OK = bytes([16, 0, 0, 0, 7])  # the reply to an accepted command write
 
 
 def run(coro):
@@ -78,3 +86,105 @@ def test_the_host_refuses_a_controller_of_another_protocol_version(tmp_path):
             return dome.controller.accepted_sequence
 
     assert run(scenario()) == 0  # and nothing was commanded
+
+
+# ------------------------------------------------------------------------------------------- watchdog
+@pytest.fixture(scope="module")
+def tcp(tmp_path_factory):
+    """One TCP simulator for the module, and a raw master of the test's own (no pymodbus)."""
+    port = free_port()
+    placeholder = SimulatedController(light_count=4, timing=TimingModel(scale=0))
+    with simulator(lambda: tcp_server(placeholder, "127.0.0.1", port)) as server:
+        wait_for_port(port)
+        master = TcpMaster(port)
+        try:
+            yield server, master, port
+        finally:
+            master.close()
+
+
+@pytest.fixture
+def wire(tcp):
+    """A fresh controller (timing scale 0, a 0.3 s watchdog) behind the module's server, and the master."""
+    server, master, port = tcp
+    server.device.controller = SimulatedController(light_count=4, timing=TimingModel(scale=0,
+                                                                                      watchdog_s=WATCHDOG_S))
+    return server.device.controller, master, port
+
+
+def block(command: Command, sequence: int, light: int = 1) -> list[int]:
+    return [int(command), sequence, light, 0, 50, 0, 5000]
+
+
+def heartbeat(master, value: int) -> None:
+    assert master.request(write_pdu(Holding.WATCHDOG, [value])) == bytes([16, 0, 7, 0, 1])
+
+
+def inputs(master) -> list[int]:
+    return registers(master.request(read_pdu(4, 0, INPUT_COUNT)))
+
+
+@pytest.mark.parametrize("with_heartbeat", [False, True], ids=["7 registers", "8 with a new heartbeat"])
+def test_a_fire_written_after_expiry_is_refused_and_nothing_flashes(wire, with_heartbeat):
+    """No read between ARM and the late FIRE: the write itself finds the watchdog expired, and a new heartbeat
+    in the same write comes too late to count."""
+    controller, master, _ = wire
+    heartbeat(master, 1)
+    assert master.request(write_pdu(0, block(Command.ARM, 1))) == OK
+    time.sleep(PAST_EXPIRY_S)
+    fire = block(Command.FIRE, 2) + ([2] if with_heartbeat else [])
+    assert master.request(write_pdu(0, fire)) == exception(16, DEVICE_FAILURE)
+    regs = inputs(master)
+    assert (regs[Input.STATE], regs[Input.FAULT], regs[Input.ACCEPTED_SEQUENCE]) == (State.FAULT, Fault.WATCHDOG, 1)
+    assert regs[Input.FLASH_COUNT_LO] == 0 and controller.flash_count == 0 and controller.fires == 0
+    assert controller.trips == []  # a watchdog fault is no interlock trip
+
+
+def test_an_arm_written_after_expiry_is_refused_until_the_heartbeat_resumes(wire):
+    controller, master, _ = wire
+    heartbeat(master, 1)
+    time.sleep(PAST_EXPIRY_S)
+    assert master.request(write_pdu(0, block(Command.ARM, 1))) == exception(16, DEVICE_FAILURE)
+    regs = inputs(master)
+    assert (regs[Input.STATE], regs[Input.FAULT], regs[Input.ACCEPTED_SEQUENCE]) == (State.IDLE, Fault.NONE, 0)
+    heartbeat(master, 2)
+    assert master.request(write_pdu(0, block(Command.ARM, 1))) == OK  # the refused number was not consumed
+    assert inputs(master)[Input.STATE] == State.ARMED
+
+
+@pytest.mark.parametrize("changing", [False, True], ids=["constant value", "changing value"])
+def test_only_a_changing_heartbeat_feeds_the_watchdog(wire, changing):
+    controller, master, _ = wire
+    heartbeat(master, 5)
+    assert master.request(write_pdu(0, block(Command.ARM, 1))) == OK
+    deadline = time.monotonic() + PAST_EXPIRY_S
+    value = 5
+    while time.monotonic() < deadline:  # every 50 ms, well inside the 0.3 s
+        value += changing
+        heartbeat(master, value)
+        time.sleep(0.05)
+    regs = inputs(master)
+    assert regs[Input.WATCHDOG_ECHO] == value  # stored and echoed either way
+    if changing:
+        assert (regs[Input.STATE], regs[Input.FAULT]) == (State.ARMED, Fault.NONE)
+    else:
+        assert (regs[Input.STATE], regs[Input.FAULT]) == (State.FAULT, Fault.WATCHDOG)
+
+
+def test_a_new_host_carries_on_from_the_watchdog_value_the_controller_holds(wire):
+    """A restarted host must not begin with the value the last one left (it would not feed the watchdog)."""
+    controller, master, port = wire
+    heartbeat(master, 1)  # what the previous host wrote last; the new client's own counter starts at 0
+
+    async def scenario():
+        client = ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=0.5))
+        try:
+            await client.connect()
+            fed = controller.last_watchdog
+            await client.heartbeat()
+            return fed, (await client.status()).watchdog_echo
+        finally:
+            client.close()
+
+    fed, echo = run(scenario())
+    assert echo == 2 and controller.last_watchdog > fed
