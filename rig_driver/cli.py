@@ -60,8 +60,10 @@ async def _sim(args) -> int:
         host, port = _host_port(args.tcp)
         server = tcp_server(controller, host, port)
         where = f"tcp://{host}:{port}"
-    if args.truth:
+    if args.truth:  # written now, after every trigger, and at exit: a killed simulator still has its truth
         Path(args.truth).mkdir(parents=True, exist_ok=True)
+        cameras.truth_file = Path(args.truth) / "simulator-truth.json"
+        cameras.write_truth()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -70,7 +72,7 @@ async def _sim(args) -> int:
     print(f"simulated dome: {args.cameras} cameras, controller at {where}, frames to {args.spool}", flush=True)
     await stop.wait()
     if args.truth:
-        (Path(args.truth) / "simulator-truth.json").write_text(json.dumps(cameras.truth(), indent=1))
+        cameras.write_truth()
     await server.shutdown()
     if pool is not None:
         pool.close()
@@ -184,7 +186,8 @@ def add_commands(sub) -> None:
     p.add_argument("--render-nice", type=int, default=2,
                    help="OS niceness added to the render processes, so the controller wins the CPU (default 2; "
                         "more starves them behind other work)")
-    p.add_argument("--truth", help="directory to write the simulator's ground truth into on exit")
+    p.add_argument("--truth", help="directory to write the simulator's ground truth into (simulator-truth.json: "
+                                   "at start, after every trigger, at exit; atomically)")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
 
     p = rig.add_parser("simulate-session", help="write a whole simulated session's captures (boards, series, "

@@ -172,6 +172,7 @@ class VirtualCameraArray:
         # The LED board: 11 x 11 LEDs plus one orientation marker (rig_layout.BOARD_LEDS_M).
         self.board_leds_m = BOARD_LEDS_M
         self.faults: dict[str, set] = {"missing": set(), "truncated": set()}  # {(sequence, camera)}
+        self.truth_file: Path | None = None  # when set, the truth is rewritten there after every trigger
 
     @property
     def camera_ids(self) -> tuple[str, ...]:
@@ -378,6 +379,8 @@ class VirtualCameraArray:
         this coroutine only waits for them; without one, in a thread. Either way the
         controller's event loop keeps answering Modbus while the frames render."""
         energy = self.flash_energy(event)
+        if self.truth_file is not None:
+            self.write_truth()  # before rendering: a simulator killed now still has this trigger's energy
         if self.spool is None:
             return
         faults = {kind: {f for f in found if f[0] == event.sequence} for kind, found in self.faults.items()}
@@ -405,6 +408,15 @@ class VirtualCameraArray:
 
     def attach(self, pool: RenderPool) -> None:
         self.pool = pool
+
+    def write_truth(self, path: Path | None = None) -> None:
+        """Write :meth:`truth` to ``path`` (default :attr:`truth_file`) atomically: a temporary file in the
+        same directory, then ``os.replace``, so a reader (or a simulator killed with SIGKILL mid-write)
+        only ever leaves the previous truth or the new one, never a torn file."""
+        path = Path(path or self.truth_file)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(json.dumps(self.truth(), indent=1))
+        os.replace(tmp, path)
 
     def truth(self) -> dict:
         """The simulator's ground truth, for tests of calibration and processing."""
