@@ -52,6 +52,8 @@ MAX_PENDING_WRITES = 2  # steps whose frames are being written while the next on
 MISFIRE_DN = 8  # a flash step is dark when no camera has more than MISFIRE_FRACTION of its pixels above this
 # (5 sigma of the read noise: dark noise alone practically never reaches it, a dim flash loop does)
 MISFIRE_FRACTION = 0.001
+RESTART_SEQUENCE_MARGIN = 16  # after a controller power cycle: numbers skipped past the journal's highest
+# (the commands of the steps in flight at a crash, not yet journaled; docs/rig-protocol.md, section 3.5)
 SUSPENDING_FAULTS = {Fault.DOOR_OPEN, Fault.OVER_TEMPERATURE, Fault.CAPACITOR_FAULT, Fault.WATCHDOG}
 
 
@@ -106,6 +108,7 @@ class Engine:
         self._last_hash: dict[str, str] = {}
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture-writer")
         self._pending: deque = deque()
+        self._boot_id: int | None = None  # the controller's boot identity this run started with
 
     # ------------------------------------------------------------------ control
     def request_pause(self) -> None:
@@ -149,6 +152,7 @@ class Engine:
         link_lost = False
         try:
             status = await self.controller.connect()
+            self._check_boot(status, journaled=self._journaled_boot())
             await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
             heartbeat = asyncio.create_task(self._heartbeat())
             await self._make_ready(status, report)
@@ -178,11 +182,36 @@ class Engine:
             except OSError as error:  # the frames of the last steps could not be written
                 report.status, report.message = RigState.failed, str(error)
             report.seconds = time.monotonic() - started
-            self.store.log("end", status=report.status, message=report.message)
+            self.store.log("end", status=report.status, message=report.message, sequence=self.controller.sequence)
             self.store.write_manifest(status=report.status)
             self._writer.shutdown(wait=False)
             self._set_state(report.status, message=report.message, done=report.steps_done, total=report.steps_total)
         return report
+
+    def _journaled_boot(self) -> tuple[int | None, int]:
+        """The last boot identity the journal holds, and the highest sequence number it holds."""
+        boot, highest = None, 0
+        for record in self.store.records():
+            fields = record.get("controller", record)
+            if isinstance(fields, dict) and fields.get("boot_id") is not None:
+                boot = fields["boot_id"]
+            if isinstance(fields, dict) and isinstance(fields.get("sequence"), int):
+                highest = max(highest, fields["sequence"])
+        return boot, highest
+
+    def _check_boot(self, status, *, journaled: tuple[int | None, int] | None = None) -> None:
+        """Journal the controller's boot identity; a changed one means it was power-cycled and its sequence
+        numbers restarted: number on past every number already used (docs/rig-protocol.md, section 3.5)."""
+        previous, highest = journaled if journaled is not None else (self._boot_id, self.controller.sequence)
+        self._boot_id = status.boot_id
+        self.store.log("controller", boot_id=status.boot_id, accepted_sequence=status.accepted_sequence)
+        if previous is None or previous == status.boot_id:
+            return
+        start = max(self.controller.sequence, highest + RESTART_SEQUENCE_MARGIN) % 0xFFFF
+        log.warning("the controller was power-cycled (boot id %08x -> %08x): numbering on after #%d", previous,
+                    status.boot_id, start)
+        self.store.log("controller-restarted", previous=previous, boot_id=status.boot_id, sequence=start)
+        self.controller.sequence = start
 
     async def _commit(self, step: Step, frames: list[Frame], controller: dict, attempt: int,
                       report: RunReport) -> None:
@@ -267,6 +296,7 @@ class Engine:
                                    f"can be resumed from its journal once it answers") from None
             await asyncio.sleep(self.options.suspend_poll_s)
         log.info("the controller answers again (state %s)", status.state.name)
+        self._check_boot(status)
         self.store.log("resumed", reason="link")
         if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
             await self.controller.abort()
@@ -310,7 +340,7 @@ class Engine:
                 return
             report.problems.append(problem)
             log.warning("%s", problem)
-            self.store.log("retry", step=step.key, attempt=attempt, problem=problem)
+            self.store.log("retry", step=step.key, attempt=attempt, problem=problem, sequence=self.controller.sequence)
             self.emit({"event": "fault", "step": step.index, "key": step.key, "problem": problem})
             report.retries += 1
             try:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
 UNIT_ID = 1
-PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100)
+PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100); BOOT_ID
 
 
 class Command(IntEnum):
@@ -96,9 +96,11 @@ class Input(IntEnum):
     LIGHT_COUNT = 11
     PROTOCOL_VERSION = 12
     WATCHDOG_ECHO = 13
+    BOOT_ID_HI = 14  # a random 32-bit value drawn at power-up (never 0): a new one means sequences restarted
+    BOOT_ID_LO = 15
 
 
-INPUT_COUNT = 14
+INPUT_COUNT = 16
 
 
 def split_u32(value: int) -> tuple[int, int]:
@@ -150,6 +152,7 @@ class Status:
     light_count: int
     protocol_version: int
     watchdog_echo: int
+    boot_id: int
 
     @classmethod
     def from_registers(cls, regs: list[int]) -> Status:
@@ -169,6 +172,7 @@ class Status:
             light_count=regs[Input.LIGHT_COUNT],
             protocol_version=regs[Input.PROTOCOL_VERSION],
             watchdog_echo=regs[Input.WATCHDOG_ECHO],
+            boot_id=join_u32(regs[Input.BOOT_ID_HI], regs[Input.BOOT_ID_LO]),
         )
 
     @property
@@ -183,4 +187,5 @@ class Status:
             "interlocks": [flag.name for flag in Interlock if flag and flag in self.interlocks],
             "charge_percent": self.charge_percent, "recharging": self.recharging, "temperature_c": self.temperature_c,
             "flash_count": self.flash_count, "active_light": self.active_light, "led_board": self.led_board,
+            "boot_id": self.boot_id,
         }

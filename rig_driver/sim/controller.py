@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -95,6 +96,7 @@ class SimulatedController:
                  on_abort: Callable[[int], None] | None = None):
         self.light_count = light_count
         self.protocol_version = PROTOCOL_VERSION
+        self.boot_id = secrets.randbelow(2**32 - 1) + 1  # drawn at power-up: 1..2^32-1
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
@@ -139,6 +141,7 @@ class SimulatedController:
         regs[Input.LIGHT_COUNT] = self.light_count
         regs[Input.PROTOCOL_VERSION] = self.protocol_version
         regs[Input.WATCHDOG_ECHO] = self._watchdog_value
+        regs[Input.BOOT_ID_HI], regs[Input.BOOT_ID_LO] = split_u32(self.boot_id)
         return regs
 
     def write_holding(self, address: int, values: list[int]) -> int | None:

@@ -136,7 +136,8 @@ def test_function_codes_outside_the_protocol_get_illegal_function(master, contro
 @pytest.mark.parametrize("function_code", [3, 4])
 def test_read_quantity_outside_1_to_125_is_illegal_value(master, function_code, count):
     assert master.request(read_pdu(function_code, 0, count)) == exception(function_code, ILLEGAL_VALUE)
-    assert master.request(read_pdu(function_code, 0, 9 if function_code == 3 else 15)) == exception(
+    past = HOLDING_COUNT + 1 if function_code == 3 else INPUT_COUNT + 1
+    assert master.request(read_pdu(function_code, 0, past)) == exception(
         function_code, ILLEGAL_ADDRESS)  # a legal quantity past the block: illegal address, as before
     assert len(registers(master.request(read_pdu(function_code, 0, 1)))) == 1
 

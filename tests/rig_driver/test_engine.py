@@ -245,3 +245,42 @@ def test_a_torn_journal_line_is_cut_and_the_run_resumes(tmp_path):
     second = run(scenario(None))
     assert second.status == "complete"
     assert_capture_complete(tmp_path / "cap", plan)
+
+
+def test_a_power_cycled_controller_does_not_get_sequence_numbers_again(tmp_path):
+    """The simulator powers down mid-capture (a new one has a new BOOT_ID and ACCEPTED_SEQUENCE 0), with a
+    trigger of the old boot left uncollected in the spool; the resumed run numbers on past the journal."""
+    plan = plans.measurement(range(CAMERAS))
+    capture = tmp_path / "cap"
+
+    async def scenario():
+        async with running_dome(tmp_path) as dome:
+            first_boot = dome.controller.boot_id
+            engine = None
+
+            def stop_after_five(event):
+                if event.get("event") == "progress" and event["done"] == 5:
+                    engine.abort()
+            engine = Engine(dome.client, dome.cameras, CaptureStore(capture), plan, options=FAST,
+                            emit=stop_after_five)
+            assert (await engine.run()).status == "aborted"
+            await dome.client.arm(light=0, flash_quantity=FlashQuantity.FQ2, iso=50, exposure_us=5000)
+            stale = await dome.client.fire()  # its frames are never collected: the spool keeps them
+        async with running_dome(tmp_path) as dome:  # power-up: a new boot identity, sequences from 0
+            assert dome.controller.boot_id != first_boot
+            report = await Engine(dome.client, dome.cameras, CaptureStore(capture), plan, options=FAST).run()
+            return first_boot, dome.controller.boot_id, stale, report
+
+    first_boot, second_boot, stale, report = run(scenario())
+    assert report.status == "complete"
+    _, steps = assert_capture_complete(capture, plan)  # every frame labelled by its own trigger's light
+    records = CaptureStore(capture).records()
+    restarted = [r for r in records if r["type"] == "controller-restarted"]
+    assert [(r["previous"], r["boot_id"]) for r in restarted] == [(first_boot, second_boot)]
+    by_boot = {}
+    for r in steps:
+        by_boot.setdefault(r["controller"]["boot_id"], []).append(r["controller"]["sequence"])
+    assert sorted(by_boot) == sorted([first_boot, second_boot])
+    assert min(by_boot[second_boot]) > max(max(by_boot[first_boot]), stale)  # no number came again
+    sequences = [r["controller"]["sequence"] for r in steps]
+    assert len(set(sequences)) == len(sequences)

@@ -53,7 +53,7 @@ needs_mbpoll = pytest.mark.skipif(
 
 
 # ---------------------------------------------------------------------------------------- our client vs modbus-tk
-INPUT_VALUES = [0, 0, 7, 6, 0, 100, 315, 0, 42, 5, 1, LIGHT_COUNT, PROTOCOL_VERSION, 0xBEEF]
+INPUT_VALUES = [0, 0, 7, 6, 0, 100, 315, 0, 42, 5, 1, LIGHT_COUNT, PROTOCOL_VERSION, 0xBEEF, 0x1234, 0x5678]
 HOLDING_VALUES = [0, 6, 4, 1, 400, 1, 0x86A0, 0xFFFF]  # exposure 100000 us; the top value of a register
 
 
@@ -140,10 +140,12 @@ def mbpoll(target: list[str], *options: str) -> subprocess.CompletedProcess:
 
 
 def read_registers(target: list[str], table: int, count: int) -> list[int]:
-    """Registers 0..count-1 of table 3 (input) or 4 (holding), as mbpoll prints them ("[ref]: value")."""
+    """Registers 0..count-1 of table 3 (input) or 4 (holding), as mbpoll prints them ("[ref]: value", and
+    "(signed)" after a value above 32767)."""
     done = mbpoll(target, "-t", str(table), "-r", "1", "-c", str(count))
     assert done.returncode == 0, f"mbpoll read failed ({done.returncode}): {done.stderr.strip()}"
-    values = {int(ref): int(value) for ref, value in re.findall(r"^\[(\d+)\]:\s+(-?\d+)\s*$", done.stdout, re.M)}
+    found = re.findall(r"^\[(\d+)\]:\s+(-?\d+)(?:\s+\(-?\d+\))?\s*$", done.stdout, re.M)
+    values = {int(ref): int(value) for ref, value in found}
     assert sorted(values) == list(range(1, count + 1)), f"unexpected mbpoll output:\n{done.stdout}"
     return [values[ref] for ref in range(1, count + 1)]
 
