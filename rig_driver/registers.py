@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
 UNIT_ID = 1
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100); BOOT_ID
 
 
 class Command(IntEnum):
@@ -38,17 +38,20 @@ class Fault(IntEnum):
     NONE = 0
     DOOR_OPEN = 1
     OVER_TEMPERATURE = 2
-    NOT_CHARGED = 3
+    CAPACITOR_FAULT = 3  # the capacitor interlock tripped (not: recharging, which is no fault)
     WATCHDOG = 4
     FLASH_FAILED = 5
     CAMERA_TRIGGER = 6
 
 
 class Interlock(IntFlag):
+    """INTERLOCKS: the interlocks that are open (tripped) now. Never a status: the capacitor's recharge
+    after a flash is CHARGE_PERCENT < 100 (:attr:`Status.recharging`), not a bit here."""
+
     NONE = 0
     DOOR_OPEN = 1
     OVER_TEMPERATURE = 2
-    CAPACITOR_NOT_CHARGED = 4
+    CAPACITOR_FAULT = 4  # the flash capacitor's interlock tripped (charging circuit, bleeder, ...)
 
 
 class FlashQuantity(IntEnum):
@@ -93,9 +96,11 @@ class Input(IntEnum):
     LIGHT_COUNT = 11
     PROTOCOL_VERSION = 12
     WATCHDOG_ECHO = 13
+    BOOT_ID_HI = 14  # a random 32-bit value drawn at power-up (never 0): a new one means sequences restarted
+    BOOT_ID_LO = 15
 
 
-INPUT_COUNT = 14
+INPUT_COUNT = 16
 
 
 def split_u32(value: int) -> tuple[int, int]:
@@ -147,6 +152,7 @@ class Status:
     light_count: int
     protocol_version: int
     watchdog_echo: int
+    boot_id: int
 
     @classmethod
     def from_registers(cls, regs: list[int]) -> Status:
@@ -166,13 +172,20 @@ class Status:
             light_count=regs[Input.LIGHT_COUNT],
             protocol_version=regs[Input.PROTOCOL_VERSION],
             watchdog_echo=regs[Input.WATCHDOG_ECHO],
+            boot_id=join_u32(regs[Input.BOOT_ID_HI], regs[Input.BOOT_ID_LO]),
         )
+
+    @property
+    def recharging(self) -> bool:
+        """The flash capacitor is recharging after a flash: a status (FIRE waits), not an interlock."""
+        return self.charge_percent < 100
 
     def to_json(self) -> dict:
         return {
             "state": self.state.name, "fault": self.fault.name, "accepted_sequence": self.accepted_sequence,
             "completed_sequence": self.completed_sequence,
             "interlocks": [flag.name for flag in Interlock if flag and flag in self.interlocks],
-            "charge_percent": self.charge_percent, "temperature_c": self.temperature_c,
+            "charge_percent": self.charge_percent, "recharging": self.recharging, "temperature_c": self.temperature_c,
             "flash_count": self.flash_count, "active_light": self.active_light, "led_board": self.led_board,
+            "boot_id": self.boot_id,
         }

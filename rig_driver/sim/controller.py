@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
@@ -94,6 +95,8 @@ class SimulatedController:
                  on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None,
                  on_abort: Callable[[int], None] | None = None):
         self.light_count = light_count
+        self.protocol_version = PROTOCOL_VERSION
+        self.boot_id = secrets.randbelow(2**32 - 1) + 1  # drawn at power-up: 1..2^32-1
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
@@ -124,21 +127,21 @@ class SimulatedController:
     def input_registers(self) -> list[int]:
         regs = [0] * INPUT_COUNT
         self._check_watchdog()
-        charged = time.monotonic() >= self.charged_at
-        interlocks = self.interlocks | (Interlock.NONE if charged else Interlock.CAPACITOR_NOT_CHARGED)
+        charged = time.monotonic() >= self.charged_at  # recharging is CHARGE_PERCENT < 100, not an interlock
         regs[Input.STATE] = int(self.state)
         regs[Input.FAULT] = int(self.fault)
         regs[Input.ACCEPTED_SEQUENCE] = self.accepted_sequence
         regs[Input.COMPLETED_SEQUENCE] = self.completed_sequence
-        regs[Input.INTERLOCKS] = int(interlocks)
+        regs[Input.INTERLOCKS] = int(self.interlocks)
         regs[Input.CHARGE_PERCENT] = 100 if charged else 50
         regs[Input.TEMPERATURE_DECI_C] = int(round(self.temperature_c * 10))
         regs[Input.FLASH_COUNT_HI], regs[Input.FLASH_COUNT_LO] = split_u32(self.flash_count % 2**32)
         regs[Input.ACTIVE_LIGHT] = self.active_light
         regs[Input.LED_BOARD] = int(self.led_board)
         regs[Input.LIGHT_COUNT] = self.light_count
-        regs[Input.PROTOCOL_VERSION] = PROTOCOL_VERSION
+        regs[Input.PROTOCOL_VERSION] = self.protocol_version
         regs[Input.WATCHDOG_ECHO] = self._watchdog_value
+        regs[Input.BOOT_ID_HI], regs[Input.BOOT_ID_LO] = split_u32(self.boot_id)
         return regs
 
     def write_holding(self, address: int, values: list[int]) -> int | None:
@@ -152,9 +155,12 @@ class SimulatedController:
         if address < 0 or end > HOLDING_COUNT:
             return ILLEGAL_ADDRESS
         written = dict(zip(range(address, end), values, strict=True))
+        self._check_watchdog()  # on every write too: a command that arrives after expiry meets the FAULT
         if Holding.WATCHDOG in written:
-            self._watchdog_value = self.holding[Holding.WATCHDOG] = written[Holding.WATCHDOG]
-            self.last_watchdog = time.monotonic()
+            value = written[Holding.WATCHDOG]
+            if value != self._watchdog_value:  # only a changed value feeds it: a stuck writer does not
+                self.last_watchdog = time.monotonic()
+            self._watchdog_value = self.holding[Holding.WATCHDOG] = value
         block = range(Holding.COMMAND, Holding.EXPOSURE_US_LO + 1)
         touched = [register in written for register in block]
         if not any(touched):
@@ -197,7 +203,7 @@ class SimulatedController:
         if command == Command.RESET:
             if self.state != State.FAULT:
                 return None
-            if self.interlocks & (Interlock.DOOR_OPEN | Interlock.OVER_TEMPERATURE):
+            if self.interlocks:  # any interlock still open (door, temperature, capacitor): the fault stays
                 return DEVICE_FAILURE
             self.state, self.fault = State.IDLE, Fault.NONE
             self.last_watchdog = time.monotonic()
@@ -216,8 +222,8 @@ class SimulatedController:
                 return ILLEGAL_VALUE
             if not 10 <= exposure <= 10_000_000:
                 return ILLEGAL_VALUE
-            if self.interlocks:
-                return DEVICE_FAILURE
+            if self.interlocks or self._watchdog_expired():
+                return DEVICE_FAILURE  # an open interlock, or a host whose heartbeat has stopped
             self._armed = {"light": light, "fq": FlashQuantity(fq), "iso": iso, "exposure_us": exposure}
             self.state = State.ARMED
             return None
@@ -270,8 +276,8 @@ class SimulatedController:
         self.led_board = False
         if self._task and not self._task.done():
             self._task.cancel()
-        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE}.get(
-            interlock, Fault.NOT_CHARGED)
+        fault = {Interlock.DOOR_OPEN: Fault.DOOR_OPEN, Interlock.OVER_TEMPERATURE: Fault.OVER_TEMPERATURE,
+                 Interlock.CAPACITOR_FAULT: Fault.CAPACITOR_FAULT}[interlock]
         first = self.state != State.FAULT
         self.trips.append((time.time(), interlock, first))
         if first:  # first-out: the latched code is the first cause; a later trip does not overwrite it
@@ -289,8 +295,11 @@ class SimulatedController:
         self._armed = None
         self.led_board = False if self.state == State.FAULT else self.led_board
 
+    def _watchdog_expired(self) -> bool:
+        return time.monotonic() - self.last_watchdog > self.timing.watchdog_s
+
     def _check_watchdog(self) -> None:
-        if self.state in (State.ARMED,) and time.monotonic() - self.last_watchdog > self.timing.watchdog_s:
+        if self.state == State.ARMED and self._watchdog_expired():
             self._disarm()
             self.led_board = False
             self.state, self.fault = State.FAULT, Fault.WATCHDOG
