@@ -52,6 +52,7 @@ from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerClient
 from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import ModbusLink
+from rig_driver.registers import INPUT_COUNT
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
@@ -145,7 +146,7 @@ def _poll(url: str, seconds_path: str, stop_path: str) -> None:
         while not os.path.exists(stop_path):
             t = time.perf_counter()
             try:
-                await link.read_input(0, 14)
+                await link.read_input(0, INPUT_COUNT)
             except Exception:  # no reply or a bad one: counted at what it cost
                 pass
             times.append(time.perf_counter() - t)
