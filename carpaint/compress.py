@@ -13,8 +13,9 @@ centring: the difference BTF has no base colour, its mean is near 0) after
 Either way M_v ~ left_v @ right_v.T with ``left_v`` (m, k_v) and ``right_v`` (n, k_v).
 
 The number of components per view, k_v, is model selection, not a constant: a
-:class:`Budget` asks for an RMS error over the whole BTF (``rms``), or for a size in
-bytes (``size_bytes``), or for a fixed k per view as in the paper (``components``).
+:class:`Budget` asks for an RMS error over the whole BTF (``rms``, or ``relative_rms`` as a
+fraction of the BTF's own RMS), or for a size in bytes (``size_bytes``), or for a fixed k per
+view as in the paper (``components``); :data:`DEFAULT_BUDGET` is the pipeline's.
 Every component of a layout costs the same, so the allocation that meets an RMS
 budget with the fewest components keeps, over all views together, the components of
 largest sigma^2 until the discarded energy fits the budget (reverse water-filling
@@ -235,9 +236,10 @@ def view_groups(view_dirs: np.ndarray, group_size: int, *, seed: int = 0) -> lis
 
 @dataclass(frozen=True)
 class Budget:
-    """What the compression must meet: exactly one of the three.
+    """What the compression must meet: exactly one of the four.
 
     rms : RMS error over every texel, light, view and channel, in 1/sr.
+    relative_rms : that RMS error as a fraction of the BTF's own RMS (0.05: 5%), whatever the paint.
     size_bytes : the model's size including its MIP levels (``mip_factor``).
     components : a fixed k for every group (per view: the paper's 20-25).
     """
@@ -245,14 +247,17 @@ class Budget:
     rms: float | None = None
     size_bytes: float | None = None
     components: int | None = None
+    relative_rms: float | None = None
     mip_factor: float = MIP_FACTOR
 
     def __post_init__(self):
-        given = [v for v in (self.rms, self.size_bytes, self.components) if v is not None]
+        given = [v for v in (self.rms, self.size_bytes, self.components, self.relative_rms) if v is not None]
         if len(given) != 1:
-            raise ValueError("a budget needs exactly one of rms, size_bytes, components")
-        if self.rms is not None and not (np.isfinite(self.rms) and self.rms >= 0):
-            raise ValueError(f"rms must be finite and >= 0, got {self.rms}")
+            raise ValueError("a budget needs exactly one of rms, size_bytes, components, relative_rms")
+        for name in ("rms", "relative_rms"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if self.size_bytes is not None and not self.size_bytes > 0:
             raise ValueError(f"size_bytes must be > 0, got {self.size_bytes}")
         if self.components is not None and self.components < 1:
@@ -260,7 +265,13 @@ class Budget:
 
     def to_json(self) -> dict:
         return {k: v for k, v in (("rms", self.rms), ("size_bytes", self.size_bytes),
-                                  ("components", self.components)) if v is not None}
+                                  ("components", self.components), ("relative_rms", self.relative_rms))
+                if v is not None}
+
+
+# The pipeline's budget (workers/preview.py): an RMS error of 5% of the difference BTF's own, the same for any
+# paint and patch size (the default scheme met 3.1% at the paper's 500 MB on the full-size BTF).
+DEFAULT_BUDGET = Budget(relative_rms=0.05)
 
 
 def component_bytes(lay: Layout, lights: int, texels: int, views: int = 1, *, mip_factor: float = 1.0) -> float:
@@ -299,7 +310,7 @@ def allocate(spectra: list[np.ndarray], budget: Budget, *, values: int, costs: n
         keep = int(np.searchsorted(np.cumsum(cost), budget.size_bytes, side="right"))
     else:
         discarded = energy - np.cumsum(sigma2)
-        allowed = budget.rms**2 * values
+        allowed = budget.rms**2 * values if budget.rms is not None else budget.relative_rms**2 * energy
         ok = np.flatnonzero(discarded <= allowed)
         keep = 0 if energy <= allowed else (int(ok[0]) + 1 if ok.size else sigma2.size)
     return np.bincount(owner[:keep], minlength=len(spectra))

@@ -97,6 +97,9 @@ class Artifact(Base):
     filename: Mapped[str] = mapped_column(String(255))
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    # what its producer says about it (a compressed flake BTF: its size and the budget it met; a preview: its
+    # scene and environment); ``metadata_`` because declarative classes reserve ``metadata``
+    metadata_: Mapped[JsonObject | None] = mapped_column("metadata", JSON)
 
     material: Mapped[Material] = relationship(back_populates="artifacts")
     fitted_model: Mapped[FittedModel | None] = relationship()

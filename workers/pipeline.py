@@ -1,5 +1,6 @@
 """The processing pipeline: capture -> calibration -> HDR and rectification per view -> bundle ->
-extract and fit (with the colour table) -> difference BTF -> record.
+extract and fit (with the colour table) -> difference BTF -> record; then, the measurement
+completed, the compressed flake BTF -> previews (:mod:`workers.preview`).
 
 Entry points (called by the API and by scheduled reprocessing):
 
@@ -195,7 +196,15 @@ def after_difference(session: Session, job: Job) -> None:
 
 
 def after_record(session: Session, job: Job) -> None:
-    _stage_failed(session, job)
+    """The measurement is completed; the compressed flake BTF and the previews follow (workers/preview.py)."""
+    if _stage_failed(session, job):
+        return
+    p = job.payload
+    queue.submit(session, "pipeline.compress", {
+        "material_id": p["material_id"], "measurement_id": p.get("measurement_id"),
+        "fitted_model_id": job.result["fitted_model_id"], "fit_sha256": p["fit_sha256"],
+        "difference_sha256": p["difference_sha256"], "pipeline": PIPELINE_VERSION},
+        measurement_id=job.measurement_id, material_id=job.material_id, parent_id=job.id)
 
 
 # --------------------------------------------------------------------------- the record stage

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 # Modules whose import registers kinds; every worker process imports them all.
-KIND_MODULES = ("workers.diagnostic", "workers.stages")
+KIND_MODULES = ("workers.diagnostic", "workers.stages", "workers.preview")
 
 
 @dataclass(frozen=True)

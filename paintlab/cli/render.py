@@ -1,6 +1,6 @@
 """``paintlab compress | render``: thin commands over :mod:`carpaint.compress` and :mod:`carpaint.render`.
 
-    paintlab compress FLAKE_BTF.zarr -o MODEL.zarr [--rms X | --size-mb N | --components K]
+    paintlab compress FLAKE_BTF.zarr -o MODEL.zarr [--rms X | --relative-rms F | --size-mb N | --components K]
                       [--layout light-rgb] [--group-size 4] [--method gram]
     paintlab render FIT.json -o IMAGE.png [--flakes MODEL.zarr] [--scene sphere] [--env sunny]
                     [--size 128] [--spp 64] [--seed 0] [--processes 2]
@@ -21,10 +21,10 @@ USER_ERRORS: tuple[type[Exception], ...] = ()
 
 
 def cmd_compress(args) -> int:
-    if sum(v is not None for v in (args.rms, args.size_mb, args.components)) != 1:
-        raise CommandError("give exactly one budget: --rms, --size-mb or --components")
+    if sum(v is not None for v in (args.rms, args.relative_rms, args.size_mb, args.components)) != 1:
+        raise CommandError("give exactly one budget: --rms, --relative-rms, --size-mb or --components")
     budget = compress.Budget(rms=args.rms, size_bytes=None if args.size_mb is None else args.size_mb * 1e6,
-                             components=args.components)
+                             components=args.components, relative_rms=args.relative_rms)
     btf = flake_btf.open_flake_btf(args.btf)
     report = compress.compress(btf, args.output, budget=budget, layout_name=args.layout, method=args.method,
                                group_size=args.group_size, progress=stage_progress("compress"))
@@ -61,6 +61,8 @@ def add_commands(sub) -> None:
     p.add_argument("btf", help="FLAKE_BTF.zarr (the difference BTF store)")
     p.add_argument("-o", "--output", required=True, help="MODEL.zarr to write")
     p.add_argument("--rms", type=float, help="RMS error budget over the whole BTF, 1/sr")
+    p.add_argument("--relative-rms", type=float, help="RMS error budget as a fraction of the BTF's own RMS "
+                                                      "(the pipeline's: 0.05)")
     p.add_argument("--size-mb", type=float, help="size budget in MB, MIP levels included")
     p.add_argument("--components", type=int, help="a fixed number of components per view group")
     p.add_argument("--layout", default="light-rgb", choices=list(compress.LAYOUTS))

@@ -79,6 +79,18 @@ def test_an_rms_budget_is_met_with_the_fewest_components(btf, dense, tmp_path):
     assert (discarded + smallest_kept) / dense.size > (0.3 * signal) ** 2
 
 
+def test_a_relative_rms_budget_is_the_rms_budget_at_that_fraction_of_the_signal(btf, dense, tmp_path):
+    signal = float(np.sqrt(np.mean(np.nan_to_num(dense) ** 2)))
+    relative = compress.compress(btf, tmp_path / "r.zarr", budget=compress.Budget(relative_rms=0.3),
+                                 layout_name="light-rgb", group_size=1)
+    absolute = compress.compress(btf, tmp_path / "a.zarr", budget=compress.Budget(rms=0.3 * signal),
+                                 layout_name="light-rgb", group_size=1)
+    np.testing.assert_array_equal(relative.components, absolute.components)
+    assert relative.relative_rms <= 0.3 and relative.budget == {"relative_rms": 0.3}
+    with pytest.raises(ValueError, match="relative_rms must be finite"):
+        compress.Budget(relative_rms=-0.1)
+
+
 def test_glittery_views_get_more_components(tmp_path):
     """A view of rank 1 and a view of full rank: a budget gives the second far more components."""
     rng = np.random.default_rng(0)

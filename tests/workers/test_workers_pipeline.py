@@ -1,7 +1,8 @@
 """The pipeline end to end on a small simulated session (40 cameras at 96 x 72, every third light),
 through real ``paintlab worker`` processes: calibration from the session's captures, one job per
 view and a reducer, fit, difference BTF, and the record (a FittedModel version, artifacts, the
-measurement completed). Then a view that fails, the measurement's report, and its retry alone.
+measurement completed), then the compressed flake BTF and the previews (after the measurement
+completed). Then a view that fails, the measurement's report, and its retry alone.
 
 The end-to-end test runs on SQLite with the embedded backend, the failing view on PostgreSQL
 with RQ on the real Redis (the production pair). Each runs once: the pipeline is slow, and
@@ -15,12 +16,14 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from carpaint import bundle, geometric, process, radiometric
+from carpaint import bundle, compress, geometric, process, radiometric
 from carpaint.raw_capture import RawCapture
+from carpaint.render import envmap
 from rig_driver.sim.session import simulate_session
 from store.blobs import BlobStore
 from store.models import Artifact, Calibration, Event, FittedModel, Job, Material, Measurement, Rig
@@ -68,6 +71,42 @@ def _sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _assert_compressed_and_previews(session, blobs: BlobStore, jobs: list[Job], measurement: Measurement,
+                                    tmp_path: Path) -> None:
+    """The stages after the record: they started once the measurement was completed, and stored the
+    compressed flake BTF (meeting the default budget) and a preview under each environment, with flakes."""
+    compress_job = next(j for j in jobs if j.kind == "pipeline.compress")
+    preview_job = next(j for j in jobs if j.kind == "pipeline.preview")
+    record = next(j for j in jobs if j.kind == "pipeline.record")
+    assert (compress_job.parent_id, preview_job.parent_id) == (record.id, compress_job.id)
+    assert record.finished_at <= measurement.finished_at <= compress_job.created_at <= compress_job.started_at
+    events = session.scalars(select(Event).where(Event.channel == f"measurement:{measurement.id}")
+                             .order_by(Event.id)).all()
+    completed = next(e.id for e in events if e.type == "measurement" and e.data.get("state") == "completed")
+    later = [e.data["kind"] for e in events if e.type == "job" and e.id > completed]
+    assert later and set(later) == {"pipeline.compress", "pipeline.preview"}  # every event of theirs after it
+    assert not any(e.type == "job" and e.data["kind"] in later and e.id < completed for e in events)
+    model_id = measurement.fitted_model_id
+    rows = session.scalars(select(Artifact).where(Artifact.fitted_model_id == model_id,
+                                                  Artifact.kind.in_(("compressed-btf", "render")))
+                           .order_by(Artifact.id)).all()
+    compressed = next(a for a in rows if a.kind == "compressed-btf")
+    meta = compressed.metadata_
+    assert meta["budget"] == compress.DEFAULT_BUDGET.to_json() and 0 < meta["relative_rms"] <= 0.05
+    assert meta["layout"] == compress.DEFAULT_LAYOUT and meta["patch_texels"] == RESOLUTION
+    assert 0 < meta["model_bytes"] and compressed.size_bytes > 0 and meta["views"] >= 30
+    model = compress.open_compressed(get_directory(blobs, compressed.sha256, tmp_path / "compressed"))
+    assert int(model.components.sum()) > 0 and model.shape[2:4] == tuple(RESOLUTION)
+    renders = {a.metadata_["environment"]: a for a in rows if a.kind == "render"}
+    assert set(renders) == set(envmap.ENVIRONMENTS)
+    for environment, artifact in renders.items():
+        assert (artifact.media_type, artifact.filename) == ("image/png", f"preview-{environment}.png")
+        assert artifact.metadata_["flakes"] is True and artifact.metadata_["scene"] == "sphere"
+        image = cv2.imread(str(blobs.path_for(artifact.sha256)))
+        assert image.shape == (128, 128, 3) and image.max() > 0
+    assert renders["sunny"].sha256 != renders["overcast"].sha256
+
+
 def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_worker, session_dir, tmp_path):
     if _backend(env) != "sqlite":
         pytest.skip("the end-to-end pipeline runs once, on SQLite, embedded (the failing-view test: PostgreSQL, RQ)")
@@ -109,10 +148,11 @@ def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_
         assert {"S_d", "S_s"} <= set(plotted["set"])
         assert diagnostics["difference_btf"]["images"] > 0 and 0 < diagnostics["difference_btf"]["relative_rms"] < 1
         artifacts = {a.kind: a for a in session.scalars(select(Artifact).where(Artifact.material_id == material_id))}
-        assert set(artifacts) == {"bundle", "fit-json", "other"}
+        assert set(artifacts) == {"bundle", "fit-json", "other", "compressed-btf", "render"}
         assert artifacts["bundle"].sha256 == inputs["bundle"]
         for artifact in artifacts.values():
             assert _sha(blobs.path_for(artifact.sha256)) == artifact.sha256
+        _assert_compressed_and_previews(session, blobs, jobs, measurement, tmp_path)
         assert json.loads(blobs.path_for(artifacts["fit-json"].sha256).read_bytes())["success"] is True
         states = [e.data.get("state") for e in session.scalars(select(Event).where(
             Event.channel == f"measurement:{measurement_id}", Event.type == "measurement").order_by(Event.id))]
@@ -144,6 +184,15 @@ def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_
         versions = session.scalars(select(FittedModel.version).where(FittedModel.material_id == material_id)
                                    .order_by(FittedModel.version)).all()
         assert versions == [1, 2]
+        # the refit's version has its own compressed flake BTF and previews
+        second = session.scalar(select(FittedModel).where(FittedModel.material_id == material_id,
+                                                          FittedModel.version == 2))
+        followed = session.scalars(select(Job).where(Job.material_id == material_id, Job.measurement_id.is_(None),
+                                                     Job.kind.in_(("pipeline.compress", "pipeline.preview")))).all()
+        assert sorted((j.kind, j.state, j.payload["fitted_model_id"]) for j in followed) == [
+            ("pipeline.compress", "succeeded", second.id), ("pipeline.preview", "succeeded", second.id)]
+        assert sorted(a.kind for a in session.scalars(select(Artifact).where(Artifact.fitted_model_id == second.id))
+                      ) == ["compressed-btf", "fit-json", "other", "render", "render"]
         assert pipeline.refit(session, material_id).id == refit.id
         assert session.get(Measurement, measurement_id).fitted_model_id == measurement.fitted_model_id
 
