@@ -237,6 +237,41 @@ def failing_job(server: Server, message: str) -> tuple[int, subprocess.Popen]:
     return int(done.stdout.strip()), worker
 
 
+SUBMIT_COMPRESSION = """
+import sys
+from store.db import make_engine, session_factory
+from store.settings import get_settings
+from workers import queue
+from workers.files import blob_store, put_directory, put_file
+from workers.queue.measurements import PIPELINE_VERSION
+material_id, model_id, fit_path, difference_dir = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3], sys.argv[4]
+blobs = blob_store()
+payload = {"material_id": material_id, "measurement_id": None, "fitted_model_id": model_id,
+           "fit_sha256": put_file(blobs, fit_path).sha256,
+           "difference_sha256": put_directory(blobs, difference_dir).sha256, "pipeline": PIPELINE_VERSION}
+engine = make_engine(get_settings().database_url)
+with session_factory(engine)() as session:
+    print(queue.submit(session, "pipeline.compress", payload, material_id=material_id).id)
+engine.dispose()
+"""
+
+
+def compress_and_preview(server: Server, material_id: int, model_id: int, fit_path: Path, difference_dir: Path
+                         ) -> None:
+    """Run the pipeline's stages after the record on a stored model: ``pipeline.compress`` of the
+    difference BTF bundle at ``difference_dir`` (as ``pipeline.record``'s hook submits it), then its
+    preview, by ``paintlab worker --burst`` on the server's database and blob store."""
+    done = subprocess.run([sys.executable, "-c", SUBMIT_COMPRESSION, str(material_id), str(model_id), str(fit_path),
+                           str(difference_dir)], env=server.env, capture_output=True, text=True, timeout=120,
+                          cwd=ROOT)
+    if done.returncode != 0:
+        pytest.fail(f"queueing a pipeline.compress job failed: {done.stderr.strip()[-2000:]}")
+    worker = subprocess.run([sys.executable, "-m", "paintlab.cli", "worker", "--burst"], env=server.env,
+                            capture_output=True, text=True, timeout=300, cwd=ROOT)
+    if worker.returncode != 0:
+        pytest.fail(f"paintlab worker --burst failed: {(worker.stdout + worker.stderr)[-2000:]}")
+
+
 @dataclass
 class Demo:
     """A running ``paintlab demo --no-measurement``: the lab on loopback with a calibrated simulated dome."""

@@ -7,11 +7,15 @@ server lacks must say so ("not available on this server") rather than break.
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
 import pytest
-from browser_harness import PASSWORD, Server, failing_job, free_port
+from browser_harness import PASSWORD, Server, compress_and_preview, failing_job, free_port
+
+from carpaint.difference import difference_bundle
+from carpaint.fit import FitResult
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -32,13 +36,14 @@ def sign_in_with_key(page, server: Server, key: str, path: str = "/materials") -
 
 @pytest.fixture(scope="module")
 def catalogue(server: Server, pearl_fit, failed_fit) -> dict[str, int]:
-    """Materials in the server: two fitted (one successfully, one failed), three not."""
+    """Materials in the server: two fitted (one successfully, one failed), four not (yet)."""
     ids = {}
     for name, code, tags in [("Green-blue pearl, panel 1", "GBP1", ["pearl", "green"]),
                              ("Failed pearl", "GBP2", ["pearl"]),
                              ("Silver metallic 7", "LY7W", ["metallic", "silver"]),
                              ("Dark blue metallic", "DB55", ["metallic", "blue"]),
-                             ("Solid white", "W001", ["solid"])]:
+                             ("Solid white", "W001", ["solid"]),
+                             ("Preview sphere", "PRV1", [])]:  # fitted by `previewed`
         status, body = server.api("POST", "/materials", {"name": name, "paint_code": code, "tags": tags,
                                                          "manufacturer": "Reflex Coatings"})
         assert status == 201, body
@@ -296,3 +301,46 @@ def test_api_docs_render_without_internet(page, server: Server):
     assert page.locator(".opblock").count() > 20
     assert "paintlab" in page.inner_text(".info")
     assert outside == []
+
+
+@pytest.fixture(scope="module")
+def previewed(server: Server, catalogue, pearl_fit, make_bundle, tmp_path_factory) -> dict:
+    """A material whose pipeline ran to the end: the pearl's fit stored as a version, then its difference BTF
+    (carpaint.difference, as the pipeline's difference stage makes it) compressed and the fit previewed by the
+    pipeline's own stages in a real worker (pipeline.compress, pipeline.preview)."""
+    material_id = catalogue["Preview sphere"]
+    status, model = server.api("POST", f"/materials/{material_id}/models", pearl_fit.model_body)
+    assert status == 201, model
+    root = tmp_path_factory.mktemp("previewed")
+    (root / "fit.json").write_text(json.dumps(pearl_fit.fit_json))
+    difference_bundle(make_bundle("green-blue-pearl", resolution=24), FitResult.from_json(pearl_fit.fit_json).f_hom,
+                      root / "difference")
+    compress_and_preview(server, material_id, model["id"], root / "fit.json", root / "difference")
+    status, artifacts = server.api("GET", f"/materials/{material_id}/artifacts")
+    assert status == 200, artifacts
+    return {"id": material_id, "artifacts": artifacts}
+
+
+def test_material_page_shows_the_previews_and_the_compressed_flake_btf(page, server: Server, keys, previewed):
+    renders = {a["metadata"]["environment"]: a for a in previewed["artifacts"] if a["kind"] == "render"}
+    compressed = next(a for a in previewed["artifacts"] if a["kind"] == "compressed-btf")
+    assert set(renders) == {"sunny", "overcast"} and all(a["metadata"]["flakes"] for a in renders.values())
+    sign_in_with_key(page, server, keys["viewer"], f"/materials/{previewed['id']}")
+    page.wait_for_selector("#previews")
+    # both images fetched with the key and decoded
+    page.wait_for_function("""() => {
+        const images = [...document.querySelectorAll('#previews img')];
+        return images.length === 2 && images.every((i) => i.complete && i.naturalWidth > 0);
+    }""")
+    sizes = page.eval_on_selector_all("#previews img", "images => images.map((i) => [i.dataset.environment, "
+                                                       "i.naturalWidth, i.naturalHeight])")
+    assert sorted(sizes) == [["overcast", 128, 128], ["sunny", 128, 128]]
+    assert "with flakes" in page.inner_text("#previews")
+    row = page.inner_text("#compressed-table tbody tr")
+    assert compressed["filename"] in row and "RMS error at most 5.0% of the BTF's" in row
+    assert f"{100 * compressed['metadata']['relative_rms']:.2f}% relative RMS" in row
+    # downloadable through the artifact route, with the credential
+    with page.expect_download() as download:
+        page.click("#compressed-table button")
+    assert download.value.suggested_filename == compressed["filename"]
+    assert Path(download.value.path()).stat().st_size == compressed["size_bytes"]

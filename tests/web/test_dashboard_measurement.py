@@ -5,6 +5,8 @@ dome and its rig daemon, local workers running the pipeline, the server with the
 The demo is started with ``--no-measurement``: it registers and calibrates the dome, and the
 technician - this test, in Chromium - does the rest on the dashboard.
 
+Then the material's preview images load (the pipeline's stages after the record).
+
 Slow (minutes: calibrating the dome, the capture, then the processing); a subset of the
 lights (every third) keeps it short. ``PAINTLAB_TEST_E2E_LIGHTS`` overrides it (``all``
 for every light).
@@ -84,7 +86,8 @@ def test_start_a_simulated_measurement_watch_it_complete_and_open_the_material(p
         assert jobs.count() > 0
         assert state.startswith("completed"), f"the measurement did not complete: {state}; jobs: " \
                                               f"{jobs.all_inner_texts()}"
-        assert all("succeeded" in row for row in jobs.all_inner_texts())
+        after_record = ("pipeline.compress", "pipeline.preview")  # they start once it is completed
+        assert all("succeeded" in row for row in jobs.all_inner_texts() if not any(k in row for k in after_record))
 
         page.click("#measurement-material")
         page.wait_for_url(re.compile(r"/materials/\d+$"))
@@ -96,6 +99,16 @@ def test_start_a_simulated_measurement_watch_it_complete_and_open_the_material(p
         assert page.locator("#lobe-table tbody tr").count() >= 1
         assert page.locator("#artifact-table tbody tr").count() > 0  # the pipeline's bundle, fit and more
         assert "version 1 of 1" in page.inner_text("#material-head")
+        # the previews come a few seconds after the measurement completed: reload until both images decode
+        page.wait_for_function("""() => {
+            const images = [...document.querySelectorAll('#previews img')];
+            if (images.length === 2 && images.every((i) => i.complete && i.naturalWidth > 0)) return true;
+            if (!images.length && !window.__reloading) {
+                window.__reloading = true; setTimeout(() => location.reload(), 3000);
+            }
+            return false;
+        }""", timeout=300_000, polling=1000)
+        assert page.locator("#compressed-table tbody tr").count() == 1
         measurement = page.request.get(f"{demo.url}/api/v1/measurements/{measurement_id}").json()  # the cookie's
         assert measurement["state"] == "completed" and measurement["fitted_model_id"] is not None
     finally:

@@ -142,6 +142,8 @@ export interface Artifact {
   filename: string;
   created_at: string;
   download_url: string;
+  /** What its producer says about it (a compressed flake BTF: size and budget; a preview: environment). */
+  metadata?: Record<string, unknown> | null;
 }
 
 export interface MaterialDetail extends Material {

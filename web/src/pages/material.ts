@@ -1,4 +1,5 @@
-// A material: its fields, the fitted model's quality report and diagnostics plots, versions and artifacts.
+// A material: its fields, the fitted model's quality report, preview renders and diagnostics plots, its compressed
+// flake BTF, versions and artifacts.
 
 import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail } from "../api";
 import { fmtDate, fmtNumber, fmtPercent, h, link, notice, table } from "../dom";
@@ -41,11 +42,16 @@ export function qualityReport(fit: Fit, model: FittedModel): HTMLElement {
     fit.brdf ? h("p", { class: "hint" }, `kd = ${fmtNumber(fit.brdf.kd, 4)}`) : null);
 }
 
-/** Download with the credential (a plain link cannot carry a pasted key). */
-async function download(artifact: Artifact): Promise<void> {
+/** An artifact's bytes fetched with the credential (a plain link or img cannot carry a pasted key). */
+async function fetchArtifact(artifact: Artifact): Promise<Blob> {
   const response = await fetch(artifact.download_url, { headers: authHeaders(), credentials: "same-origin" });
   if (!response.ok) throw new Error(`download failed: ${response.status}`);
-  const href = URL.createObjectURL(await response.blob());
+  return response.blob();
+}
+
+/** Download with the credential. */
+async function download(artifact: Artifact): Promise<void> {
+  const href = URL.createObjectURL(await fetchArtifact(artifact));
   const a = h("a", { href, download: artifact.filename });
   document.body.append(a);
   a.click();
@@ -53,15 +59,71 @@ async function download(artifact: Artifact): Promise<void> {
   setTimeout(() => URL.revokeObjectURL(href), 10_000);
 }
 
+function downloadButton(artifact: Artifact): HTMLButtonElement {
+  const button = h("button", { type: "button" }, "Download");
+  button.addEventListener("click", () => void download(artifact).catch((e) => button.replaceWith(
+    notice("error", (e as Error).message))));
+  return button;
+}
+
+function fmtBytes(bytes: unknown): string {
+  if (typeof bytes !== "number" || !Number.isFinite(bytes)) return "-";
+  return bytes >= 1024 * 1024 ? `${(bytes / 1024 / 1024).toFixed(2)} MiB` : `${(bytes / 1024).toFixed(1)} KiB`;
+}
+
 function artifactList(artifacts: Artifact[]): HTMLElement {
   if (!artifacts.length) return h("p", { class: "hint" }, "No artifacts.");
-  return table(["Kind", "File", "Version", "Size", "Created", ""], artifacts.map((a) => {
-    const button = h("button", { type: "button" }, "Download");
-    button.addEventListener("click", () => void download(a).catch((e) => button.replaceWith(
-      notice("error", (e as Error).message))));
-    return [a.kind, a.filename, a.model_version ? `v${a.model_version}` : "-",
-            `${(a.size_bytes / 1024).toFixed(1)} KiB`, fmtDate(a.created_at), button];
-  }), { id: "artifact-table" });
+  return table(["Kind", "File", "Version", "Size", "Created", ""], artifacts.map((a) =>
+    [a.kind, a.filename, a.model_version ? `v${a.model_version}` : "-", fmtBytes(a.size_bytes),
+     fmtDate(a.created_at), downloadButton(a)]), { id: "artifact-table" });
+}
+
+/** The budget a compression was asked to meet, in words. */
+function fmtBudget(budget: unknown): string {
+  if (!budget || typeof budget !== "object") return "-";
+  const b = budget as Record<string, number>;
+  if (b.relative_rms !== undefined) return `RMS error at most ${fmtPercent(b.relative_rms)} of the BTF's`;
+  if (b.rms !== undefined) return `RMS error at most ${fmtNumber(b.rms)} 1/sr`;
+  if (b.size_bytes !== undefined) return `at most ${fmtBytes(b.size_bytes)} with MIP levels`;
+  if (b.components !== undefined) return `${b.components} components per view group`;
+  return JSON.stringify(budget);
+}
+
+/** The preview renders of the shown version (pipeline.preview: a sphere under each environment map). */
+function previews(artifacts: Artifact[], model: FittedModel): HTMLElement {
+  const renders = artifacts.filter((a) => a.kind === "render" && a.model_version === model.version
+    && a.metadata?.preview === true);
+  const section = h("section", { id: "previews", class: "card" }, h("h2", {}, "Preview"));
+  if (!renders.length) {
+    section.append(h("p", { class: "hint" }, "No preview of this version yet: the pipeline renders one after "
+      + "the fit (the pipeline.preview job; see the measurement's jobs)."));
+    return section;
+  }
+  const figures = renders.map((a) => {
+    const m = a.metadata ?? {};
+    const img = h("img", { alt: `${m.scene ?? "preview"} under ${m.environment ?? "?"}`, width: 256, height: 256,
+                           "data-environment": String(m.environment ?? "") });
+    void fetchArtifact(a).then((blob) => { img.src = URL.createObjectURL(blob); })
+      .catch((e) => img.replaceWith(notice("error", (e as Error).message)));
+    const size = Array.isArray(m.size) ? m.size.join(" x ") : "-";
+    return h("figure", {}, img, h("figcaption", {}, `${m.environment ?? "?"}: ${m.scene ?? "-"}, ${size} px, `
+      + `${m.spp ?? "-"} spp, ${m.flakes ? "with" : "without"} flakes `, downloadButton(a)));
+  });
+  section.append(h("div", { class: "preview-images" }, ...figures));
+  return section;
+}
+
+/** The compressed flake BTF of the shown version: its size and the budget it met. */
+function compressedFlakes(artifacts: Artifact[], model: FittedModel): HTMLElement | null {
+  const rows = artifacts.filter((a) => a.kind === "compressed-btf" && a.model_version === model.version);
+  if (!rows.length) return null;
+  return h("section", { id: "compressed-btf", class: "card" }, h("h2", {}, "Compressed flake BTF"),
+    table(["File", "Stored", "Factors", "Budget", "Error met", "Components", "Scheme", ""], rows.map((a) => {
+      const m = a.metadata ?? {};
+      return [a.filename, fmtBytes(a.size_bytes), fmtBytes(m.model_bytes), fmtBudget(m.budget),
+              `${fmtPercent(m.relative_rms, 2)} relative RMS`, String(m.components ?? "-"),
+              `${m.layout ?? "-"}, groups of ${m.group_size ?? "-"}`, downloadButton(a)];
+    }), { id: "compressed-table" }));
 }
 
 export async function materialPage(root: HTMLElement, params: Params, query: URLSearchParams): Promise<void> {
@@ -93,7 +155,9 @@ export async function materialPage(root: HTMLElement, params: Params, query: URL
   const parts: HTMLElement[] = [head];
   if (model) {
     const fit = fitOf(model.parameters, model.diagnostics);
-    parts.push(qualityReport(fit, model), diagnosticPlots(fit));
+    parts.push(qualityReport(fit, model), previews(material.artifacts, model), diagnosticPlots(fit));
+    const flakes = compressedFlakes(material.artifacts, model);
+    if (flakes) parts.push(flakes);
   } else {
     parts.push(notice("info", "No fitted model yet: it appears here when the pipeline has fitted a measurement."));
   }
