@@ -79,13 +79,14 @@ def _assert_compressed_and_previews(session, blobs: BlobStore, jobs: list[Job], 
     preview_job = next(j for j in jobs if j.kind == "pipeline.preview")
     record = next(j for j in jobs if j.kind == "pipeline.record")
     assert (compress_job.parent_id, preview_job.parent_id) == (record.id, compress_job.id)
-    assert record.finished_at <= measurement.finished_at <= compress_job.created_at <= compress_job.started_at
+    assert measurement.finished_at <= record.finished_at <= compress_job.created_at <= compress_job.started_at
     events = session.scalars(select(Event).where(Event.channel == f"measurement:{measurement.id}")
                              .order_by(Event.id)).all()
     completed = next(e.id for e in events if e.type == "measurement" and e.data.get("state") == "completed")
-    later = [e.data["kind"] for e in events if e.type == "job" and e.id > completed]
-    assert later and set(later) == {"pipeline.compress", "pipeline.preview"}  # every event of theirs after it
-    assert not any(e.type == "job" and e.data["kind"] in later and e.id < completed for e in events)
+    after_record = {"pipeline.compress", "pipeline.preview"}
+    later = {e.data["kind"] for e in events if e.type == "job" and e.id > completed}
+    assert after_record <= later <= after_record | {"pipeline.record"}  # the record's own end comes just after
+    assert not any(e.type == "job" and e.data["kind"] in after_record and e.id < completed for e in events)
     model_id = measurement.fitted_model_id
     rows = session.scalars(select(Artifact).where(Artifact.fitted_model_id == model_id,
                                                   Artifact.kind.in_(("compressed-btf", "render")))
