@@ -192,8 +192,9 @@ def test_measurement_to_fitted_model_with_one_job_per_view(env, sessions, start_
                                                      Job.kind.in_(("pipeline.compress", "pipeline.preview")))).all()
         assert sorted((j.kind, j.state, j.payload["fitted_model_id"]) for j in followed) == [
             ("pipeline.compress", "succeeded", second.id), ("pipeline.preview", "succeeded", second.id)]
+        # (the same fit and difference BTF as version 1's: the record keeps those rows, on version 1)
         assert sorted(a.kind for a in session.scalars(select(Artifact).where(Artifact.fitted_model_id == second.id))
-                      ) == ["compressed-btf", "fit-json", "other", "render", "render"]
+                      ) == ["compressed-btf", "render", "render"]
         assert pipeline.refit(session, material_id).id == refit.id
         assert session.get(Measurement, measurement_id).fitted_model_id == measurement.fitted_model_id
 
