@@ -10,7 +10,6 @@
 compression's hook submits the preview whether or not it succeeded (without flakes if not).
 Neither ever changes the measurement: a failed compression or preview is its own job's failure,
 retried as any job. A refit's record submits them again for the new version.
-:func:`submit_preview` renders any model that has its FIT.json as an artifact (e.g. uploaded).
 """
 
 from __future__ import annotations
@@ -26,7 +25,7 @@ from carpaint import compress, flake_btf
 from carpaint.fit.result import FitResult
 from carpaint.render import envmap, material
 from store.enums import ArtifactKind
-from store.models import Artifact, FittedModel, Job
+from store.models import Artifact, Job
 from workers import queue
 from workers.files import blob_store, get_bytes, get_directory, put_directory, put_file
 from workers.queue.measurements import PIPELINE_VERSION
@@ -45,40 +44,18 @@ def _scheme() -> dict:
             "group_size": compress.DEFAULT_GROUP_SIZE, "side": FLAKE_PATCH}
 
 
-def _submit_preview(session: Session, payload: dict, *, measurement_id: int | None, parent_id: int | None) -> Job:
-    return queue.submit(session, "pipeline.preview", {**PREVIEW, **payload, "pipeline": PIPELINE_VERSION},
-                        measurement_id=measurement_id, material_id=payload["material_id"], parent_id=parent_id)
-
-
 def after_compress(session: Session, job: Job) -> None:
-    """The preview, with the flakes if the compression succeeded, without them if not."""
+    """The preview, with the flakes if the compression succeeded, without them if it failed (and again,
+    with them, when a retried compression succeeds)."""
     if job.state not in ("succeeded", "failed"):  # cancelled: nothing follows
         return
     p = job.payload
     compressed = job.result["compressed_sha256"] if job.state == "succeeded" else None
-    _submit_preview(session, {"material_id": p["material_id"], "measurement_id": p["measurement_id"],
-                              "fitted_model_id": p["fitted_model_id"], "fit_sha256": p["fit_sha256"],
-                              "compressed_sha256": compressed},
-                    measurement_id=job.measurement_id, parent_id=job.id)
-
-
-def submit_preview(session: Session, fitted_model_id: int) -> Job:
-    """Render a fitted model's previews: its FIT.json is its ``fit-json`` artifact (or the pipeline's fit),
-    with the material's compressed flake BTF of that version if there is one."""
-    model = session.get(FittedModel, fitted_model_id)
-    if model is None:
-        raise queue.JobNotFound(f"there is no fitted model {fitted_model_id}")
-    artifacts = {a.kind: a for a in session.scalars(select(Artifact).where(Artifact.fitted_model_id == model.id)
-                                                    .order_by(Artifact.id))}
-    fit = artifacts.get(ArtifactKind.fit_json.value)
-    fit_sha256 = fit.sha256 if fit is not None else (model.provenance or {}).get("options", {}).get("fit_sha256")
-    if fit_sha256 is None:
-        raise queue.JobError(f"fitted model {model.id} has no FIT.json (no fit-json artifact) to render")
-    compressed = artifacts.get(ArtifactKind.compressed_btf.value)
-    return _submit_preview(session, {"material_id": model.material_id, "measurement_id": None,
-                                     "fitted_model_id": model.id, "fit_sha256": fit_sha256,
-                                     "compressed_sha256": compressed.sha256 if compressed is not None else None},
-                           measurement_id=None, parent_id=None)
+    queue.submit(session, "pipeline.preview", {
+        **PREVIEW, "material_id": p["material_id"], "measurement_id": p["measurement_id"],
+        "fitted_model_id": p["fitted_model_id"], "fit_sha256": p["fit_sha256"], "compressed_sha256": compressed,
+        "pipeline": PIPELINE_VERSION}, measurement_id=job.measurement_id, material_id=p["material_id"],
+        parent_id=job.id)
 
 
 # --------------------------------------------------------------------------- artifacts

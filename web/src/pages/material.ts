@@ -91,8 +91,14 @@ function fmtBudget(budget: unknown): string {
 
 /** The preview renders of the shown version (pipeline.preview: a sphere under each environment map). */
 function previews(artifacts: Artifact[], model: FittedModel): HTMLElement {
-  const renders = artifacts.filter((a) => a.kind === "render" && a.model_version === model.version
-    && a.metadata?.preview === true);
+  const latest = new Map<string, Artifact>(); // per environment the newest (a retried compression renders again)
+  for (const a of artifacts) {
+    if (a.kind === "render" && a.model_version === model.version && a.metadata?.preview === true) {
+      const environment = String(a.metadata.environment);
+      if ((latest.get(environment)?.id ?? -1) < a.id) latest.set(environment, a);
+    }
+  }
+  const renders = [...latest.values()].sort((a, b) => a.id - b.id);
   const section = h("section", { id: "previews", class: "card" }, h("h2", {}, "Preview"));
   if (!renders.length) {
     section.append(h("p", { class: "hint" }, "No preview of this version yet: the pipeline renders one after "
