@@ -7,6 +7,7 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.materials.schemas import Text
+from server.pages import Page
 from store.enums import Role
 from store.models import ApiKey, User
 
@@ -42,11 +43,8 @@ class UserPublic(BaseModel):
                    has_password=row.password_hash is not None, created_at=row.created_at)
 
 
-class UserPage(BaseModel):
-    items: list[UserPublic]
-    total: int
-    limit: int
-    offset: int
+class UserPage(Page[UserPublic]):
+    """The users, by name."""
 
 
 class KeyCreate(BaseModel):
@@ -77,8 +75,5 @@ class KeyCreated(KeyPublic):
     key: str = Field(description="the whole key: shown only in this answer, never stored")
 
 
-class KeyPage(BaseModel):
-    items: list[KeyPublic]
-    total: int
-    limit: int
-    offset: int
+class KeyPage(Page[KeyPublic]):
+    """API keys, newest first."""

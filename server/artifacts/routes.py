@@ -10,8 +10,19 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from server.artifacts import service
-from server.artifacts.schemas import ArtifactKind, ArtifactPublic
-from server.deps import MAX_ID, BlobsDep, MaterialDep, SessionDep, SettingsDep, Writer, etag_matches, requires
+from server.artifacts.schemas import ArtifactKind, ArtifactPage, ArtifactPublic
+from server.deps import (
+    MAX_ID,
+    BlobsDep,
+    Limit,
+    MaterialDep,
+    Offset,
+    SessionDep,
+    SettingsDep,
+    Writer,
+    etag_matches,
+    requires,
+)
 from server.errors import ApiError, error_responses
 
 router = APIRouter(tags=["artifacts"])
@@ -76,9 +87,10 @@ async def upload_artifact(
 
 
 @router.get("/materials/{material_id}/artifacts", summary="The artifacts of a material",
-            responses=error_responses(401, 403, 404), **READ)
-def list_artifacts(material: MaterialDep, session: SessionDep) -> list[ArtifactPublic]:
-    return [ArtifactPublic.from_row(a) for a in service.list_artifacts(session, material_id=material.id)]
+            responses=error_responses(401, 403, 404, 422), **READ)
+def list_artifacts(material: MaterialDep, session: SessionDep, limit: Limit = 50, offset: Offset = 0) -> ArtifactPage:
+    rows, total = service.list_artifacts(session, material_id=material.id, limit=limit, offset=offset)
+    return ArtifactPage(items=[ArtifactPublic.from_row(a) for a in rows], total=total, limit=limit, offset=offset)
 
 
 ArtifactId = Annotated[int, Path(ge=1, le=MAX_ID, description="artifact id")]

@@ -6,6 +6,7 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.pages import Page
 from store.enums import ArtifactKind
 from store.models import Artifact
 
@@ -35,3 +36,7 @@ class ArtifactPublic(BaseModel):
                    kind=ArtifactKind(row.kind), sha256=row.sha256, size_bytes=row.size_bytes,
                    media_type=row.media_type, filename=row.filename, created_at=row.created_at,
                    download_url=f"/api/v1/artifacts/{row.id}/content")
+
+
+class ArtifactPage(Page[ArtifactPublic]):
+    """A material's artifacts, by id."""

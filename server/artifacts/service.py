@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server.artifacts.schemas import ArtifactKind
@@ -31,8 +31,13 @@ def create_artifact(session: Session, *, material_id: int, fitted_model_id: int 
     return row
 
 
-def list_artifacts(session: Session, *, material_id: int) -> list[Artifact]:
-    return list(session.scalars(select(Artifact).where(Artifact.material_id == material_id).order_by(Artifact.id)))
+def list_artifacts(session: Session, *, material_id: int, limit: int = 50,
+                   offset: int = 0) -> tuple[list[Artifact], int]:
+    """A page of a material's artifacts, by id, and how many it has."""
+    where = Artifact.material_id == material_id
+    total = session.scalar(select(func.count(Artifact.id)).where(where)) or 0
+    rows = session.scalars(select(Artifact).where(where).order_by(Artifact.id).limit(limit).offset(offset))
+    return list(rows), total
 
 
 def get_artifact(session: Session, *, artifact_id: int) -> Artifact:

@@ -10,8 +10,8 @@ from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
 from server.calibrations import service
-from server.calibrations.schemas import CalibrationKind, CalibrationPublic
-from server.deps import MAX_ID, BlobsDep, SessionDep, requires, utc_query
+from server.calibrations.schemas import CalibrationKind, CalibrationPage, CalibrationPublic
+from server.deps import MAX_ID, BlobsDep, Limit, Offset, SessionDep, requires, utc_query
 from server.errors import ApiError, error_responses
 from server.rigs.routes import RigDep
 from store.db import utcnow
@@ -64,8 +64,10 @@ async def upload_calibration(
             responses=error_responses(401, 403, 404, 422), **READ)
 def list_calibrations(rig: RigDep, session: SessionDep,
                       kind: Annotated[CalibrationKind | None, Query(description="only this kind")] = None,
-                      ) -> list[CalibrationPublic]:
-    return [CalibrationPublic.from_row(c) for c in service.list_calibrations(session, rig_id=rig.id, kind=kind)]
+                      limit: Limit = 50, offset: Offset = 0) -> CalibrationPage:
+    rows, total = service.list_calibrations(session, rig_id=rig.id, kind=kind, limit=limit, offset=offset)
+    return CalibrationPage(items=[CalibrationPublic.from_row(c) for c in rows], total=total, limit=limit,
+                           offset=offset)
 
 
 @router.get("/rigs/{rig_id}/calibrations/in-force", summary="The calibration in force at a time",

@@ -6,6 +6,7 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
+from server.pages import Page
 from store.calibrations import CalibrationKind
 from store.models import Calibration
 
@@ -35,3 +36,7 @@ class CalibrationPublic(BaseModel):
         return cls(id=row.id, rig_id=row.rig_id, kind=CalibrationKind(row.kind), version=row.version,
                    valid_from=row.valid_from, sha256=row.sha256, summary=row.summary, job_id=row.job_id,
                    created_at=row.created_at)
+
+
+class CalibrationPage(Page[CalibrationPublic]):
+    """A rig's calibration versions, by kind and version."""

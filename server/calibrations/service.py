@@ -3,7 +3,7 @@ store's (:mod:`store.calibrations`)."""
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server.errors import ApiError
@@ -13,11 +13,14 @@ from store.models import Calibration
 __all__ = ["add_calibration", "in_force", "parse_file"]  # the store's, used through this module too
 
 
-def list_calibrations(session: Session, *, rig_id: int, kind: CalibrationKind | None) -> list[Calibration]:
-    query = select(Calibration).where(Calibration.rig_id == rig_id)
-    if kind is not None:
-        query = query.where(Calibration.kind == kind.value)
-    return list(session.scalars(query.order_by(Calibration.kind, Calibration.version)))
+def list_calibrations(session: Session, *, rig_id: int, kind: CalibrationKind | None, limit: int = 50,
+                      offset: int = 0) -> tuple[list[Calibration], int]:
+    """A page of a rig's calibration versions (of one kind if given), by kind and version, and how many."""
+    where = [Calibration.rig_id == rig_id] + ([Calibration.kind == kind.value] if kind is not None else [])
+    total = session.scalar(select(func.count(Calibration.id)).where(*where)) or 0
+    rows = session.scalars(select(Calibration).where(*where).order_by(Calibration.kind, Calibration.version)
+                           .limit(limit).offset(offset))
+    return list(rows), total
 
 
 def get_calibration(session: Session, *, calibration_id: int) -> Calibration:

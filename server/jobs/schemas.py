@@ -6,6 +6,7 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
+from server.pages import Page
 from store.enums import JobState
 from store.models import Job
 
@@ -59,8 +60,5 @@ class JobDetail(JobPublic):
         return cls(**JobPublic.fields_of(row), payload=row.payload, result=row.result, log=row.log)
 
 
-class JobPage(BaseModel):
-    items: list[JobPublic]
-    total: int = Field(description="how many jobs match the filters, over all pages")
-    limit: int
-    offset: int
+class JobPage(Page[JobPublic]):
+    """Jobs that match the filters."""

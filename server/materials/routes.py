@@ -15,7 +15,9 @@ from server.artifacts.schemas import ArtifactPublic
 from server.deps import (
     MAX_ID,
     BlobsDep,
+    Limit,
     MaterialDep,
+    Offset,
     SessionDep,
     Writer,
     cached_json,
@@ -27,6 +29,7 @@ from server.deps import (
 from server.errors import ApiError, error_responses
 from server.materials import export, service
 from server.materials.schemas import (
+    FittedModelPage,
     FittedModelPublic,
     MaterialCreate,
     MaterialDetail,
@@ -88,8 +91,8 @@ def list_materials(
     session: SessionDep,
     search: SearchDep,
     sort: Annotated[service.MaterialSort, Query(description=SORT_DOC)] = service.MaterialSort.created_at_desc,
-    limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> Response:
     rows, total = service.search_materials(session, search=search, sort=sort, limit=limit, offset=offset)
     return json_response(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
@@ -160,9 +163,11 @@ def get_material(material: MaterialDep, session: SessionDep, if_none_match: IfNo
 
 
 @router.get("/{material_id}/models", summary="Every fitted-model version of a material, oldest first",
-            responses=error_responses(401, 403, 404), **READ)
-def list_models(material: MaterialDep, session: SessionDep) -> list[FittedModelPublic]:
-    return [FittedModelPublic.from_row(m) for m in service.list_fitted_models(session, material_id=material.id)]
+            responses=error_responses(401, 403, 404, 422), **READ)
+def list_models(material: MaterialDep, session: SessionDep, limit: Limit = 50, offset: Offset = 0) -> FittedModelPage:
+    rows, total = service.list_fitted_models(session, material_id=material.id, limit=limit, offset=offset)
+    return FittedModelPage(items=[FittedModelPublic.from_row(m) for m in rows], total=total, limit=limit,
+                           offset=offset)
 
 
 @router.post("/{material_id}/models", status_code=201, summary="Add a fitted model as the next version",

@@ -7,6 +7,7 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.artifacts.schemas import ArtifactPublic
+from server.pages import Page
 from store.fitted_models import FittedModelBase, ProvenanceCreate
 from store.models import FittedModel, Material
 from store.types import Sha256, Tag, Text
@@ -43,11 +44,8 @@ class MaterialPublic(MaterialBase):
                    created_at=material.created_at, latest_version=latest_version)
 
 
-class MaterialPage(BaseModel):
-    items: list[MaterialPublic]
-    total: int = Field(description="how many materials match the filters, over all pages")
-    limit: int
-    offset: int
+class MaterialPage(Page[MaterialPublic]):
+    """Materials that match the search, in the order asked for."""
 
 
 class Provenance(ProvenanceCreate):
@@ -83,3 +81,7 @@ class MaterialDetail(MaterialPublic):
     latest_model: FittedModelPublic | None = Field(description="the newest fitted model, in full")
     versions: list[FittedModelSummary] = Field(description="every fitted-model version, oldest first")
     artifacts: list[ArtifactPublic]
+
+
+class FittedModelPage(Page[FittedModelPublic]):
+    """A material's fitted-model versions, oldest first."""

@@ -131,9 +131,13 @@ def search_materials(session: Session, *, search: MaterialSearch = MaterialSearc
     return rows, total
 
 
-def list_fitted_models(session: Session, *, material_id: int) -> list[FittedModel]:
-    return list(session.scalars(select(FittedModel).where(FittedModel.material_id == material_id)
-                                .order_by(FittedModel.version)))
+def list_fitted_models(session: Session, *, material_id: int, limit: int = 50,
+                       offset: int = 0) -> tuple[list[FittedModel], int]:
+    """A page of a material's fitted-model versions, oldest first, and how many it has."""
+    where = FittedModel.material_id == material_id
+    total = session.scalar(select(func.count(FittedModel.id)).where(where)) or 0
+    rows = session.scalars(select(FittedModel).where(where).order_by(FittedModel.version).limit(limit).offset(offset))
+    return list(rows), total
 
 
 def version_summaries(session: Session, *, material_id: int) -> list[FittedModelSummary]:

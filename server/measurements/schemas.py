@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
 from rig_driver.plan import PLANS
 from server.jobs.schemas import JobPublic
+from server.pages import Page
 from store.enums import MeasurementState
 from store.models import Measurement
 
@@ -88,11 +89,8 @@ class MeasurementDetail(MeasurementPublic):
     jobs: list[JobPublic] = Field(description="its processing jobs, oldest first")
 
 
-class MeasurementPage(BaseModel):
-    items: list[MeasurementPublic]
-    total: int = Field(description="how many measurements match the filters, over all pages")
-    limit: int
-    offset: int
+class MeasurementPage(Page[MeasurementPublic]):
+    """Measurements that match the filters, newest first."""
 
 
 class ControlReply(BaseModel):

@@ -6,6 +6,7 @@ import datetime as dt
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue
 
+from server.pages import Page
 from store.models import Rig
 from store.types import Text
 
@@ -53,11 +54,8 @@ class RigPublic(RigBase):
                    simulated=rig.simulated, notes=rig.notes, created_at=rig.created_at)
 
 
-class RigPage(BaseModel):
-    items: list[RigPublic]
-    total: int = Field(description="how many rigs there are, over all pages")
-    limit: int
-    offset: int
+class RigPage(Page[RigPublic]):
+    """The rigs, by id."""
 
 
 class RigStatus(BaseModel):

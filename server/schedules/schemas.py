@@ -7,6 +7,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, WithJsonSchema
 
+from server.pages import Page
 from store.cron import CronError, validate_cron
 from store.models import Schedule, ScheduleRun
 from store.schedules import STAGE_NAMES, MaterialFilter
@@ -78,11 +79,8 @@ class SchedulePublic(ScheduleBase):
 RUN_STATES = "queued | running | succeeded | partial (some materials failed) | failed"
 
 
-class SchedulePage(BaseModel):
-    items: list[SchedulePublic]
-    total: int = Field(description="how many schedules there are, over all pages")
-    limit: int
-    offset: int
+class SchedulePage(Page[SchedulePublic]):
+    """The schedules, by id."""
 
 
 class ScheduleRunSummary(BaseModel):
@@ -103,11 +101,8 @@ class ScheduleRunSummary(BaseModel):
                    summary=(row.report or {}).get("summary", {}))
 
 
-class ScheduleRunPage(BaseModel):
-    items: list[ScheduleRunSummary]
-    total: int = Field(description="how many runs the schedule has, over all pages")
-    limit: int
-    offset: int
+class ScheduleRunPage(Page[ScheduleRunSummary]):
+    """A schedule's runs, newest first."""
 
 
 class JobRef(BaseModel):

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Query, Response
+from fastapi import APIRouter, Depends, Path, Response
 
 from server.auth import Principal
-from server.deps import MAX_ID, MaterialDep, SessionDep, guard, json_response, requires
+from server.deps import MAX_ID, Limit, MaterialDep, Offset, SessionDep, guard, json_response, requires
 from server.errors import error_responses
 from server.variants import service
 from server.variants.schemas import VariantCreate, VariantPage, VariantPublic, VariantSummary
@@ -36,8 +36,7 @@ def create_variant(material: MaterialDep, data: VariantCreate, session: SessionD
 @router.get("/materials/{material_id}/variants", summary="A material's variants, newest first",
             responses=error_responses(401, 403, 404, 422), response_model=VariantPage, **READ)
 def list_variants(material: MaterialDep, session: SessionDep,
-                  limit: Annotated[int, Query(ge=1, le=200)] = 50,
-                  offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0) -> Response:
+                  limit: Limit = 50, offset: Offset = 0) -> Response:
     rows, total = service.list_variants(session, material_id=material.id, limit=limit, offset=offset)
     items = [VariantSummary.from_row(v, version=version, flakes_from=flakes, created_by=user)
              for v, version, flakes, user in rows]

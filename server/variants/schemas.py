@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from carpaint import colour_table
+from server.pages import Page
 from store.models import Variant
 from store.types import Text
 
@@ -206,8 +207,5 @@ class VariantSummary(VariantBase):
                    colour_table_kind=table.get("kind") if isinstance(table, dict) else None)
 
 
-class VariantPage(BaseModel):
-    items: list[VariantSummary]
-    total: int = Field(description="how many variants the material has, over all pages")
-    limit: int
-    offset: int
+class VariantPage(Page[VariantSummary]):
+    """A material's variants, newest first."""

@@ -73,7 +73,10 @@ def test_metadata_listing_and_detail(api, material):
     viewer = api.headers("viewer")
     assert api.client.get(f"/api/v1/artifacts/{first['id']}", headers=viewer).json() == first
     listed = api.client.get(f"/api/v1/materials/{material}/artifacts", headers=viewer).json()
-    assert [a["id"] for a in listed] == [first["id"], second["id"]]
+    assert [a["id"] for a in listed["items"]] == [first["id"], second["id"]] and listed["total"] == 2
+    second_page = api.client.get(f"/api/v1/materials/{material}/artifacts", params={"limit": 1, "offset": 1},
+                                 headers=viewer).json()
+    assert second_page == {"items": [second], "total": 2, "limit": 1, "offset": 1}
     detail = api.client.get(f"/api/v1/materials/{material}", headers=viewer).json()
     assert [a["id"] for a in detail["artifacts"]] == [first["id"], second["id"]]
 

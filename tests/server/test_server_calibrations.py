@@ -86,9 +86,13 @@ def test_the_calibration_in_force_is_the_latest_valid_from_not_after_the_date(ap
     assert in_force("0001-01-01T00:00:00+01:00").status_code == 422  # before year 1 in UTC
 
     listed = api.client.get(f"/api/v1/rigs/{rig_id}/calibrations?kind=geometric", headers=api.headers("viewer"))
-    assert [r["version"] for r in listed.json()] == [1, 2, 3]  # old versions are kept
+    assert [r["version"] for r in listed.json()["items"]] == [1, 2, 3]  # old versions are kept
+    assert listed.json()["total"] == 3
+    newest = api.client.get(f"/api/v1/rigs/{rig_id}/calibrations?kind=geometric&limit=1&offset=2",
+                            headers=api.headers("viewer")).json()
+    assert [r["version"] for r in newest["items"]] == [3] and (newest["total"], newest["limit"]) == (3, 1)
     assert api.client.get(f"/api/v1/rigs/{rig_id}/calibrations?kind=radiometric",
-                          headers=api.headers("viewer")).json() == []
+                          headers=api.headers("viewer")).json() == {"items": [], "total": 0, "limit": 50, "offset": 0}
 
 
 @pytest.mark.parametrize("kind, content, message", [
@@ -106,7 +110,7 @@ def test_the_calibration_in_force_is_the_latest_valid_from_not_after_the_date(ap
 def test_bad_files_are_refused_with_the_reason_and_nothing_is_stored(api, rig_id, kind, content, message):
     response = upload(api, rig_id, kind, content)
     assert response.status_code == 422 and message in response.json()["error"]["message"], response.text
-    assert api.client.get(f"/api/v1/rigs/{rig_id}/calibrations", headers=api.headers("viewer")).json() == []
+    assert api.client.get(f"/api/v1/rigs/{rig_id}/calibrations", headers=api.headers("viewer")).json()["total"] == 0
 
 
 def test_uploads_need_rig_control_and_a_real_rig(api, rig_id, tmp_path):

@@ -116,8 +116,11 @@ def test_a_refit_adds_a_version_and_keeps_the_old_one(api, three, fit_body):
     assert second.status_code == 201 and second.json()["version"] == 2
 
     versions = api.client.get(f"{material}/models", headers=api.headers("viewer")).json()
-    assert [(v["version"], v["parameters"]["kd"][0], v["pipeline_version"]) for v in versions] == \
+    assert [(v["version"], v["parameters"]["kd"][0], v["pipeline_version"]) for v in versions["items"]] == \
         [(1, 0.05, "0.1.0"), (2, 0.07, "0.2.0")]
+    assert (versions["total"], versions["limit"], versions["offset"]) == (2, 50, 0)
+    latest = api.client.get(f"{material}/models", params={"offset": 1}, headers=api.headers("viewer")).json()
+    assert latest["items"] == [second.json()] and latest["total"] == 2
     one = api.client.get(f"{material}/models/1", headers=api.headers("viewer")).json()
     assert one == first.json()
 
@@ -185,7 +188,7 @@ def test_a_lost_race_for_the_next_version_takes_the_one_after(api, three, fit_bo
     monkeypatch.setattr(service, "latest_version", stale_once)
     response = api.client.post(f"{material}/models", json=fit_body(0.09), headers=headers)
     assert response.status_code == 201 and response.json()["version"] == 2 and len(calls) == 2
-    versions = api.client.get(f"{material}/models", headers=headers).json()
+    versions = api.client.get(f"{material}/models", headers=headers).json()["items"]
     assert [(v["version"], v["parameters"]["kd"][0]) for v in versions] == [(1, 0.05), (2, 0.09)]
 
 

@@ -13,11 +13,6 @@ from server.openapi_dump import openapi_schema
 
 COMMITTED = Path(__file__).resolve().parents[2] / "web" / "openapi.json"
 
-# Read whole (small, per parent): a material's models and artifacts, a rig's calibrations.
-ARRAYS = {"/api/v1/materials/{material_id}/models", "/api/v1/materials/{material_id}/artifacts",
-          "/api/v1/rigs/{rig_id}/calibrations"}
-
-
 @pytest.fixture(scope="module")
 def schema() -> dict:
     return openapi_schema()
@@ -30,12 +25,14 @@ def _ok_schema(operation: dict) -> dict:
 def test_every_list_route_answers_a_page(schema):
     arrays = {path for path, operations in schema["paths"].items()
               if "get" in operations and _ok_schema(operations["get"]).get("type") == "array"}
-    assert arrays == ARRAYS
+    assert not arrays, f"list routes answering a bare array instead of a page: {sorted(arrays)}"
     components = schema["components"]["schemas"]
     refs = {path: _ok_schema(operations["get"]).get("$ref", "") for path, operations in schema["paths"].items()
             if "get" in operations}
     pages = {path: ref.rsplit("/", 1)[1] for path, ref in refs.items() if ref.endswith("Page")}
-    assert {"/api/v1/rigs", "/api/v1/schedules", "/api/v1/materials", "/api/v1/jobs"} <= set(pages)
+    assert {"/api/v1/rigs", "/api/v1/schedules", "/api/v1/materials", "/api/v1/jobs",
+            "/api/v1/materials/{material_id}/models", "/api/v1/materials/{material_id}/artifacts",
+            "/api/v1/rigs/{rig_id}/calibrations"} <= set(pages)
     for path, name in pages.items():
         page = components[name]
         assert set(page["properties"]) == set(page["required"]) == {"items", "total", "limit", "offset"}, path

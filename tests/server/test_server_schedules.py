@@ -402,7 +402,7 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
         ("pipeline.fit", "succeeded"), ("pipeline.difference", "succeeded"), ("pipeline.record", "succeeded")]
     assert entry["before"]["version"] == 1 and entry["before"]["pipeline_version"] == old
     assert entry["before"]["fit_error"] == 0.05
-    models = api.client.get(f"/api/v1/materials/{silver}/models", headers=api.headers("viewer")).json()
+    models = api.client.get(f"/api/v1/materials/{silver}/models", headers=api.headers("viewer")).json()["items"]
     assert [m["version"] for m in models] == [1, 2]  # the old version is kept
     new = models[1]
     assert models[0]["pipeline_version"] == old and new["pipeline_version"] == PIPELINE_VERSION

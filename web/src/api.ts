@@ -108,6 +108,7 @@ export type Rig = Schemas["RigPublic"];
 export type RigPage = Schemas["RigPage"];
 export type RigStatus = Schemas["RigStatus"];
 export type Calibration = Schemas["CalibrationPublic"];
+export type CalibrationPage = Schemas["CalibrationPage"];
 export type Measurement = Schemas["MeasurementPublic"];
 export type MeasurementPage = Schemas["MeasurementPage"];
 export type MeasurementDetail = Schemas["MeasurementDetail"];

@@ -1,7 +1,7 @@
 // Rigs: each one's state and interlocks (GET /api/v1/rigs, /rigs/{id}/status); a rig's page starts a measurement.
 
 import {
-  ApiError, type Calibration, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
+  ApiError, type Calibration, type CalibrationPage, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
   post, type Rig, type RigPage, type RigStatus,
 } from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
@@ -104,19 +104,29 @@ function startForm(rig: Rig): HTMLElement {
   return h("div", {}, form, message);
 }
 
+const CALIBRATION_KINDS = ["geometric", "radiometric"] as const;
+
+/** The newest version of one kind: the list is by version, so the last item of the page of one (at most two
+ * calls, however many versions the rig has). */
+async function newestCalibration(rigId: number, kind: string): Promise<Calibration | undefined> {
+  const path = `/rigs/${rigId}/calibrations`;
+  const first = await get<CalibrationPage>(path, { kind, limit: 1 });
+  if (first.total <= 1) return first.items[0];
+  return (await get<CalibrationPage>(path, { kind, limit: 1, offset: first.total - 1 })).items[0];
+}
+
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
 async function calibrations(rigId: number): Promise<HTMLElement> {
-  let rows: Calibration[];
+  let latest: Calibration[];
   try {
-    rows = await get<Calibration[]>(`/rigs/${rigId}/calibrations`);
+    latest = (await Promise.all(CALIBRATION_KINDS.map((kind) => newestCalibration(rigId, kind))))
+      .filter((c): c is Calibration => c !== undefined);
   } catch (error) {
     return notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
                   describe(error, "cannot list calibrations"));
   }
-  const latest = new Map<string, Calibration>();
-  for (const c of rows) if ((latest.get(c.kind)?.version ?? 0) < c.version) latest.set(c.kind, c);
-  if (!latest.size) return notice("info", "No calibration yet: processing needs a geometric and a radiometric one.");
-  return table(["Kind", "Version", "Valid from", "Cameras"], [...latest.values()].map((c) => [c.kind,
+  if (!latest.length) return notice("info", "No calibration yet: processing needs a geometric and a radiometric one.");
+  return table(["Kind", "Version", "Valid from", "Cameras"], latest.map((c) => [c.kind,
     `v${c.version}`, fmtDate(c.valid_from), String(c.summary?.cameras ?? "-")]), { id: "rig-calibrations" });
 }
 
