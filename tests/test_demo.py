@@ -22,6 +22,7 @@ import httpx
 import pytest
 
 from paintlab import demo as demo_command
+from paintlab.cli import load_handler
 from paintlab.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,7 +179,7 @@ def test_the_demo_refuses_options_it_cannot_take_to_a_material_with_the_reason(o
     demo_command.add_commands(commands)
     args = parser.parse_args(["demo", *options])
     with pytest.raises(demo_command.DemoError, match=re.escape(reason)):
-        args.run(args)
+        load_handler(args.run)(args)
 
 
 def test_the_demo_command_refuses_at_start_with_the_reason_and_exit_status_2(tmp_path):

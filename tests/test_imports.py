@@ -1,7 +1,8 @@
 """The layer contracts of pyproject.toml (import-linter): the tree keeps them, and a copy of the tree with one
 import reversed breaks them, naming the import. The library imports the project's modules at module top (a
-function-level one only with a ``# lazy: <why>`` comment on its line), and ``paintlab``'s root parser loads
-neither the server nor the queue."""
+function-level one only with a ``# lazy: <why>`` comment on its line; every package, ``paintlab`` and its demo
+included), and ``paintlab``'s root parser, ``paintlab --help`` and ``paintlab demo --help`` load neither the
+server nor the queue."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("paintlab", "carpaint", "rig_driver", "store", "workers", "server")
-LIBRARY = ("carpaint", "rig_driver", "store", "workers", "server", "paintlab/cli")  # all but the entry point's demo
 LAZY = "# lazy:"
 LINT_IMPORTS = str(Path(sys.executable).with_name("lint-imports"))
 
@@ -93,7 +93,7 @@ def test_the_finder_finds_a_function_level_import_and_honours_its_reason():
 
 
 def test_the_library_imports_project_modules_at_module_top():
-    found = [hit for package in LIBRARY for path in sorted((ROOT / package).rglob("*.py"))
+    found = [hit for package in PACKAGES for path in sorted((ROOT / package).rglob("*.py"))
              for hit in function_level_imports(path.read_text(encoding="utf-8"), str(path.relative_to(ROOT)))]
     assert not found, "function-level imports of project modules (move them to the top, or say why with " \
                       f"'{LAZY} ...' on the line):\n" + "\n".join(found)
@@ -102,12 +102,15 @@ def test_the_library_imports_project_modules_at_module_top():
 def test_the_root_parser_loads_neither_the_server_nor_the_queue_and_every_handler_resolves():
     from paintlab.cli import build_parser, load_handler
 
-    probe = ("import sys\nfrom paintlab.cli import build_parser\nparser = build_parser()\n"
-             "print(' '.join(m for m in ('fastapi', 'sqlalchemy', 'redis', 'server.app', 'workers.worker') "
-             "if m in sys.modules))")
-    result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == ""
+    heavy = ("fastapi", "sqlalchemy", "redis", "httpx", "server.app", "workers.worker", "paintlab.demo_lab")
+    for argv in ([], ["--help"], ["demo", "--help"]):
+        probe = ("import contextlib, io, sys\nfrom paintlab.cli import build_parser\nparser = build_parser()\n"
+                 f"with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
+                 f"    parser.parse_args({argv!r})\n"
+                 f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")
+        result = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.strip() == "", argv
 
     def handlers(parser):
         for action in parser._actions:
@@ -118,7 +121,7 @@ def test_the_root_parser_loads_neither_the_server_nor_the_queue_and_every_handle
                     yield from handlers(sub)
 
     found = dict(handlers(build_parser()))
-    assert {"paintlab serve", "paintlab db upgrade", "paintlab worker", "paintlab reprocess", "paintlab fit"} \
-        <= set(found)
+    assert {"paintlab serve", "paintlab db upgrade", "paintlab worker", "paintlab reprocess", "paintlab fit",
+            "paintlab demo"} <= set(found)
     for prog, run in found.items():
         assert callable(load_handler(run)), prog
