@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
@@ -16,8 +17,10 @@ from sqlalchemy.orm import Session
 
 from store.db import NoFreeVersion, insert_next_version
 from store.errors import Conflict, Invalid
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
+from store.fit_file import FitParameters
 from store.models import Artifact, FittedModel
-from store.types import EXAMPLE_SHA, MAX_ID, JsonObject, Sha256, Text
+from store.types import EXAMPLE_SHA, FINITE_JSON, MAX_ID, JsonObject, Sha256, Text
 
 
 class InputRef(BaseModel):
@@ -42,18 +45,22 @@ class ProvenanceCreate(BaseModel):
 class FittedModelBase(BaseModel):
     model_config = ConfigDict(json_schema_serialization_defaults_required=True)  # answers always carry them
 
-    parameters: JsonObject = Field(description="the fitted model, as paintlab fit writes it")
+    parameters: Annotated[FitParameters, FINITE_JSON] = Field(
+        description="the fitted model: FIT.json as `paintlab fit` writes it (a `FitFile`, checked against its "
+                    "schema and stored as sent, NaN and infinities as null); an object without `format: "
+                    "paintlab-fit` is stored as it is")
     diagnostics: JsonObject = Field(default_factory=dict, description="fit error, residuals, quality")
     pipeline_version: Text = Field(min_length=1, max_length=64, description="version of the pipeline that fitted")
 
 
 class FittedModelCreate(FittedModelBase):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
-        "parameters": {"kd": [0.05, 0.05, 0.06], "lobes": [{"ks": 0.4, "m": 0.3, "f0": 0.9}]},
-        "diagnostics": {"relative_rms": 0.031, "lobes": 1},
+        "parameters": FIT_EXAMPLE,
+        "diagnostics": {"fit_error": FIT_EXAMPLE["lobe_errors"][str(FIT_EXAMPLE["lobe_count"])],
+                        "lobes": FIT_EXAMPLE["lobe_count"]},
         "pipeline_version": "0.1.0",
-        "provenance": {"inputs": [{"role": "bundle", "sha256": EXAMPLE_SHA}], "options": {"method": "sr1"},
-                       "producer": "paintlab fit 0.1.0"}}]})
+        "provenance": {"inputs": [{"role": "bundle", "sha256": EXAMPLE_SHA}],
+                       "options": {"method": FIT_EXAMPLE["method"]}, "producer": "paintlab fit 0.1.0"}}]})
 
     provenance: ProvenanceCreate = Field(default_factory=ProvenanceCreate)
 

@@ -71,6 +71,7 @@ def _walk(value: Any, where: str) -> None:
         raise ValueError(f"a {type(value).__name__}, not a JSON value, at {where or 'top level'}")
 
 
-JsonObject = Annotated[dict[str, Any], AfterValidator(_finite)]
+FINITE_JSON = AfterValidator(_finite)  # finite numbers, text without NUL or lone surrogates, JSON values only
+JsonObject = Annotated[dict[str, Any], FINITE_JSON]
 MAX_ID = 2**31 - 1  # ids are 32-bit integers on every backend
 EXAMPLE_SHA = "9f86d081884c7d659a2feaa0c55ad015a3bf4f1b2b0b822cd15d6c15b0f00a08"

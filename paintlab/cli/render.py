@@ -12,10 +12,10 @@ from __future__ import annotations
 import time
 
 from carpaint import compress, flake_btf, radiometric
-from carpaint.fit import FitResult
 from carpaint.render import envmap, material
 from carpaint.render.scene import SCENES
 from paintlab.cli.common import CommandError, resolution, stage_progress
+from store.fit_file import load_fit
 
 USER_ERRORS: tuple[type[Exception], ...] = ()
 
@@ -35,7 +35,7 @@ def cmd_compress(args) -> int:
 
 
 def cmd_render(args) -> int:
-    fit = FitResult.load(args.fit)
+    fit = load_fit(args.fit)
     response = None
     if args.response:
         curves = radiometric.load_responses(args.response)

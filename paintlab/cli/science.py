@@ -13,6 +13,7 @@ from carpaint import difference, extract, frame, synth
 from carpaint.fit import FIT_METHODS, FitOptions, FitResult, fit_samples
 from carpaint.virtual_paint import PRESETS, preset
 from paintlab.cli.common import CommandError, Progress, resolution
+from store.fit_file import load_fit, save_fit
 
 log = logging.getLogger("paintlab")
 
@@ -90,7 +91,7 @@ def cmd_fit(args) -> int:
     result = fit_samples(samples, options,
                          progress=lambda text: log.info("%s", text))
     t2 = time.perf_counter()
-    result.save(args.output)
+    save_fit(result, args.output)
     lines = report(result, {"extract": t1 - t0, "fit": t2 - t1})
     lines.extend(_truth_report(bundle, result))
     lines.append(f"wrote {args.output}")
@@ -99,7 +100,7 @@ def cmd_fit(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    result = FitResult.load(args.fit)
+    result = load_fit(args.fit)
     try:
         dirs = np.load(args.dirs, allow_pickle=False)
     except (OSError, ValueError) as error:
@@ -124,7 +125,7 @@ def cmd_difference(args) -> int:
     if (out / "manifest.json").exists() and not args.force:
         raise CommandError(f"{out} already holds a bundle; pass --force to overwrite it")
     source = bundle_io.open_bundle(args.bundle)
-    fitted = FitResult.load(args.fit)
+    fitted = load_fit(args.fit)
     start = time.perf_counter()
     summary = difference.difference_bundle(source, fitted.f_hom, out, progress=Progress("difference"))
     print(f"wrote {out}: {summary.images} images of the BTF minus f_hom, RMS {summary.rms:.4g} 1/sr "

@@ -16,6 +16,7 @@ import pytest
 from server import __version__
 from server.materials import export
 from store import db
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
 from store.models import Calibration, Job, Measurement, Rig
 
 URL = "/api/v1/materials"
@@ -26,7 +27,7 @@ CHI = [[[1.0 + i * 0.01, 1.0, 1.0 - j * 0.01] for j in range(2)] for i in range(
 
 
 def _fit(btf_sha: str, *, kd: float = 0.05) -> dict:
-    return {"parameters": {"format": "paintlab-fit", "version": 1, "brdf": {"kd": kd, "lobes": []},
+    return {"parameters": {**FIT_EXAMPLE, "brdf": {"kd": kd, "lobes": []},  # a FIT.json, with a small table
                            "lobe_count": 2, "lobe_errors": {"2": 0.04},
                            "colour_table": {"kind": "half-diff", "theta_h_nodes_rad": H_NODES,
                                             "theta_d_nodes_rad": D_NODES, "chi": CHI}},

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import datetime as dt
 
 import pytest
 from sqlalchemy import update
 
 from server.materials.service import canonical_sha256
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
 from store.models import Material
 
 URL = "/api/v1/materials"
@@ -104,6 +106,20 @@ def test_pagination_walks_every_material_once(api, sample_materials):
     for bad in ({"limit": 0}, {"limit": 201}, {"offset": -1}, {"created_after": "yesterday"}):
         response = api.client.get(URL, params=bad, headers=api.headers("viewer"))
         assert response.status_code == 422 and response.json()["error"]["code"] == "validation_error"
+
+
+def test_a_fit_json_as_parameters_is_checked_against_its_schema_and_kept_as_sent(api, three, fit_body):
+    url, headers = f"{URL}/{three['silver']}/models", api.headers("technician")
+    stored = api.client.post(url, json={**fit_body(), "parameters": FIT_EXAMPLE}, headers=headers)
+    assert stored.status_code == 201, stored.text
+    assert stored.json()["parameters"] == FIT_EXAMPLE
+    assert stored.json()["provenance"]["parameters_sha256"] == canonical_sha256(FIT_EXAMPLE)
+    broken = copy.deepcopy(FIT_EXAMPLE)
+    del broken["brdf"]["lobes"][0]["F0"]
+    refused = api.client.post(url, json={**fit_body(), "parameters": broken}, headers=headers)
+    assert refused.status_code == 422 and refused.json()["error"]["code"] == "validation_error"
+    assert "F0" in refused.text and "lobes" in refused.text, refused.text
+    assert api.client.get(url, headers=headers).json()["total"] == 1
 
 
 def test_a_refit_adds_a_version_and_keeps_the_old_one(api, three, fit_body):

@@ -19,6 +19,7 @@ from api_client import TestClient, make_keys
 
 from server.app import create_app
 from store import db
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
 from store.settings import get_settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -89,7 +90,7 @@ def test_the_generated_client_lists_searches_fetches_uploads_and_downloads(clien
                            x_content_sha256=hashlib.sha256(bundle).hexdigest())
     assert isinstance(artifact, models.ArtifactPublic) and artifact.sha256 == hashlib.sha256(bundle).hexdigest()
     fit = models.FittedModelCreate.from_dict({
-        "parameters": {"format": "paintlab-fit", "brdf": {"kd": 0.05, "lobes": []}, "lobe_count": 2},
+        "parameters": {**FIT_EXAMPLE, "brdf": {"kd": 0.05, "lobes": []}, "lobe_count": 2},
         "diagnostics": {"fit_error": 0.03, "lobes": 2}, "pipeline_version": "0.3.0",
         "provenance": {"inputs": [{"role": "bundle", "sha256": artifact.sha256, "artifact_id": artifact.id}],
                        "options": {"method": "trf"}, "producer": "paintlab fit 0.3.0"}})

@@ -10,7 +10,7 @@ function definitions(entries: [string, Node | string][]): HTMLDListElement {
   return h("dl", {}, ...entries.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)]));
 }
 
-function errors(values: Record<string, number> | undefined): string {
+function errors(values: Record<string, number | null> | undefined): string {
   if (!values || !Object.keys(values).length) return "-";
   return Object.entries(values).map(([k, v]) => `${k}: ${fmtPercent(v, 2)}`).join(", ");
 }

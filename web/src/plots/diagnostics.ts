@@ -57,7 +57,7 @@ function residualPlot(samples: Samples): SVGSVGElement {
 
 function lobePlot(fit: Fit): SVGSVGElement {
   const entries = Object.entries(fit.lobe_errors!).sort(([a], [b]) => Number(a) - Number(b));
-  const values = entries.map(([, v]) => v);
+  const values = entries.map(([, v]) => v ?? NaN);  // null: a K whose error was not finite
   const chart = new Chart({ id: "plot-lobes", title: "Held-out error per lobe count K", height: 240,
     x: { label: "K (lobes)", min: 0, max: entries.length, ticks: false },
     y: { label: "relative RMS error", min: 0, max: Math.max(...values.filter(Number.isFinite), 0.01) * 1.15 } });

@@ -6,20 +6,13 @@
 //   G = min(1, 2 (n.h)(n.wo)/(wo.h), 2 (n.h)(n.wi)/(wo.h)).
 // The plots evaluate it in the plane of incidence: h at theta_h from the normal, wi and wo at theta_d either side.
 
-export interface Lobe {
-  ks: number;
-  m: number;
-  F0: number;
-}
+import type { Schemas } from "../api";
 
-export interface Brdf {
-  kd: number;
-  lobes: Lobe[];
-}
-
-export type ColourTable =
-  | { kind: "half-diff"; theta_h_nodes_rad: number[]; theta_d_nodes_rad: number[]; chi: number[][][] }
-  | { kind: "scattered"; points_rad: number[][]; chi: number[][] };
+// FIT.json's types are the API's (store/fit_file.py's FitFile, generated into generated/api.d.ts).
+export type FitFile = Schemas["FitFile"];
+export type Lobe = Schemas["FitLobe"];
+export type Brdf = Schemas["FitBrdf"];
+export type ColourTable = Schemas["HalfDiffColourTable"] | Schemas["ScatteredColourTable"];
 
 /** Samples for the plots: one entry per sample (a subsample of S_d and S_s), the fit's model value beside each. */
 export interface Samples {
@@ -30,23 +23,11 @@ export interface Samples {
   set?: string[];
 }
 
-export interface Fit {
-  success?: boolean;
-  status?: string;
-  message?: string;
-  brdf?: Brdf | null;
-  lobe_count?: number;
-  lobe_errors?: Record<string, number>;
-  colour_table?: ColourTable | null;
-  colour_errors?: Record<string, number>;
-  residuals?: Record<string, number>;
-  sample_counts?: Record<string, number>;
-  iterations?: number;
-  method?: string;
-  warnings?: string[];
-  details?: Record<string, unknown>;
-  samples?: Samples;
-}
+/** What the plots read: FIT.json's fields (any may be missing in a model stored without the schema, or be
+ * found in its diagnostics instead) and the samples the pipeline keeps in the diagnostics. */
+export type Fit = Partial<Pick<FitFile, "success" | "status" | "message" | "brdf" | "lobe_count" | "lobe_errors" |
+  "colour_table" | "colour_errors" | "residuals" | "sample_counts" | "iterations" | "method" | "warnings" |
+  "details">> & { samples?: Samples };
 
 const FIELDS: (keyof Fit)[] = ["success", "status", "message", "brdf", "lobe_count", "lobe_errors", "colour_table",
   "colour_errors", "residuals", "sample_counts", "iterations", "method", "warnings", "details", "samples"];
