@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import datetime as dt
 
 import pytest
 from sqlalchemy import update
 
 from server.materials.service import canonical_sha256
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
 from store.models import Material
 
 URL = "/api/v1/materials"
@@ -106,6 +108,20 @@ def test_pagination_walks_every_material_once(api, sample_materials):
         assert response.status_code == 422 and response.json()["error"]["code"] == "validation_error"
 
 
+def test_a_fit_json_as_parameters_is_checked_against_its_schema_and_kept_as_sent(api, three, fit_body):
+    url, headers = f"{URL}/{three['silver']}/models", api.headers("technician")
+    stored = api.client.post(url, json={**fit_body(), "parameters": FIT_EXAMPLE}, headers=headers)
+    assert stored.status_code == 201, stored.text
+    assert stored.json()["parameters"] == FIT_EXAMPLE
+    assert stored.json()["provenance"]["parameters_sha256"] == canonical_sha256(FIT_EXAMPLE)
+    broken = copy.deepcopy(FIT_EXAMPLE)
+    del broken["brdf"]["lobes"][0]["F0"]
+    refused = api.client.post(url, json={**fit_body(), "parameters": broken}, headers=headers)
+    assert refused.status_code == 422 and refused.json()["error"]["code"] == "validation_error"
+    assert "F0" in refused.text and "lobes" in refused.text, refused.text
+    assert api.client.get(url, headers=headers).json()["total"] == 1
+
+
 def test_a_refit_adds_a_version_and_keeps_the_old_one(api, three, fit_body):
     material = f"{URL}/{three['silver']}"
     headers = api.headers("technician")
@@ -116,8 +132,11 @@ def test_a_refit_adds_a_version_and_keeps_the_old_one(api, three, fit_body):
     assert second.status_code == 201 and second.json()["version"] == 2
 
     versions = api.client.get(f"{material}/models", headers=api.headers("viewer")).json()
-    assert [(v["version"], v["parameters"]["kd"][0], v["pipeline_version"]) for v in versions] == \
+    assert [(v["version"], v["parameters"]["kd"][0], v["pipeline_version"]) for v in versions["items"]] == \
         [(1, 0.05, "0.1.0"), (2, 0.07, "0.2.0")]
+    assert (versions["total"], versions["limit"], versions["offset"]) == (2, 50, 0)
+    latest = api.client.get(f"{material}/models", params={"offset": 1}, headers=api.headers("viewer")).json()
+    assert latest["items"] == [second.json()] and latest["total"] == 2
     one = api.client.get(f"{material}/models/1", headers=api.headers("viewer")).json()
     assert one == first.json()
 
@@ -185,7 +204,7 @@ def test_a_lost_race_for_the_next_version_takes_the_one_after(api, three, fit_bo
     monkeypatch.setattr(service, "latest_version", stale_once)
     response = api.client.post(f"{material}/models", json=fit_body(0.09), headers=headers)
     assert response.status_code == 201 and response.json()["version"] == 2 and len(calls) == 2
-    versions = api.client.get(f"{material}/models", headers=headers).json()
+    versions = api.client.get(f"{material}/models", headers=headers).json()["items"]
     assert [(v["version"], v["parameters"]["kd"][0]) for v in versions] == [(1, 0.05), (2, 0.09)]
 
 

@@ -318,7 +318,7 @@ def previewed(server: Server, catalogue, pearl_fit, make_bundle, tmp_path_factor
     compress_and_preview(server, material_id, model["id"], root / "fit.json", root / "difference")
     status, artifacts = server.api("GET", f"/materials/{material_id}/artifacts")
     assert status == 200, artifacts
-    return {"id": material_id, "artifacts": artifacts}
+    return {"id": material_id, "artifacts": artifacts["items"]}
 
 
 def test_material_page_shows_the_previews_and_the_compressed_flake_btf(page, server: Server, keys, previewed):
