@@ -111,6 +111,7 @@ export type Calibration = Schemas["CalibrationPublic"];
 export type Measurement = Schemas["MeasurementPublic"];
 export type MeasurementPage = Schemas["MeasurementPage"];
 export type MeasurementDetail = Schemas["MeasurementDetail"];
+export type MeasurementCreate = Schemas["MeasurementCreate"];
 export type Job = Schemas["JobPublic"];
 export type JobPage = Schemas["JobPage"];
 export type JobDetail = Schemas["JobDetail"];

@@ -2,6 +2,7 @@
 
 import { ApiError, describe, get, type Job, type JobDetail, type JobPage, post } from "../api";
 import { fill, fmtDate, h, link, notice, table } from "../dom";
+import { attemptsText, jobFailure } from "../failures";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
 import { subscribe } from "../sse";
@@ -27,7 +28,9 @@ function action(job: Job, verb: "retry" | "cancel", done: (job: JobDetail) => vo
 
 function actions(job: Job, done: (job: JobDetail) => void, out: HTMLElement): HTMLElement {
   if (!can("jobs:run")) return h("span", {});
-  return h("span", { class: "buttons" }, RETRYABLE.has(job.state) ? action(job, "retry", done, out) : null,
+  // a deterministic failure (a fit refused for its data) fails the same way again: no retry
+  const retry = RETRYABLE.has(job.state) && !jobFailure(job)?.deterministic;
+  return h("span", { class: "buttons" }, retry ? action(job, "retry", done, out) : null,
     CANCELLABLE.has(job.state) ? action(job, "cancel", done, out) : null);
 }
 
@@ -53,7 +56,7 @@ export async function jobsPage(root: HTMLElement, _params: Params, query: URLSea
       ["Job", "Stage", "State", "Progress", "Attempts", "Measurement", "Material", "Error", "Created", ""],
       page.items.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), j.kind,
         h("span", { class: `job-state state-${j.state}` }, j.state), `${Math.round(100 * j.progress)}%`,
-        `${j.attempts}/${j.max_attempts}`, j.measurement_id ? link(`/measurements/${j.measurement_id}`,
+        attemptsText(j), j.measurement_id ? link(`/measurements/${j.measurement_id}`,
           `#${j.measurement_id}`) : "-", j.material_id ? link(`/materials/${j.material_id}`, `#${j.material_id}`) : "-",
         h("span", { class: "error-text" }, j.error ?? ""), fmtDate(j.created_at),
         actions(j, () => void load(), message)]), { id: "job-table" })
@@ -87,10 +90,16 @@ export async function jobPage(root: HTMLElement, params: Params): Promise<void> 
       body.replaceChildren(notice("error", describe(error, "cannot load the job")));
       return;
     }
+    const failure = jobFailure(job);
+    const attempts = attemptsText(job) ? `, attempt ${job.attempts} of ${job.max_attempts}` : "";
     fill(body, h("h1", {}, `Job #${job.id}: ${job.kind}`),
       h("p", { id: "job-status", class: `status state-${job.state}` }, job.state,
-        ` - ${Math.round(100 * job.progress)}%, attempt ${job.attempts} of ${job.max_attempts}`),
+        ` - ${Math.round(100 * job.progress)}%${attempts}`),
       job.error ? notice("error", job.error) : null,
+      failure ? h("div", { id: "job-failure", class: "card" }, h("p", { id: "job-failure-why" }, failure.why),
+        h("p", { id: "job-failure-next" }, h("strong", {}, "What to do next: "), failure.next)) : null,
+      job.measurement_id ? h("p", {}, "Measurement ", link(`/measurements/${job.measurement_id}`,
+                                                            `#${job.measurement_id}`)) : null,
       actions(job, (j) => void show(j), message),
       h("dl", {}, ...([["Worker", job.worker ?? "-"], ["Created", fmtDate(job.created_at)],
         ["Started", fmtDate(job.started_at)], ["Finished", fmtDate(job.finished_at)],

@@ -6,6 +6,7 @@ import { fmtDate, fmtNumber, fmtPercent, h, link, notice, table } from "../dom";
 import { diagnosticPlots } from "../plots/diagnostics";
 import { type Fit, fitOf } from "../plots/model";
 import type { Params } from "../router";
+import { materialMeasurements } from "./material-measurements";
 
 function definitions(entries: [string, Node | string][]): HTMLDListElement {
   return h("dl", {}, ...entries.flatMap(([k, v]) => [h("dt", {}, k), h("dd", {}, v)]));
@@ -167,6 +168,7 @@ export async function materialPage(root: HTMLElement, params: Params, query: URL
   } else {
     parts.push(notice("info", "No fitted model yet: it appears here when the pipeline has fitted a measurement."));
   }
+  parts.push(materialMeasurements(material.id));
   parts.push(h("section", { id: "artifacts" }, h("h2", {}, "Artifacts"), artifactList(material.artifacts)));
   root.replaceChildren(...parts);
 }

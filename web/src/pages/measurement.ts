@@ -3,8 +3,10 @@
 // The stream: measurement:<id> replayed from its first event (so the grid is whole after a reload), and
 // rig:<id> live only (interlocks, the daemon's connection).
 
-import { describe, get, type Measurement, type MeasurementDetail, post } from "../api";
+import { describe, get, type Measurement, type MeasurementCreate, type MeasurementDetail, post } from "../api";
+import { navigate } from "../router";
 import { fmtDate, h, link, notice, table } from "../dom";
+import { attemptsText, measurementFailure, resumable } from "../failures";
 import type { Cleanup, Params } from "../router";
 import { can } from "../session";
 import { type StreamEvent, subscribe } from "../sse";
@@ -86,6 +88,7 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
   const message = h("div", {});
   const grid = new ProgressGrid();
   const controls = h("div", { id: "measurement-controls", class: "buttons" });
+  const failure = h("section", { id: "measurement-failure", class: "card", hidden: true });
 
   function control(command: "pause" | "resume" | "abort"): HTMLButtonElement {
     const button = h("button", { type: "button", id: `measurement-${command}` }, command);
@@ -106,20 +109,53 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     return button;
   }
 
+  /** Re-run: a new measurement of the same material on the same rig with the same plan. */
+  function rerun(): HTMLButtonElement {
+    const button = h("button", { type: "button", id: "measurement-rerun" }, "Re-run");
+    button.addEventListener("click", async () => {
+      if (!confirm("Measure this sample again from the start? Put it back on the rig first.")) return;
+      button.disabled = true;
+      try {
+        const body = { material_id: m.material_id, rig_id: m.rig_id, plan: m.plan } as MeasurementCreate;
+        const started = await post<Measurement>("/measurements", body);
+        navigate(`/measurements/${started.id}`);
+      } catch (error) {
+        message.replaceChildren(notice("error", describe(error, "re-run failed")));
+        button.disabled = false;
+      }
+    });
+    return button;
+  }
+
+  /** Why it failed, where, the faults the rig reported, and what to do next. */
+  function drawFailure(): void {
+    const why = measurementFailure(m);
+    failure.hidden = !why;
+    if (!why) return;
+    const seen = faults.children.length;
+    failure.replaceChildren(h("h2", {}, "Why it failed"),
+      h("p", { id: "failure-stage" }, why.stage), h("p", { id: "failure-cause" }, why.cause),
+      h("p", { id: "failure-faults" }, seen ? `The rig reported ${seen} fault(s) during the capture, listed ` +
+        "under Faults below." : "The rig reported no fault at a step before it stopped."),
+      h("p", { id: "failure-next" }, h("strong", {}, "What to do next: "), why.next));
+  }
+
   function draw(): void {
     state.className = `status state-${m.state}`;
     state.replaceChildren(`${m.state}`, m.error ? ` - ${m.error}` : "");
     bar.value = m.progress;
     counts.replaceChildren(`${Math.round(100 * m.progress)}% of the steps; ${grid.doneSteps} steps and ` +
       `${grid.frames} frames seen live`);
-    // A capture that failed on the rig (not in processing) continues from its journal: resume.
-    const resumable = m.state === "failed" && !m.captured_at;
-    const allowed = !can("rig:control") ? [] : resumable ? ["resume"] : ENDED.has(m.state) ? [] :
+    // A capture that failed on the rig (not in processing) continues from its journal: resume; otherwise re-run.
+    const allowed = !can("rig:control") ? [] : resumable(m) ? ["resume"] : ENDED.has(m.state) ? [] :
       m.state === "paused" ? ["resume", "abort"] : m.state === "processing" ? [] : ["pause", "abort"];
-    controls.replaceChildren(...allowed.map((c) => control(c as "pause" | "resume" | "abort")));
+    const again = can("rig:control") && m.state === "failed" && !resumable(m) && m.rig_id !== null;
+    controls.replaceChildren(...allowed.map((c) => control(c as "pause" | "resume" | "abort")),
+      ...(again ? [rerun()] : []));
+    drawFailure();
     jobs.replaceChildren(m.jobs.length ? table(["Job", "Stage", "State", "Progress", "Attempts", "Error"],
       m.jobs.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), j.kind, j.state, `${Math.round(100 * j.progress)}%`,
-                         String(j.attempts), j.error ?? ""]), { id: "measurement-job-table" })
+                         attemptsText(j), j.error ?? ""]), { id: "measurement-job-table" })
       : h("p", { class: "hint" }, "No processing job yet (they start when the capture is complete)."));
     grid.draw();
   }
@@ -129,7 +165,7 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     h("p", {}, "Material ", h("a", { id: "measurement-material", href: `/materials/${m.material_id}`,
                                    "data-route": true }, `#${m.material_id}`),
       `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
-    h("section", { class: "card" }, state, bar, counts, interlock, controls, message, live),
+    h("section", { class: "card" }, state, bar, counts, interlock, controls, message, live), failure,
     h("h2", {}, "Progress per loop and light"), grid.el,
     h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log);
   draw();
