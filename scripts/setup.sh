@@ -49,7 +49,12 @@ if command -v npm >/dev/null; then
             (cd web && npm ci --no-audit --no-fund --loglevel=error) && echo "$lock_hash" > web/node_modules/.paintlab-lock
         fi
         echo "setup: building the dashboard (web/dist)" >&2
-        (cd web && npm run --silent build >/dev/null) && echo "$web_hash" > web/dist/.paintlab-build
+        if ! build_log=$(cd web && npm run --silent build 2>&1); then
+            echo "$build_log" >&2
+            echo "setup: the dashboard's build failed (above); fix it, or run: npm --prefix web run build" >&2
+            exit 1
+        fi
+        echo "$web_hash" > web/dist/.paintlab-build
     fi
 else
     echo "setup: no Node.js/npm: the dashboard (web/) is not built; the API works, / says how to build it" >&2
