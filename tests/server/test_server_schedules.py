@@ -398,7 +398,10 @@ def test_a_run_refits_old_materials_and_reports_what_changed(api, engine, worker
 
     entry = by_id[silver]
     assert entry["outcome"] == "refitted" and entry["job_state"] == "succeeded"
-    assert [(j["kind"], j["state"]) for j in entry["jobs"]] == [
+    # The refit's stages up to the record; the compression and previews that follow the record (workers/preview.py)
+    # may still be running when the run reports.
+    assert [(j["kind"], j["state"]) for j in entry["jobs"] if j["kind"] not in ("pipeline.compress",
+                                                                                 "pipeline.preview")] == [
         ("pipeline.fit", "succeeded"), ("pipeline.difference", "succeeded"), ("pipeline.record", "succeeded")]
     assert entry["before"]["version"] == 1 and entry["before"]["pipeline_version"] == old
     assert entry["before"]["fit_error"] == 0.05

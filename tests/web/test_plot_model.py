@@ -33,7 +33,8 @@ def compiled(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("model-js")
     subprocess.run([str(TSC), str(WEB / "src" / "plots" / "model.ts"), "--outDir", str(out), "--target", "es2022",
                     "--module", "es2022", "--skipLibCheck"], check=True, capture_output=True, timeout=120)
-    (out / "model.js").rename(out / "model.mjs")
+    # tsc keeps the sources' tree under outDir (model.ts imports the API's types: plots/model.js beside api.js)
+    next(out.rglob("model.js")).rename(out / "model.mjs")
     (out / "evaluate.mjs").write_text(EVALUATE)
     return out
 
