@@ -1,14 +1,11 @@
 #!/usr/bin/env bash
 # Set up (if needed) and run the whole test suite. Extra arguments go to pytest.
-# PAINTLAB_TEST_PROCESSES=N runs the suite in N processes (pytest-xdist; each test file whole
-# in one of them). The default is 0, this one process: in two, a file of the rig's asyncio tests
-# that ran after the browser tests in the same process failed (Playwright's session keeps an
-# event loop running), and two processes on the 2-core CI machine took 39 minutes, not much
-# less than one.
+# The suite runs in PAINTLAB_TEST_PROCESSES processes (pytest-xdist, each test file whole in one
+# of them; default 2, this machine's cores); 0 runs it in this one process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-processes="${PAINTLAB_TEST_PROCESSES:-0}"
+processes="${PAINTLAB_TEST_PROCESSES:-2}"
 if [ "$processes" -gt 0 ]; then
     set -- -n "$processes" --dist loadfile "$@"
 fi

@@ -26,8 +26,11 @@ def server(tmp_path_factory) -> Iterator[Server]:
     stop_server(running)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[object]:
+    """Chromium for one test file. Module-scoped, not session-scoped: Playwright's sync API keeps
+    an asyncio loop marked running in this thread until it stops, and a later file's
+    ``asyncio.run`` (the rig's tests) would then fail in the same process."""
     if not CHROMIUM.is_file():
         missing(f"no Chromium at {CHROMIUM}: scripts/setup.sh installs Debian's chromium (as root)")
     os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
