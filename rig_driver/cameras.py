@@ -5,22 +5,29 @@ The engine sees cameras only through :class:`CameraArray`:
 * ``camera_ids``: the cameras, in dome order;
 * ``await arm(step)``: get every camera ready for the next hardware trigger with the
   step's exposure and ISO (the trigger itself comes from the controller's line);
-* ``await collect(step, sequence, timeout_s)``: the frames of the trigger with that
-  sequence number, one per camera that delivered (missing cameras are simply absent);
+* ``await collect(step, sequence, timeout_s, boot_id=...)``: the frames of the trigger
+  (boot_id, sequence): that sequence number under that controller boot identity, one per
+  camera that delivered (missing cameras are simply absent);
+* ``await quarantine_stale()``: at run start, put aside whatever earlier triggers left, so
+  that none of it can be collected for a trigger of this run; returns what was put aside;
 * ``await health()``: ``{camera: "ok" | reason}``.
 
 A real camera SDK plugs in by implementing these four members (docs/rig-protocol.md,
 "Cameras"). :class:`SpoolCameraArray` is the implementation for cameras that deliver
 each frame as a file into a spool directory, which is how the simulated dome delivers
-them: ``SPOOL/<sequence>/<camera>.npy`` and a ``SPOOL/<sequence>/complete.json`` written
-when the array has delivered what it is going to deliver.
+them: ``SPOOL/<boot id>-<sequence>/<camera>.npy`` and a ``complete.json`` in the same
+directory, written when the array has delivered what it is going to deliver. The boot id
+(the controller's BOOT_ID, 8 hex digits) is part of the key because sequence numbers
+restart when the controller is power-cycled (docs/rig-protocol.md, sections 3.5, 11.3).
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import os
 import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Protocol
@@ -36,9 +43,19 @@ class CameraArray(Protocol):
 
     async def arm(self, step: Step) -> None: ...
 
-    async def collect(self, step: Step, sequence: int, timeout_s: float) -> dict[str, Frame]: ...
+    async def collect(self, step: Step, sequence: int, timeout_s: float, *, boot_id: int) -> dict[str, Frame]: ...
+
+    async def quarantine_stale(self) -> list[str]: ...
 
     async def health(self) -> dict[str, str]: ...
+
+
+QUARANTINE = ".quarantine"  # SPOOL/.quarantine/<run start>/: stale entries, moved aside, never collected
+
+
+def spool_entry(boot_id: int, sequence: int) -> str:
+    """The spool directory name of trigger (boot_id, sequence): ``3fa2c001-36``."""
+    return f"{boot_id:08x}-{sequence}"
 
 
 class SpoolCameraArray:
@@ -53,8 +70,8 @@ class SpoolCameraArray:
     async def arm(self, step: Step) -> None:
         return None  # the spool cameras take exposure and ISO from the trigger metadata
 
-    async def collect(self, step: Step, sequence: int, timeout_s: float) -> dict[str, Frame]:
-        directory = self.spool / str(sequence)
+    async def collect(self, step: Step, sequence: int, timeout_s: float, *, boot_id: int) -> dict[str, Frame]:
+        directory = self.spool / spool_entry(boot_id, sequence)
         marker = directory / "complete.json"
         deadline = time.monotonic() + timeout_s
         while not marker.exists() and time.monotonic() < deadline:
@@ -72,9 +89,27 @@ class SpoolCameraArray:
             except (ValueError, OSError, EOFError):
                 continue  # a truncated transfer: treated as missing, the step is retried
             frames[camera] = Frame(camera, pixels, {**meta.get("frames", {}).get(camera, {}),
-                                                    "sequence": sequence})
+                                                    "sequence": sequence, "boot_id": boot_id})
         shutil.rmtree(directory, ignore_errors=True)
         return frames
+
+    async def quarantine_stale(self) -> list[str]:
+        """Move every entry of the spool into a new ``SPOOL/.quarantine/<UTC time>-<random>/`` (at run start, when
+        no trigger of the run exists yet); returns the moved entries' new paths, relative to the spool."""
+        stale = sorted(entry.name for entry in self.spool.iterdir() if entry.name != QUARANTINE)
+        if not stale:
+            return []
+        (self.spool / QUARANTINE).mkdir(exist_ok=True)
+        into = Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%dT%H%M%SZ-", time.gmtime()),
+                                     dir=self.spool / QUARANTINE))
+        moved = []
+        for name in stale:
+            try:
+                os.replace(self.spool / name, into / name)
+            except FileNotFoundError:  # removed meanwhile (an aborted trigger's entry being discarded)
+                continue
+            moved.append(str((into / name).relative_to(self.spool)))
+        return moved
 
     async def health(self) -> dict[str, str]:
         return {c: "ok" for c in self.camera_ids}

@@ -42,6 +42,18 @@ class LinkLost(ControllerError):
     the controller's state, is at fault. The engine suspends the run until it answers again."""
 
 
+class ControllerRestarted(ControllerError):
+    """The controller answers with another boot identity than the one this host accepted: it was
+    power-cycled, its sequence numbers restarted, and what it held (ARMED, a trigger in flight) is
+    gone. Raised by every status read and before every command until the host accepts the new
+    identity (:meth:`ControllerClient.accept_boot`), after it has journaled it and re-verified the
+    controller (docs/rig-protocol.md, section 3.5)."""
+
+    def __init__(self, previous: int, status: Status):
+        self.previous, self.status = previous, status
+        super().__init__(f"the controller was power-cycled: boot id {previous:08x} -> {status.boot_id:08x}")
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     attempts: int = 6
@@ -55,10 +67,33 @@ class ControllerClient:
         self.retry = retry
         self.sequence = first_sequence - 1
         self._watchdog = 0
+        self.boot_id: int | None = None  # the boot identity this host accepted (read at connect)
+        self.seen_boot_id: int | None = None  # the one the controller reported last
+        link.on_reconnect = self._greet  # every connection opened again reads the boot identity first
+
+    def _greet(self, registers: list[int]) -> None:
+        """The first read on a connection opened again: refuse to talk on as before to a power-cycled controller."""
+        try:
+            status = Status.from_registers(registers)
+        except ValueError as error:
+            raise LinkError(f"read input registers on a new connection: undecodable reply: {error}") from None
+        self._check_boot(status)
+
+    def _check_boot(self, status: Status) -> None:
+        self.seen_boot_id = status.boot_id
+        if self.boot_id is not None and status.boot_id != self.boot_id:
+            raise ControllerRestarted(self.boot_id, status)
+
+    def accept_boot(self, boot_id: int) -> None:
+        """Talk to the controller of this boot from now on (the host has journaled it, and re-verifies its state)."""
+        self.boot_id = boot_id
 
     async def connect(self) -> Status:
+        """Connect and read the status: the controller's boot identity is accepted as it is now."""
+        self.boot_id = None
         await self.link.connect()
         status = await self.status()
+        self.boot_id = status.boot_id
         if status.protocol_version != PROTOCOL_VERSION:  # its registers would mean something else
             raise ControllerError(f"the controller speaks protocol version {status.protocol_version}; this host "
                                   f"speaks {PROTOCOL_VERSION} (docs/rig-protocol.md)")
@@ -75,13 +110,16 @@ class ControllerClient:
         last: Exception | None = None
         for _ in range(self.retry.attempts):
             try:
-                return Status.from_registers(await self.link.read_input(0, INPUT_COUNT))
+                status = Status.from_registers(await self.link.read_input(0, INPUT_COUNT))
             except LinkError as error:  # reads are safe to repeat
                 last = error
             except ValueError as error:  # registers that decode to no state: a garbled reply
                 last = LinkError(f"read input registers: undecodable reply: {error}")
             except Rejected as error:
                 raise ControllerError(f"controller refused a status read: {error}") from None
+            else:
+                self._check_boot(status)
+                return status
             await asyncio.sleep(self.retry.busy_backoff_s)
         raise LinkLost(f"controller not answering: {last}")
 
@@ -89,7 +127,7 @@ class ControllerClient:
         self._watchdog = (self._watchdog + 1) & 0xFFFF
         try:
             await self.link.write(Holding.WATCHDOG, [self._watchdog])
-        except (LinkError, Rejected) as error:
+        except (LinkError, Rejected, ControllerRestarted) as error:  # a restart is raised again by the next status
             log.warning("heartbeat failed: %s", error)
 
     async def command(self, command: Command, **fields) -> int:
@@ -98,6 +136,8 @@ class ControllerClient:
         request = StepRequest(command, self.sequence, **fields)
         registers = request.registers()
         for attempt in range(1, self.retry.attempts + 1):
+            if self.boot_id is not None and self.seen_boot_id != self.boot_id:
+                await self.status()  # raises ControllerRestarted while the new boot identity is not accepted
             try:
                 await self.link.write(Holding.COMMAND, registers)
                 return request.sequence

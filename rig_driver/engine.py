@@ -18,6 +18,11 @@ garbled: :class:`rig_driver.controller.LinkLost`) suspends the run like an open
 interlock: it waits for the controller to answer again, for at most
 ``link_lost_timeout_s``, brings it back to IDLE and repeats the step it was on. A link
 silent for longer fails the run; its journal continues it later (start it again).
+A controller that answers with a new boot identity (it was power-cycled:
+:class:`rig_driver.controller.ControllerRestarted`) suspends the run the same way: the
+new identity is journaled, the controller re-verified (disarmed, no fault) and the step
+repeated from a fresh ARM; nothing the earlier boot did (a sequence number, a spool
+entry) is trusted. At run start the camera array's stale spool entries are quarantined.
 
 Frames are written by one writer thread while the next step is captured (at most
 ``MAX_PENDING_WRITES`` steps in flight, so memory stays bounded): a step counts as done,
@@ -40,7 +45,7 @@ import numpy as np
 
 from rig_driver.cameras import CameraArray
 from rig_driver.capture import CaptureStore, Frame
-from rig_driver.controller import ControllerClient, ControllerError, LinkLost
+from rig_driver.controller import ControllerClient, ControllerError, ControllerRestarted, LinkLost
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, State
@@ -156,6 +161,7 @@ class Engine:
             await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
             heartbeat = asyncio.create_task(self._heartbeat())
             await self._make_ready(status, report)
+            await self._quarantine_stale()
             self._set_state(RigState.running, done=len(done), total=report.steps_total)
             for step in self.plan.steps:
                 if step.index in done:
@@ -207,11 +213,29 @@ class Engine:
         self.store.log("controller", boot_id=status.boot_id, accepted_sequence=status.accepted_sequence)
         if previous is None or previous == status.boot_id:
             return
-        start = max(self.controller.sequence, highest + RESTART_SEQUENCE_MARGIN) % 0xFFFF
+        self._journal_restart(previous, status.boot_id,
+                              sequence=max(self.controller.sequence, highest + RESTART_SEQUENCE_MARGIN) % 0xFFFF)
+
+    def _journal_restart(self, previous: int, boot_id: int, *, sequence: int, step: str | None = None) -> None:
+        """The controller has a new boot identity: journal it, accept it, number on after ``sequence``."""
         log.warning("the controller was power-cycled (boot id %08x -> %08x): numbering on after #%d", previous,
-                    status.boot_id, start)
-        self.store.log("controller-restarted", previous=previous, boot_id=status.boot_id, sequence=start)
-        self.controller.sequence = start
+                    boot_id, sequence)
+        self.store.log("controller-restarted", previous=previous, boot_id=boot_id, sequence=sequence,
+                       **({"step": step} if step else {}))
+        self._boot_id = boot_id
+        self.controller.sequence = sequence
+        self.controller.accept_boot(boot_id)
+
+    def _restarted(self, error: ControllerRestarted, step: Step | None = None) -> None:
+        self._journal_restart(error.previous, error.status.boot_id, sequence=self.controller.sequence,
+                              step=step.key if step else None)
+
+    async def _quarantine_stale(self) -> None:
+        """Put aside every spool entry left from before this run: none of them can belong to one of its triggers."""
+        moved = await self.cameras.quarantine_stale()
+        if moved:
+            log.warning("quarantined %d stale spool entries: %s", len(moved), ", ".join(moved[:5]))
+            self.store.log("spool-quarantined", entries=moved)
 
     async def _commit(self, step: Step, frames: list[Frame], controller: dict, attempt: int,
                       report: RunReport) -> None:
@@ -248,7 +272,11 @@ class Engine:
 
     async def _make_safe(self) -> None:
         try:
-            await self.controller.abort()  # disarms the flash and switches the LED board off
+            try:
+                await self.controller.abort()  # disarms the flash and switches the LED board off
+            except ControllerRestarted as restarted:  # ABORT is safe for any boot: journal it, then send it
+                self._restarted(restarted)
+                await self.controller.abort()
         except ControllerError as error:
             log.error("could not make the rig safe: %s", error)
             self.store.log("unsafe", message=str(error))
@@ -263,7 +291,11 @@ class Engine:
         while True:
             if self._abort:
                 raise RunAborted(f"aborted while suspended ({reason})")
-            status = await self.controller.status()
+            try:
+                status = await self.controller.status()
+            except ControllerRestarted as restarted:  # power-cycled while suspended: a fresh controller
+                self._restarted(restarted)
+                continue
             if not status.interlocks:  # every interlock closed: RESET can clear the fault
                 break
             if time.monotonic() > deadline:
@@ -274,35 +306,43 @@ class Engine:
         self.store.log("resumed", reason=reason)
         self._set_state(RigState.running)
 
-    async def _wait_for_link(self, report: RunReport, error: LinkLost) -> None:
-        """The controller stopped answering: wait (bounded) until it answers again, then bring it
-        back to IDLE (abort a half-done trigger; wait out an interlock or reset a watchdog fault)."""
+    async def _wait_for_link(self, report: RunReport, error: LinkLost | ControllerRestarted,
+                             step: Step | None = None) -> None:
+        """The controller stopped answering, or answers as a new boot (power-cycled): wait (bounded) until it
+        answers, journal a new boot identity, and bring it back to IDLE (abort a half-done trigger; wait out
+        an interlock or reset a fault). The step it was on is then repeated from a fresh ARM."""
         report.suspensions += 1
-        reason = f"link lost: {error}"
+        restarted = isinstance(error, ControllerRestarted)
+        reason = str(error) if restarted else f"link lost: {error}"
         log.warning("suspended: %s", reason)
         self._set_state(RigState.suspended, reason=reason)
         self.store.log("suspended", reason=reason)
+        if restarted:
+            self._restarted(error, step)
         timeout_s = self.options.link_lost_timeout_s
         deadline = time.monotonic() + timeout_s
         while True:
             if self._abort:
-                raise RunAborted("aborted while the link was lost")
+                raise RunAborted("aborted while the link was lost" if not restarted else
+                                 "aborted while the controller restarted")
             try:
                 status = await self.controller.status()
+                log.info("the controller answers (state %s, boot id %08x)", status.state.name, status.boot_id)
+                if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
+                    await self.controller.abort()
+                if status.state == State.FAULT or status.interlocks:
+                    await self._suspend(report, status)
+                await self.controller.heartbeat()
                 break
+            except ControllerRestarted as again:  # (again) a new boot: journal it, then verify that one
+                self._restarted(again, step)
+                continue
             except LinkLost as again:
                 if time.monotonic() > deadline:
                     raise LinkLost(f"the controller did not answer for {timeout_s:.0f} s ({again}); the capture "
                                    f"can be resumed from its journal once it answers") from None
             await asyncio.sleep(self.options.suspend_poll_s)
-        log.info("the controller answers again (state %s)", status.state.name)
-        self._check_boot(status)
-        self.store.log("resumed", reason="link")
-        if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
-            await self.controller.abort()
-        if status.state == State.FAULT or status.interlocks:
-            await self._suspend(report, status)
-        await self.controller.heartbeat()
+        self.store.log("resumed", reason="controller restarted" if restarted else "link")
         self._set_state(RigState.running)
 
     async def _run_step(self, step: Step, report: RunReport) -> None:
@@ -313,15 +353,15 @@ class Engine:
             try:
                 frames, hardware_s, controller = await self._trigger(step)
                 self._check(step, frames)
-            except LinkLost as error:
-                await self._wait_for_link(report, error)
-                attempt -= 1  # the link is not the step's fault
+            except (LinkLost, ControllerRestarted) as error:
+                await self._wait_for_link(report, error, step)
+                attempt -= 1  # the link, or a power cycle, is not the step's fault
                 continue
             except ControllerError as error:
                 try:
                     status = await self.controller.status()
-                except LinkLost as lost:
-                    await self._wait_for_link(report, lost)
+                except (LinkLost, ControllerRestarted) as lost:
+                    await self._wait_for_link(report, lost, step)
                     attempt -= 1
                     continue
                 if status.state == State.FAULT and status.fault in SUSPENDING_FAULTS:
@@ -361,7 +401,9 @@ class Engine:
         await self.controller.arm(light=step.light, flash_quantity=step.flash_quantity, iso=step.iso,
                                   exposure_us=step.exposure_us, timeout_s=self.options.command_timeout_s)
         sequence = await self.controller.fire(flash=step.flash, timeout_s=self.options.command_timeout_s)
-        frames = await self.cameras.collect(step, sequence, self.options.frame_timeout_s)
+        # The frames of trigger (boot, sequence): the boot every status read since the FIRE has confirmed.
+        frames = await self.cameras.collect(step, sequence, self.options.frame_timeout_s,
+                                            boot_id=self.controller.boot_id)
         hardware_s += time.monotonic() - t
         status = await self.controller.status()
         for frame in frames.values():

@@ -11,6 +11,14 @@ connection. After any of them the connection is dropped and the next request ope
 fresh one (pymodbus's own reconnect is off), so a late reply to an earlier request
 (a stale transaction id) can never be taken for the answer to a later one.
 
+Every connection the link opens again after a fault is greeted before the request that
+opened it: ``on_reconnect`` (when set) gets the controller's input registers, read on the
+new connection first, and may refuse the connection by raising. The controller client
+uses it to check the controller's boot identity (docs/rig-protocol.md, section 3.5)
+before any write reaches a controller that may have been power-cycled meanwhile. A read
+of all the input registers is not greeted: its reply is the same registers, which the
+client checks itself.
+
 URLs: ``tcp://host:port`` and ``rtu:///dev/ttyUSB0?baudrate=115200&parity=N&stopbits=1``.
 """
 
@@ -19,13 +27,14 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import parse_qs, urlparse
 
 from pymodbus import FramerType, ModbusException
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 
-from rig_driver.registers import UNIT_ID
+from rig_driver.registers import INPUT_COUNT, UNIT_ID
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +96,9 @@ class ModbusLink:
         self.timeout_s = timeout_s
         self.unit = unit
         self.reconnects = 0  # fresh connections opened after a fault
+        # Called with the input registers read first on every connection a request opens (after a fault), before
+        # that request; what it raises is raised for the request, which is then not sent.
+        self.on_reconnect: Callable[[list[int]], None] | None = None
         self._lock = asyncio.Lock()
         self._client = self._new_client()
 
@@ -119,8 +131,9 @@ class ModbusLink:
         e = self.endpoint
         return f"tcp://{e.host}:{e.port}" if e.kind == "tcp" else f"rtu://{e.device}?baudrate={e.baudrate}"
 
-    async def _call(self, what: str, request, registers: int | None = None):
-        """One request; ``registers``: how many registers the reply must carry."""
+    async def _call(self, what: str, request, registers: int | None = None, *, greet: bool = True):
+        """One request; ``registers``: how many registers the reply must carry; ``greet``: call
+        ``on_reconnect`` first if this request opens a new connection."""
         async with self._lock:
             if not self._client.connected:
                 try:
@@ -131,36 +144,46 @@ class ModbusLink:
                 except LinkError:
                     self._drop_connection()
                     raise
-            try:
-                response = await asyncio.wait_for(request(self._client), timeout=self.timeout_s * 2 + 0.5)
-            except TimeoutError:
-                self._drop_connection()
-                raise LinkTimeout(f"{what}: no reply from {self.describe()} within {self.timeout_s} s") from None
-            except ModbusException as error:
-                self._drop_connection()
-                message = str(error)
-                if "timeout" in message.lower() or "no response" in message.lower():
-                    raise LinkTimeout(f"{what}: no reply from {self.describe()} ({message})") from None
-                raise LinkError(f"{what}: {message}") from None
-            except (OSError, ValueError, struct.error, AttributeError, IndexError) as error:  # a garbled reply
-                self._drop_connection()
-                raise LinkError(f"{what}: bad reply from {self.describe()}: {type(error).__name__}: {error}") from None
-            if response is None:
-                self._drop_connection()
-                raise LinkError(f"{what}: empty reply from {self.describe()}")
-            if response.isError():
-                code = getattr(response, "exception_code", 0)
-                raise Rejected(int(code))
-            if registers is not None and len(getattr(response, "registers", None) or []) != registers:
-                got = len(getattr(response, "registers", None) or [])
-                self._drop_connection()
-                raise LinkError(f"{what}: short reply from {self.describe()}: {got} of {registers} registers")
-            return response
+                if greet and self.on_reconnect is not None:
+                    greeting = await self._request(
+                        f"{what}: read input registers 0+{INPUT_COUNT} on the new connection",
+                        lambda client: client.read_input_registers(0, count=INPUT_COUNT, device_id=self.unit),
+                        INPUT_COUNT)
+                    self.on_reconnect(list(greeting.registers))
+            return await self._request(what, request, registers)
+
+    async def _request(self, what: str, request, registers: int | None):
+        try:
+            response = await asyncio.wait_for(request(self._client), timeout=self.timeout_s * 2 + 0.5)
+        except TimeoutError:
+            self._drop_connection()
+            raise LinkTimeout(f"{what}: no reply from {self.describe()} within {self.timeout_s} s") from None
+        except ModbusException as error:
+            self._drop_connection()
+            message = str(error)
+            if "timeout" in message.lower() or "no response" in message.lower():
+                raise LinkTimeout(f"{what}: no reply from {self.describe()} ({message})") from None
+            raise LinkError(f"{what}: {message}") from None
+        except (OSError, ValueError, struct.error, AttributeError, IndexError) as error:  # a garbled reply
+            self._drop_connection()
+            raise LinkError(f"{what}: bad reply from {self.describe()}: {type(error).__name__}: {error}") from None
+        if response is None:
+            self._drop_connection()
+            raise LinkError(f"{what}: empty reply from {self.describe()}")
+        if response.isError():
+            code = getattr(response, "exception_code", 0)
+            raise Rejected(int(code))
+        if registers is not None and len(getattr(response, "registers", None) or []) != registers:
+            got = len(getattr(response, "registers", None) or [])
+            self._drop_connection()
+            raise LinkError(f"{what}: short reply from {self.describe()}: {got} of {registers} registers")
+        return response
 
     async def read_input(self, address: int, count: int) -> list[int]:
         response = await self._call(f"read input registers {address}+{count}",
                                     lambda client: client.read_input_registers(address, count=count,
-                                                                               device_id=self.unit), count)
+                                                                               device_id=self.unit), count,
+                                    greet=not (address == 0 and count == INPUT_COUNT))
         return list(response.registers)
 
     async def read_holding(self, address: int, count: int) -> list[int]:

@@ -36,6 +36,7 @@ from carpaint.rig_layout import (
 )
 from carpaint.synth import dome
 from carpaint.virtual_paint import VirtualPaint, preset
+from rig_driver.cameras import spool_entry
 from rig_driver.sim.controller import FireEvent
 
 FLASH_ENERGY = (1.0 / 1024, 1.0 / 32, 1.0)  # FQ0, FQ1, FQ2 relative to FQ2 (10 stops, a studio flash)
@@ -334,7 +335,7 @@ class VirtualCameraArray:
         """Render the cameras of ``chunks`` (indices into the render chunks) for one trigger and
         write each frame into the spool; returns their complete.json records. The noise comes
         from (seed, sequence, first chunk), so it does not depend on which process renders."""
-        directory = self.spool / str(event.sequence)
+        directory = self.spool / spool_entry(event.boot_id, event.sequence)
         directory.mkdir(parents=True, exist_ok=True)
         rng = np.random.default_rng([self.seed, event.sequence, chunks[0] if chunks else 0])
         meta = {}
@@ -355,7 +356,7 @@ class VirtualCameraArray:
                 os.replace(tmp, path)
                 meta[cam.id] = {"exposure_us": event.exposure_us, "iso": event.iso, "timestamp": event.time_s,
                                 "flash_quantity": int(event.flash_quantity), "light": event.light,
-                                "flash": event.flash, "shape": list(frame.shape)}
+                                "flash": event.flash, "shape": list(frame.shape), "boot_id": event.boot_id}
         return meta
 
     def _flash_radiance(self, index: int, event: FireEvent, energy: float) -> np.ndarray:
@@ -394,17 +395,17 @@ class VirtualCameraArray:
         except asyncio.CancelledError:
             # Aborted while rendering: the renderers cannot be stopped mid-frame, so let them finish and
             # then remove what they wrote. complete.json is never written for an aborted trigger.
-            render.add_done_callback(lambda _: self.discard(event.sequence))
+            render.add_done_callback(lambda _: self.discard(event.boot_id, event.sequence))
             raise
-        directory = self.spool / str(event.sequence)
+        directory = self.spool / spool_entry(event.boot_id, event.sequence)
         ordered = {cam.id: meta[cam.id] for cam in self.cameras if cam.id in meta}
         (directory / "complete.json.tmp").write_text(json.dumps({"frames": ordered}))
         os.replace(directory / "complete.json.tmp", directory / "complete.json")
 
-    def discard(self, sequence: int) -> None:
+    def discard(self, boot_id: int, sequence: int) -> None:
         """Remove the spool entry of an aborted trigger (the controller's ``on_abort``)."""
         if self.spool is not None:
-            shutil.rmtree(self.spool / str(sequence), ignore_errors=True)
+            shutil.rmtree(self.spool / spool_entry(boot_id, sequence), ignore_errors=True)
 
     def attach(self, pool: RenderPool) -> None:
         self.pool = pool

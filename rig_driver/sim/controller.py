@@ -73,6 +73,7 @@ class FireEvent:
     led_board: bool
     misfire: bool  # the flash did not fire although commanded: dark frames
     time_s: float
+    boot_id: int = 0  # the controller's boot identity: (boot_id, sequence) names the trigger
 
 
 @dataclass
@@ -93,14 +94,14 @@ class SimulatedController:
     def __init__(self, *, light_count: int = 151, timing: TimingModel = TimingModel(),
                  faults: FaultPlan | None = None,
                  on_trigger: Callable[[FireEvent], Awaitable[None]] | None = None,
-                 on_abort: Callable[[int], None] | None = None):
+                 on_abort: Callable[[int, int], None] | None = None):
         self.light_count = light_count
         self.protocol_version = PROTOCOL_VERSION
         self.boot_id = secrets.randbelow(2**32 - 1) + 1  # drawn at power-up: 1..2^32-1
         self.timing = timing
         self.faults = faults or FaultPlan()
         self.on_trigger = on_trigger
-        self.on_abort = on_abort  # a trigger of this sequence was cancelled after the cameras were triggered
+        self.on_abort = on_abort  # (boot_id, sequence): a trigger cancelled after the cameras were triggered
         self.holding = [0] * HOLDING_COUNT
         self.state = State.IDLE
         self.fault = Fault.NONE
@@ -245,7 +246,7 @@ class SimulatedController:
             await asyncio.sleep(t.seconds(t.flash_s) + armed["exposure_us"] / 1e6 * t.scale)
             misfire = flash and sequence in self.faults.misfire_sequences
             event = FireEvent(sequence, armed["light"], armed["fq"], armed["iso"], armed["exposure_us"], flash,
-                              self.led_board, misfire, time.time())
+                              self.led_board, misfire, time.time(), self.boot_id)
             if flash:
                 self.flash_count += 1
                 self.fires += 1
@@ -265,7 +266,7 @@ class SimulatedController:
         except asyncio.CancelledError:
             self._disarm()
             if self._triggered == sequence and self.on_abort is not None:
-                self.on_abort(sequence)  # an aborted trigger never completes, and delivers no spool entry
+                self.on_abort(self.boot_id, sequence)  # an aborted trigger never completes: no spool entry
             raise
 
     def trip(self, interlock: Interlock, *, clear_after_s: float = 0.0) -> None:
@@ -286,6 +287,13 @@ class SimulatedController:
                     "" if first else f" (in FAULT already: the latched fault stays {self.fault.name})")
         if clear_after_s > 0:
             asyncio.get_running_loop().call_later(clear_after_s, self.clear, interlock)
+
+    def lose_power(self) -> None:
+        """The supply drops (:class:`rig_driver.sim.dome.SimulatedDome`): a trigger in flight stops where it is, and
+        nothing tidies up after it (no ``on_abort``: what the cameras spooled for it stays)."""
+        self.on_abort = None
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
 
     def clear(self, interlock: Interlock) -> None:
         self.interlocks &= ~interlock

@@ -7,6 +7,7 @@ import asyncio
 
 from simdome import running_dome
 
+from rig_driver.cameras import spool_entry
 from rig_driver.registers import Command, FlashQuantity, Interlock, State
 
 
@@ -28,7 +29,8 @@ def test_aborted_and_tripped_triggers_leave_no_spool_entry(tmp_path):
             seen = {}
             # ABORT once the entry is complete on disk, during the readout that follows it
             sequence = await trigger(dome)
-            while not (spool / str(sequence) / "complete.json").exists():
+            boot = dome.controller.boot_id
+            while not (spool / spool_entry(boot, sequence) / "complete.json").exists():
                 await asyncio.sleep(0.002)
             await client.abort()
             await asyncio.sleep(0.5)  # past the readout time
@@ -43,12 +45,14 @@ def test_aborted_and_tripped_triggers_leave_no_spool_entry(tmp_path):
             # and a trigger that is not aborted still delivers its frames
             sequence = await trigger(dome)
             await client.wait_until(lambda s: s.completed_sequence == sequence, timeout_s=5, what="completion")
-            frames = await dome.cameras.collect(None, sequence, 5)
-            return seen, sequence, frames, dome.virtual_cameras.camera_ids
+            frames = await dome.cameras.collect(None, sequence, 5, boot_id=boot)
+            return seen, sequence, frames, dome.virtual_cameras.camera_ids, boot
 
-    seen, completed, frames, cameras = asyncio.run(asyncio.wait_for(scenario(), 60))
+    seen, completed, frames, cameras, boot = asyncio.run(asyncio.wait_for(scenario(), 60))
     for case, (sequence, completed_sequence) in seen.items():
         assert completed_sequence != sequence, case  # it never completed
-        assert not (spool / str(sequence)).exists(), case  # and left nothing a later trigger could be handed
+        # and it left nothing a later trigger could be handed
+        assert not (spool / spool_entry(boot, sequence)).exists(), case
     assert sorted(frames) == sorted(cameras)
-    assert not (spool / str(completed)).exists()  # collected, then removed
+    assert {frame.metadata["boot_id"] for frame in frames.values()} == {boot}
+    assert not (spool / spool_entry(boot, completed)).exists()  # collected, then removed

@@ -11,6 +11,7 @@ import pytest
 from simdome import running_dome
 
 from rig_driver import plan as plans
+from rig_driver.cameras import spool_entry
 from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerError
 from rig_driver.engine import MAX_PENDING_WRITES, Engine, EngineOptions
@@ -284,3 +285,6 @@ def test_a_power_cycled_controller_does_not_get_sequence_numbers_again(tmp_path)
     assert min(by_boot[second_boot]) > max(max(by_boot[first_boot]), stale)  # no number came again
     sequences = [r["controller"]["sequence"] for r in steps]
     assert len(set(sequences)) == len(sequences)
+    quarantined = [r["entries"] for r in records if r["type"] == "spool-quarantined"]
+    assert quarantined and quarantined[0][0].endswith(spool_entry(first_boot, stale))  # moved aside at run start
+    assert (tmp_path / "spool" / quarantined[0][0] / "complete.json").exists()

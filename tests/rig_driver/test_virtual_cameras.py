@@ -83,14 +83,15 @@ def test_spooled_frames_of_a_repeated_light_match_a_fresh_render_at_any_flash_en
     none = {"missing": set(), "truncated": set()}
     for sequence, (fq, energy) in enumerate([(FlashQuantity.FQ2, 1.0), (FlashQuantity.FQ1, 1 / 32),
                                              (FlashQuantity.FQ0, 0.0)], start=1):
-        fire = FireEvent(sequence, 2, fq, 50, 5000, True, False, False, 0.0)
+        fire = FireEvent(sequence, 2, fq, 50, 5000, True, False, False, 0.0, boot_id=0x1234)
         meta = array.spool_frames(fire, energy, chunks, none)
         assert sorted(meta) == sorted(array.camera_ids)
         fresh = array.render_all(fire, energy)
         for cam, expected in zip(array.cameras, fresh, strict=True):
-            got = np.load(tmp_path / str(sequence) / f"{cam.id}.npy")
+            got = np.load(tmp_path / f"00001234-{sequence}" / f"{cam.id}.npy")
             assert got.shape == expected.shape and got.dtype == np.uint16
             assert np.abs(got.astype(int) - expected.astype(int)).max() <= 1
         if energy == 0.0:
-            assert max(int(np.load(tmp_path / str(sequence) / f"{c}.npy").max()) for c in array.camera_ids) == 0
+            entry = tmp_path / f"00001234-{sequence}"
+            assert max(int(np.load(entry / f"{c}.npy").max()) for c in array.camera_ids) == 0
     assert len(array._unit_radiance) == len(chunks)  # one light: rendered once per chunk

@@ -1,0 +1,121 @@
+"""A controller power-cycled mid-capture, over a real Modbus TCP socket (docs/rig-protocol.md, sections 3.5
+and 11.3): the host notices the new boot identity, journals it, re-verifies and re-arms; the spool is keyed
+by (boot id, sequence), and what earlier boots left in it is quarantined at run start and never matched."""
+
+from __future__ import annotations
+
+import asyncio
+
+from paintlab.net import free_port
+from rig_driver import plan as plans
+from rig_driver.cameras import QUARANTINE, SpoolCameraArray, spool_entry
+from rig_driver.capture import CaptureStore
+from rig_driver.controller import ControllerClient
+from rig_driver.engine import Engine, EngineOptions
+from rig_driver.modbus import ModbusLink
+from rig_driver.registers import FlashQuantity, State
+from rig_driver.sim.cameras import VirtualCameraArray
+from rig_driver.sim.controller import SimulatedController, TimingModel
+from rig_driver.sim.dome import SimulatedDome
+from rig_driver.sim.server import tcp_server
+
+CAMERAS = 6
+OPTIONS = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05, suspend_poll_s=0.01,
+                        link_lost_timeout_s=5.0)
+# The power goes off right after the n-th trigger's frames are complete in the spool (while the controller
+# reads out: the host never sees it complete), for this long: shorter than the client's read retries, and
+# longer, so that the run loses the link first.
+CUTS = {7: 0.05, 16: 1.0}
+
+
+def test_power_cycles_mid_capture_every_step_captured_once_from_its_own_trigger(tmp_path):
+    spool, capture = tmp_path / "spool", tmp_path / "capture"
+    plan = plans.measurement(range(CAMERAS))
+    virtual = VirtualCameraArray(cameras=CAMERAS, frame_size=(24, 18), spool=spool, texture_resolution=64)
+    port = free_port()
+    triggers, cut, cycles = [], [], []
+
+    async def on_trigger(event):
+        await virtual.on_trigger(event)  # its spool entry is complete
+        triggers.append(event)
+        if len(triggers) in CUTS:
+            cut.append(event)
+            cycles.append(asyncio.ensure_future(dome.power_cycle(CUTS[len(triggers)])))
+
+    dome = SimulatedDome(lambda: SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0.1),
+                                                     on_trigger=on_trigger, on_abort=virtual.discard),
+                         lambda controller: tcp_server(controller, "127.0.0.1", port))
+
+    def client():
+        return ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=0.3))
+
+    async def scenario():
+        await dome.power_on()
+        # A technician fires two flashes by hand and collects nothing: boot A's #2 (light 5) and #4 (light 4)
+        # stay complete in the spool, under the numbers a fresh boot's first steps will get again.
+        hand = client()
+        await hand.connect()
+        stale = []
+        for light in (5, 4):
+            await hand.heartbeat()
+            await hand.arm(light=light, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
+            stale.append((dome.controller.boot_id, await hand.fire()))
+        hand.close()
+        await dome.power_cycle(0.05)  # boot B: sequences from 0 again
+        host = client()  # a host started afresh: it numbers from 1
+        report = await Engine(host, SpoolCameraArray(spool, virtual.camera_ids), CaptureStore(capture), plan,
+                              options=OPTIONS).run()
+        final = await host.status()
+        host.close()
+        await asyncio.gather(*cycles)
+        await dome.power_off()
+        return stale, report, final
+
+    stale, report, final = asyncio.run(asyncio.wait_for(scenario(), 90))
+    boot_a, boot_b, boot_c, boot_d = dome.boots
+    assert len(set(dome.boots)) == 4
+    assert report.status == "complete", report.message
+    assert report.retries == 0 and report.suspensions == 2
+    assert final.state == State.IDLE and final.boot_id == boot_d
+
+    store = CaptureStore(capture)
+    records = store.records()
+    steps = [r for r in records if r["type"] == "step"]
+    assert [r["step"]["index"] for r in steps] == [s.index for s in plan.steps]  # every step once, in order
+    assert sorted(p.name for p in (capture / "frames").iterdir()) == sorted(r["file"][len("frames/"):]
+                                                                           for r in steps)
+    triggers_used = set()
+    for r in steps:
+        step, controller = r["step"], r["controller"]
+        key = (controller["boot_id"], controller["sequence"])
+        assert key not in triggers_used
+        triggers_used.add(key)
+        assert r["attempts"] == 1
+        assert sorted(store.read_frames(r)) == list(virtual.camera_ids)
+        for frame in r["frames"]:  # every frame is the one its own trigger made: no stale or foreign entry
+            assert (frame["boot_id"], frame["sequence"]) == key
+            assert (frame["light"], frame["flash_quantity"], frame["iso"], frame["exposure_us"]) == (
+                step["light"], step["flash_quantity"], step["iso"], step["exposure_us"])
+    # Boot B's first steps used #2 and #4 again: boot A's entries under those numbers were never handed over.
+    assert {(boot_b, 2), (boot_b, 4)} <= triggers_used
+    assert [r["controller"]["boot_id"] for r in steps].count(boot_a) == 0
+
+    # At run start boot A's entries were moved aside and journaled.
+    quarantined = [r["entries"] for r in records if r["type"] == "spool-quarantined"]
+    assert len(quarantined) == 1
+    assert sorted(entry.rsplit("/", 1)[1] for entry in quarantined[0]) == sorted(spool_entry(*s) for s in stale)
+    for entry in quarantined[0]:
+        assert entry.startswith(QUARANTINE + "/") and (spool / entry / "complete.json").exists()
+
+    # Each power cut: suspended, the new boot journaled with the step it hit, resumed; that step was re-armed
+    # and captured from a trigger of the new boot, and the cut trigger's complete entry was never collected.
+    restarted = [r for r in records if r["type"] == "controller-restarted"]
+    assert [(r["previous"], r["boot_id"]) for r in restarted] == [(boot_b, boot_c), (boot_c, boot_d)]
+    kinds = [r["type"] for r in records if r["type"] in ("suspended", "controller-restarted", "resumed")]
+    assert kinds == ["suspended", "controller-restarted", "resumed"] * 2
+    by_key = {r["step"]["key"]: r for r in steps}
+    for event, record in zip(cut, restarted, strict=True):
+        assert (spool / spool_entry(event.boot_id, event.sequence) / "complete.json").exists()
+        again = by_key[record["step"]]
+        assert again["controller"]["boot_id"] == record["boot_id"]
+        assert again["step"]["light"] == event.light
