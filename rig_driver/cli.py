@@ -18,7 +18,11 @@ from rig_driver.daemon import RigDaemon
 from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import LinkError, ModbusLink
 from rig_driver.sim.cameras import RenderPool, VirtualCameraArray
+from rig_driver.sim.control import ControlServer
+from rig_driver.sim.control import request as control_request
 from rig_driver.sim.controller import SimulatedController, TimingModel
+from rig_driver.sim.dome import SimulatedDome
+from rig_driver.sim.faultfile import fresh_plan, load_fault_file
 from rig_driver.sim.server import rtu_server, tcp_server
 from rig_driver.sim.session import simulate_session
 from rig_driver.states import RigState
@@ -43,22 +47,28 @@ def _frame_size(text: str) -> tuple[int, int]:
 
 async def _sim(args) -> int:
     _log_levels(args)
+    faults = load_fault_file(args.faults) if args.faults else None  # a FaultFileError: one line, exit status 2
     array_kwargs = dict(cameras=args.cameras, frame_size=_frame_size(args.frame), paint=args.paint, seed=args.seed,
                         spool=args.spool)
     cameras = VirtualCameraArray(**array_kwargs)
+    if faults is not None:
+        cameras.faults = faults.camera_faults()
     pool = None
     if args.render_workers > 0:
         pool = RenderPool(array_kwargs, workers=args.render_workers, niceness=args.render_nice)
         await asyncio.to_thread(pool.start)  # the workers build their arrays before the controller serves
         cameras.attach(pool)
-    controller = SimulatedController(light_count=args.cameras, timing=TimingModel(scale=args.timing_scale),
-                                     on_trigger=cameras.on_trigger, on_abort=cameras.discard)
+
+    def controller() -> SimulatedController:  # each power-up: a new boot identity, the fault plan counted afresh
+        return SimulatedController(light_count=args.cameras, timing=TimingModel(scale=args.timing_scale),
+                                   faults=fresh_plan(faults), on_trigger=cameras.on_trigger, on_abort=cameras.discard)
+
     if args.rtu:
-        server = rtu_server(controller, args.rtu, args.baudrate)
+        dome = SimulatedDome(controller, lambda c: rtu_server(c, args.rtu, args.baudrate))
         where = f"rtu://{args.rtu}?baudrate={args.baudrate}"
     else:
         host, port = _host_port(args.tcp)
-        server = tcp_server(controller, host, port)
+        dome = SimulatedDome(controller, lambda c: tcp_server(c, host, port))
         where = f"tcp://{host}:{port}"
     if args.truth:  # written now, after every trigger, and at exit: a killed simulator still has its truth
         Path(args.truth).mkdir(parents=True, exist_ok=True)
@@ -68,15 +78,44 @@ async def _sim(args) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    await server.serve_forever(background=True)  # returns once it listens: the line below means "ready"
-    print(f"simulated dome: {args.cameras} cameras, controller at {where}, frames to {args.spool}", flush=True)
+    await dome.power_on()  # returns once it listens: the line below means "ready"
+    control = None
+    if args.control:
+        control = ControlServer(dome)
+        await control.start(*_host_port(args.control))
+    print(f"simulated dome: {args.cameras} cameras, controller at {where}, frames to {args.spool}"
+          + (f", faults from {args.faults}" if args.faults else "")
+          + (f", control port {args.control}" if args.control else ""), flush=True)
     await stop.wait()
     if args.truth:
         cameras.write_truth()
-    await server.shutdown()
+    if control is not None:
+        await control.close()
+    await dome.power_off()
     if pool is not None:
         pool.close()
     return 0
+
+
+async def _sim_control(args) -> int:
+    message: dict = {"cmd": args.verb}
+    if args.verb in ("trip", "clear"):
+        if not args.interlock:
+            raise ValueError(f"sim-control {args.verb}: which interlock? door, temperature or capacitor")
+        message["interlock"] = args.interlock
+        if args.verb == "trip" and args.for_s is not None:
+            message["for_s"] = args.for_s
+    elif args.interlock:
+        raise ValueError(f"sim-control {args.verb} takes no interlock")
+    if args.verb == "power-cycle":
+        message["off_s"] = args.off
+    host, port = _host_port(args.control)
+    try:
+        reply = await control_request(host, port, message, timeout_s=10.0 + args.off)
+    except (OSError, TimeoutError) as error:
+        raise OSError(f"no simulator control port answers at {host}:{port} ({error})") from None
+    print(json.dumps(reply))
+    return 0 if reply.get("ok") else 1
 
 
 def _plan(args) -> plans.Plan:
@@ -188,7 +227,21 @@ def add_commands(sub) -> None:
                         "more starves them behind other work)")
     p.add_argument("--truth", help="directory to write the simulator's ground truth into (simulator-truth.json: "
                                    "at start, after every trigger, at exit; atomically)")
+    p.add_argument("--faults", metavar="FILE",
+                   help="a JSON fault plan to inject (docs/rig-protocol.md, section 12); checked before it starts")
+    p.add_argument("--control", metavar="HOST:PORT",
+                   help="listen here for `paintlab rig sim-control` (trip and clear interlocks, power-cycle)")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
+
+    p = rig.add_parser("sim-control", help="trip or clear a simulated interlock, power-cycle the simulated "
+                                           "controller, or show its state (through `rig sim --control`)")
+    p.add_argument("verb", choices=["status", "trip", "clear", "power-cycle"])
+    p.add_argument("interlock", nargs="?", help="door, temperature or capacitor (trip, clear)")
+    p.add_argument("--control", required=True, metavar="HOST:PORT", help="the simulator's --control address")
+    p.add_argument("--for", dest="for_s", type=float, metavar="S",
+                   help="trip: the interlock closes again by itself after S seconds (default: until clear)")
+    p.add_argument("--off", type=float, default=0.5, metavar="S", help="power-cycle: seconds off (default 0.5)")
+    p.set_defaults(run=lambda args: asyncio.run(_sim_control(args)))
 
     p = rig.add_parser("simulate-session", help="write a whole simulated session's captures (boards, series, "
                                                 "measurement) for processing, without Modbus")

@@ -40,7 +40,8 @@ class SimulatedDome:
         await server.serve_forever(background=True)
         self.controller, self.server = controller, server
         self.boots.append(controller.boot_id)
-        log.info("controller powered up: boot id %08x", controller.boot_id)
+        if len(self.boots) > 1:  # (the first power-up is the simulator's own "ready" line)
+            log.warning("controller powered up again: boot id %08x", controller.boot_id)
         return controller
 
     async def power_off(self) -> None:
