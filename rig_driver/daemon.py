@@ -17,6 +17,12 @@ Every line is validated at the boundary (:data:`Request`, pydantic, strict): a l
 not one well-formed command gets ``{"ok": false, "error": ...}`` and changes nothing, and
 the connection stays usable. Lines are at most :data:`MAX_LINE_BYTES`; a longer one is
 answered with an error and skipped to its end.
+
+A client that does not read what the daemon sends it is dropped (its connection aborted,
+and logged), never waited for: when more than :data:`SLOW_CLIENT_BYTES` of events wait for
+it, or when a reply cannot be handed to its connection within ``client_timeout_s``. Each
+client's socket send buffer is :data:`CLIENT_SNDBUF` bytes, so what a stuck client holds in
+the kernel is bounded too.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -49,6 +56,8 @@ from rig_driver.states import RigState
 
 log = logging.getLogger(__name__)
 SLOW_CLIENT_BYTES = 1 << 20  # a client this far behind on events is dropped, not waited for
+CLIENT_TIMEOUT_S = 10.0  # a reply that cannot be handed to the client's connection within this long: dropped
+CLIENT_SNDBUF = 1 << 16  # each client's socket send buffer (fixed: the kernel does not grow it for a stuck client)
 MAX_LINE_BYTES = 1 << 16  # a command line longer than this is refused (and skipped to its newline)
 COMMANDS = ("start", "pause", "resume", "abort", "status")
 PlanName = Literal[tuple(plans.PLANS)]
@@ -131,7 +140,8 @@ def _request_id(line: bytes) -> int | str | None:
 
 class RigDaemon:
     def __init__(self, controller: ControllerClient, cameras: CameraArray, captures: Path, *,
-                 options: EngineOptions | None = None, rig: dict | None = None):
+                 options: EngineOptions | None = None, rig: dict | None = None,
+                 client_timeout_s: float = CLIENT_TIMEOUT_S):
         self.controller = controller
         self.cameras = cameras
         self.captures = Path(captures)
@@ -141,21 +151,40 @@ class RigDaemon:
         self.run_task: asyncio.Task | None = None
         self.last_report: RunReport | None = None
         self.last_event: dict = {"event": "state", "state": RigState.idle}
+        self.client_timeout_s = client_timeout_s
+        self.dropped = 0  # clients dropped because they did not read
         self._clients: set[asyncio.StreamWriter] = set()
+
+    def _drop(self, writer: asyncio.StreamWriter, why: str) -> None:
+        """Hang up on a client that does not read: abort (a close would wait to flush to it for ever)."""
+        if writer.transport.is_closing() and writer not in self._clients:
+            return
+        self._clients.discard(writer)
+        self.dropped += 1
+        peer = writer.get_extra_info("peername")
+        log.warning("dropping client %s: it does not read %s", peer, why)
+        writer.transport.abort()
 
     def publish(self, event: dict) -> None:
         self.last_event = event if event.get("event") == "state" else self.last_event
         line = (json.dumps(event) + "\n").encode()
         for writer in list(self._clients):
             if writer.transport.get_write_buffer_size() > SLOW_CLIENT_BYTES:
-                log.warning("dropping a client that does not read its events")
-                self._clients.discard(writer)
-                writer.close()
+                self._drop(writer, f"its events ({SLOW_CLIENT_BYTES} bytes wait for it)")
                 continue
             try:
                 writer.write(line)
             except (ConnectionError, RuntimeError):
                 self._clients.discard(writer)
+
+    async def _send(self, writer: asyncio.StreamWriter, message: dict) -> None:
+        """A reply: written, then handed to the connection within ``client_timeout_s``, or the client is dropped."""
+        writer.write((json.dumps(message) + "\n").encode())
+        try:
+            await asyncio.wait_for(writer.drain(), self.client_timeout_s)
+        except TimeoutError:
+            self._drop(writer, f"its replies (none taken for {self.client_timeout_s:g} s)")
+            raise ConnectionAbortedError("client dropped") from None
 
     def start(self, *, plan_name: str, lights: list[int] | None, capture: str) -> Path:
         """Start (or resume) a validated request (:class:`StartRequest`)."""
@@ -211,6 +240,9 @@ class RigDaemon:
             return {"id": request.id, "ok": False, "error": str(error)}
 
     async def serve_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
         self._clients.add(writer)
         writer.write((json.dumps(self.last_event) + "\n").encode())
         skipping = False  # inside a line that was too long: its rest is dropped up to its newline
@@ -220,25 +252,21 @@ class RigDaemon:
                     line = await reader.readuntil(b"\n")
                 except asyncio.IncompleteReadError as end:
                     if end.partial.strip() and not skipping:
-                        writer.write((json.dumps(await self.reply(end.partial)) + "\n").encode())
-                        await writer.drain()
+                        await self._send(writer, await self.reply(end.partial))
                     return
                 except asyncio.LimitOverrunError as overrun:
                     await reader.readexactly(overrun.consumed)
                     if not skipping:
                         skipping = True
-                        writer.write((json.dumps({"id": None, "ok": False,
+                        await self._send(writer, {"id": None, "ok": False,
                                                   "error": f"line longer than {MAX_LINE_BYTES} bytes: skipped"})
-                                      + "\n").encode())
-                        await writer.drain()
                     continue
                 if skipping:
                     skipping = False  # the newline that ends the long line
                     continue
                 if not line.strip():
                     continue
-                writer.write((json.dumps(await self.reply(line)) + "\n").encode())
-                await writer.drain()
+                await self._send(writer, await self.reply(line))
         except (ConnectionError, asyncio.CancelledError):
             pass  # the client went away, or the daemon is stopping: either way this connection ends here
         finally:

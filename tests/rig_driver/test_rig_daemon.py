@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import socket
 
 from simdome import running_dome
 
@@ -154,3 +155,49 @@ def test_daemon_refuses_malformed_requests_with_a_reason_and_stays_usable(tmp_pa
     assert not captures.exists() or not any(captures.iterdir())  # nothing refused left a directory behind
     assert "Traceback" not in capfd.readouterr().err
     assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def test_a_client_that_never_reads_its_replies_is_dropped_and_the_others_are_served(tmp_path, caplog):
+    """It sends status requests and reads nothing: once its replies have nowhere to go for client_timeout_s,
+    the daemon aborts its connection (and says so), and a client that reads is answered all along."""
+    async def scenario():
+        async with running_dome(tmp_path, cameras=4) as dome:
+            daemon = RigDaemon(dome.client, dome.cameras, tmp_path / "captures", options=FAST, client_timeout_s=0.5)
+            server = await daemon.serve("127.0.0.1", 0)
+            port = server.sockets[0].getsockname()[1]
+            sock = socket.socket()
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect: a small window
+            sock.setblocking(False)
+            await asyncio.get_running_loop().sock_connect(sock, ("127.0.0.1", port))
+            deaf_reader, deaf_writer = await asyncio.open_connection(sock=sock)
+            deaf_writer.write(b'{"cmd": "status"}\n' * 40000)  # ~7 MB of replies asked for, none read
+            reader, writer = await asyncio.open_connection("127.0.0.1", port)
+            events = [json.loads(await reader.readline())]
+            started = asyncio.get_running_loop().time()
+            answered = []
+            while not daemon.dropped and asyncio.get_running_loop().time() - started < 30:
+                t0 = asyncio.get_running_loop().time()
+                await _send(writer, reader, {"id": len(answered), "cmd": "status"}, events)
+                answered.append(asyncio.get_running_loop().time() - t0)
+                await asyncio.sleep(0.05)
+            dropped_after = asyncio.get_running_loop().time() - started
+            # the deaf client finds its connection ended once it reads what was already on its way
+            received = 0
+            try:
+                while chunk := await asyncio.wait_for(deaf_reader.read(1 << 16), 10):
+                    received += len(chunk)
+                ended = "eof"
+            except ConnectionResetError:
+                ended = "reset"
+            still = await _send(writer, reader, {"id": "after", "cmd": "status"}, events)
+            deaf_writer.close()
+            writer.close()
+            server.close()
+            return daemon.dropped, dropped_after, answered, received, ended, still
+
+    dropped, dropped_after, answered, received, ended, still = asyncio.run(asyncio.wait_for(scenario(), 60))
+    assert dropped == 1 and dropped_after < 15, dropped_after
+    assert ended in ("eof", "reset") and received < 2 << 20  # bounded: far less than the 7 MB it asked for
+    assert answered and max(answered) < 1.0  # the reading client was served while the deaf one was stuck
+    assert still["ok"] and still["state"] == "idle"
+    assert any("does not read its replies" in r.getMessage() for r in caplog.records)
