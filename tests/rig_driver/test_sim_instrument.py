@@ -155,12 +155,14 @@ def test_the_fault_plan_applies_and_the_control_port_trips_clears_and_power_cycl
 
 
 @pytest.mark.timeout(120)
-def test_a_door_opened_through_the_control_port_suspends_a_capture_until_it_is_closed(tmp_path):
-    """The demo's scenario: `paintlab rig run` suspends while the door is open and goes on once it is closed."""
+def test_a_door_opened_and_a_power_cycle_through_the_control_port_suspend_a_capture_that_then_completes(tmp_path):
+    """The demo's scenario: `paintlab rig run` suspends while the door is open and goes on once it is closed;
+    a power cycle mid-capture is journaled, and the run re-arms and completes, every step from its own trigger."""
     port, control_port = free_port(), free_port()
     capture = tmp_path / "capture"
     sim = start_sim(tmp_path, port, control_port, "--timing-scale", "0.2")
     try:
+        first_boot = control(control_port, {"cmd": "status"})["boot_id"]
         run = subprocess.Popen(paintlab("rig", "run", "--controller", f"tcp://127.0.0.1:{port}", "--spool",
                                         str(tmp_path / "spool"), "--cameras", str(CAMERAS), "--capture", str(capture)),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -180,11 +182,19 @@ def test_a_door_opened_through_the_control_port_suspends_a_capture_until_it_is_c
         time.sleep(1.0)
         assert len(records("step")) == held and not records("resumed")  # nothing moves while the door is open
         control(control_port, {"cmd": "clear", "interlock": "door"})
+        while len(records("step")) < held + 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        second_boot = control(control_port, {"cmd": "power-cycle", "off_s": 0.3})["boot_id"]
         out, err = run.communicate(timeout=60)
         assert run.returncode == 0, err
-        assert "1 suspensions" in out
-        steps = records("step")
-        assert [r["step"]["index"] for r in steps] == list(range(4 * CAMERAS))
-        assert records("resumed")[0]["reason"] == "DOOR_OPEN"
+        assert "2 suspensions" in out and "0 retries" in out
     finally:
         stop_sim(sim)
+    steps = records("step")
+    assert [r["step"]["index"] for r in steps] == list(range(4 * CAMERAS))  # once each, in order
+    assert records("resumed")[0]["reason"] == "DOOR_OPEN"
+    assert [(r["previous"], r["boot_id"]) for r in records("controller-restarted")] == [(first_boot, second_boot)]
+    assert {r["controller"]["boot_id"] for r in steps} == {first_boot, second_boot}
+    for r in steps:  # every frame from its own trigger
+        trigger = (r["controller"]["boot_id"], r["controller"]["sequence"], r["step"]["light"])
+        assert all((f["boot_id"], f["sequence"], f["light"]) == trigger for f in r["frames"])
