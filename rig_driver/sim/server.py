@@ -197,6 +197,7 @@ class ModbusRtuServer(_Server):
 
     async def _listen(self) -> None:
         self._serial = serial.Serial(self.port_name, self.baudrate, bytesize=8, parity="N", stopbits=1, timeout=0)
+        self._serial.reset_input_buffer()  # a UART that powers up has heard nothing: what came while off is gone
         loop = asyncio.get_running_loop()
         loop.add_reader(self._serial.fileno(), self._readable)
         self._worker = loop.create_task(self._answer())

@@ -1,10 +1,13 @@
-"""A controller power-cycled mid-capture, over a real Modbus TCP socket (docs/rig-protocol.md, sections 3.5
-and 11.3): the host notices the new boot identity, journals it, re-verifies and re-arms; the spool is keyed
-by (boot id, sequence), and what earlier boots left in it is quarantined at run start and never matched."""
+"""A controller power-cycled mid-capture, over a real Modbus TCP socket and over RTU on a serial pty
+(docs/rig-protocol.md, sections 3.5 and 11.3): the host notices the new boot identity, journals it,
+re-verifies and re-arms; the spool is keyed by (boot id, sequence), and what earlier boots left in it
+is quarantined at run start and never matched."""
 
 from __future__ import annotations
 
 import asyncio
+
+import pytest
 
 from paintlab.net import free_port
 from rig_driver import plan as plans
@@ -17,7 +20,7 @@ from rig_driver.registers import FlashQuantity, State
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.dome import SimulatedDome
-from rig_driver.sim.server import tcp_server
+from rig_driver.sim.server import rtu_server, tcp_server
 
 CAMERAS = 6
 OPTIONS = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=0.05, suspend_poll_s=0.01,
@@ -28,7 +31,8 @@ OPTIONS = EngineOptions(frame_timeout_s=2.0, command_timeout_s=3.0, heartbeat_s=
 CUTS = {7: 0.05, 16: 1.0}
 
 
-def test_power_cycles_mid_capture_every_step_captured_once_from_its_own_trigger(tmp_path):
+@pytest.mark.parametrize("transport", ["tcp", "rtu"])
+def test_power_cycles_mid_capture_every_step_captured_once_from_its_own_trigger(tmp_path, request, transport):
     spool, capture = tmp_path / "spool", tmp_path / "capture"
     plan = plans.measurement(range(CAMERAS))
     virtual = VirtualCameraArray(cameras=CAMERAS, frame_size=(24, 18), spool=spool, texture_resolution=64)
@@ -42,12 +46,21 @@ def test_power_cycles_mid_capture_every_step_captured_once_from_its_own_trigger(
             cut.append(event)
             cycles.append(asyncio.ensure_future(dome.power_cycle(CUTS[len(triggers)])))
 
+    if transport == "tcp":
+        def server(controller):
+            return tcp_server(controller, "127.0.0.1", port)
+        url = f"tcp://127.0.0.1:{port}"
+    else:  # the controller's end of a pty pair, opened again at each power-up; the host keeps the other end
+        controller_end, host_end = request.getfixturevalue("pty_pair")
+
+        def server(controller):
+            return rtu_server(controller, controller_end, 115200)
+        url = f"rtu://{host_end}?baudrate=115200"
     dome = SimulatedDome(lambda: SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0.1),
-                                                     on_trigger=on_trigger, on_abort=virtual.discard),
-                         lambda controller: tcp_server(controller, "127.0.0.1", port))
+                                                     on_trigger=on_trigger, on_abort=virtual.discard), server)
 
     def client():
-        return ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=0.3))
+        return ControllerClient(ModbusLink.from_url(url, timeout_s=0.3))
 
     async def scenario():
         await dome.power_on()
