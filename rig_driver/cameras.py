@@ -96,6 +96,7 @@ class SpoolCameraArray:
     async def quarantine_stale(self) -> list[str]:
         """Move every entry of the spool into a new ``SPOOL/.quarantine/<UTC time>-<random>/`` (at run start, when
         no trigger of the run exists yet); returns the moved entries' new paths, relative to the spool."""
+        self.spool.mkdir(parents=True, exist_ok=True)
         stale = sorted(entry.name for entry in self.spool.iterdir() if entry.name != QUARANTINE)
         if not stale:
             return []

@@ -149,7 +149,11 @@ class ModbusLink:
                         f"{what}: read input registers 0+{INPUT_COUNT} on the new connection",
                         lambda client: client.read_input_registers(0, count=INPUT_COUNT, device_id=self.unit),
                         INPUT_COUNT)
-                    self.on_reconnect(list(greeting.registers))
+                    try:
+                        self.on_reconnect(list(greeting.registers))
+                    except LinkError:  # a greeting that does not decode: this connection is no good either
+                        self._drop_connection()
+                        raise
             return await self._request(what, request, registers)
 
     async def _request(self, what: str, request, registers: int | None):

@@ -13,7 +13,7 @@ from paintlab.net import free_port
 from rig_driver import plan as plans
 from rig_driver.cameras import QUARANTINE, SpoolCameraArray, spool_entry
 from rig_driver.capture import CaptureStore
-from rig_driver.controller import ControllerClient
+from rig_driver.controller import ControllerClient, ControllerRestarted
 from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import ModbusLink
 from rig_driver.registers import FlashQuantity, State
@@ -132,3 +132,43 @@ def test_power_cycles_mid_capture_every_step_captured_once_from_its_own_trigger(
         again = by_key[record["step"]]
         assert again["controller"]["boot_id"] == record["boot_id"]
         assert again["step"]["light"] == event.light
+
+
+def test_no_write_reaches_a_power_cycled_controller_before_the_host_accepts_its_boot(tmp_path):
+    """The link reads the input registers first on every connection it opens again (ModbusLink.on_reconnect):
+    neither a heartbeat nor an ARM written after a power cycle reaches the new controller, and status reads
+    raise ControllerRestarted until the host accepts the new boot identity; then the ARM goes through."""
+    port = free_port()
+    dome = SimulatedDome(lambda: SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0)),
+                         lambda controller: tcp_server(controller, "127.0.0.1", port))
+
+    async def scenario():
+        await dome.power_on()
+        host = ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=0.3))
+        first = await host.connect()
+        await host.heartbeat()
+        await dome.power_cycle(0.05)
+        await host.heartbeat()  # its connection is gone: it opens one, reads the boot id, and does not write
+        refusals = []
+        for attempt in ("arm", "status", "arm"):
+            try:
+                if attempt == "arm":
+                    await host.arm(light=1, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
+                else:
+                    await host.status()
+            except ControllerRestarted as error:
+                refusals.append((error.previous, error.status.boot_id))
+        untouched = dome.controller.command_writes, dome.controller.holding[:], dome.controller.state
+        host.accept_boot(dome.controller.boot_id)
+        await host.heartbeat()
+        await host.arm(light=1, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
+        armed = dome.controller.state
+        host.close()
+        await dome.power_off()
+        return first.boot_id, refusals, untouched, armed
+
+    first_boot, refusals, (writes, holding, state), armed = asyncio.run(asyncio.wait_for(scenario(), 30))
+    second_boot = dome.boots[1]
+    assert refusals == [(first_boot, second_boot)] * 3
+    assert writes == 0 and holding == [0] * 8 and state == State.IDLE  # nothing reached the new controller
+    assert armed == State.ARMED
