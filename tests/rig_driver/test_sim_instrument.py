@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from simdome import TcpMaster, exception, read_pdu, registers, wait_for_port, write_pdu
@@ -18,6 +19,8 @@ from paintlab.net import free_port
 from rig_driver.capture import CaptureStore
 from rig_driver.registers import Command, Fault, Input, Interlock, State, join_u32
 from rig_driver.sim.control import request as control_request
+from rig_driver.sim.controller import FaultPlan
+from rig_driver.sim.faultfile import FaultFileError, load_fault_file
 
 CAMERAS = 3
 INTERLOCKS = [("door", Interlock.DOOR_OPEN, Fault.DOOR_OPEN),
@@ -198,3 +201,32 @@ def test_a_door_opened_and_a_power_cycle_through_the_control_port_suspend_a_capt
     for r in steps:  # every frame from its own trigger
         trigger = (r["controller"]["boot_id"], r["controller"]["sequence"], r["step"]["light"])
         assert all((f["boot_id"], f["sequence"], f["light"]) == trigger for f in r["frames"])
+
+
+def test_the_fault_file_example_of_the_doc_loads_into_the_plan_it_describes(tmp_path):
+    doc = (Path(__file__).parents[2] / "docs" / "rig-protocol.md").read_text()
+    section = doc[doc.index("## 12. For test doubles"):]
+    example = section[section.index("```json") + len("```json"): section.index("```", section.index("```json") + 7)]
+    path = tmp_path / "faults.json"
+    path.write_text(example)
+    faults = load_fault_file(path)
+    plan = faults.plan()
+    assert plan == FaultPlan(busy_writes={3}, misfire_sequences={8}, interlock_after_fires={5: Interlock.DOOR_OPEN},
+                             interlock_clear_after_s=0.5, reply_delay_s=0.01, drop_replies={40})
+    assert faults.camera_faults() == {"missing": {(12, "c003")}, "truncated": {(14, "c000")}}
+    assert plan is not faults.plan()  # each power-up gets its own copy to count down
+    assert load_fault_file(_write(tmp_path, {})).plan() == FaultPlan()
+    for bad, message in (({"interlock_after_fires": {"0": "door"}}, "not a flash count"),
+                         ({"interlock_after_fires": {"1": "window"}}, "unknown interlock 'window'"),
+                         ({"misfire_sequences": [65536]}, "misfire_sequences.0"),
+                         ({"drop_replies": [True]}, "drop_replies.0"),
+                         ({"interlock_clear_after_s": -1}, "interlock_clear_after_s"),
+                         ([1], "a fault file is a JSON object")):
+        with pytest.raises(FaultFileError, match=message):
+            load_fault_file(_write(tmp_path, bad))
+
+
+def _write(tmp_path, data) -> Path:
+    path = tmp_path / "f.json"
+    path.write_text(json.dumps(data))
+    return path
