@@ -109,9 +109,12 @@ async def _sim_control(args) -> int:
         raise ValueError(f"sim-control {args.verb} takes no interlock")
     if args.verb == "power-cycle":
         message["off_s"] = args.off
+    if args.verb == "outage":
+        message["for_s"] = 2.0 if args.for_s is None else args.for_s
+        message["mode"] = args.mode
     host, port = _host_port(args.control)
     try:
-        reply = await control_request(host, port, message, timeout_s=10.0 + args.off)
+        reply = await control_request(host, port, message, timeout_s=10.0 + args.off + (args.for_s or 0.0))
     except (OSError, TimeoutError) as error:
         raise OSError(f"no simulator control port answers at {host}:{port} ({error})") from None
     print(json.dumps(reply))
@@ -230,16 +233,21 @@ def add_commands(sub) -> None:
     p.add_argument("--faults", metavar="FILE",
                    help="a JSON fault plan to inject (docs/rig-protocol.md, section 12); checked before it starts")
     p.add_argument("--control", metavar="HOST:PORT",
-                   help="listen here for `paintlab rig sim-control` (trip and clear interlocks, power-cycle)")
+                   help="listen here for `paintlab rig sim-control` (trip and clear interlocks, power-cycle, "
+                        "network outages)")
     p.set_defaults(run=lambda args: asyncio.run(_sim(args)))
 
     p = rig.add_parser("sim-control", help="trip or clear a simulated interlock, power-cycle the simulated "
-                                           "controller, or show its state (through `rig sim --control`)")
-    p.add_argument("verb", choices=["status", "trip", "clear", "power-cycle"])
+                                           "controller, cut its network for a while, or show its state "
+                                           "(through `rig sim --control`)")
+    p.add_argument("verb", choices=["status", "trip", "clear", "power-cycle", "outage"])
     p.add_argument("interlock", nargs="?", help="door, temperature or capacitor (trip, clear)")
     p.add_argument("--control", required=True, metavar="HOST:PORT", help="the simulator's --control address")
     p.add_argument("--for", dest="for_s", type=float, metavar="S",
-                   help="trip: the interlock closes again by itself after S seconds (default: until clear)")
+                   help="trip: the interlock closes again by itself after S seconds (default: until clear); "
+                        "outage: how long the controller cannot be reached (default 2)")
+    p.add_argument("--mode", choices=["refused", "silent"], default="refused",
+                   help="outage: connections refused (default), or requests never answered")
     p.add_argument("--off", type=float, default=0.5, metavar="S", help="power-cycle: seconds off (default 0.5)")
     p.set_defaults(run=lambda args: asyncio.run(_sim_control(args)))
 

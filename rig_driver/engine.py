@@ -114,6 +114,7 @@ class Engine:
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="capture-writer")
         self._pending: deque = deque()
         self._boot_id: int | None = None  # the controller's boot identity this run started with
+        self._reconnects = 0  # the link's reconnect count already journaled
 
     # ------------------------------------------------------------------ control
     def request_pause(self) -> None:
@@ -156,7 +157,7 @@ class Engine:
         heartbeat = None
         link_lost = False
         try:
-            status = await self.controller.connect()
+            status = await self._connect(report)
             self._check_boot(status, journaled=self._journaled_boot())
             await self.controller.heartbeat()  # before the first ARM: the watchdog may have run out
             heartbeat = asyncio.create_task(self._heartbeat())
@@ -193,6 +194,40 @@ class Engine:
             self._writer.shutdown(wait=False)
             self._set_state(report.status, message=report.message, done=report.steps_done, total=report.steps_total)
         return report
+
+    async def _connect(self, report: RunReport):
+        """Connect; a controller that cannot be reached yet is waited for (journaled) within the link window."""
+        lost_at = None
+        while True:
+            try:
+                status = await self.controller.connect()
+                break
+            except (LinkError, LinkLost) as error:
+                if lost_at is None:
+                    lost_at = time.monotonic()
+                    report.suspensions += 1
+                    self._set_state(RigState.suspended, reason=f"link lost: {error}")
+                    self.store.log("suspended", reason=f"link lost: {error}")
+                if self._abort:
+                    raise RunAborted("aborted while the controller could not be reached") from None
+                if time.monotonic() - lost_at > self.options.link_lost_timeout_s:
+                    raise LinkLost(f"the controller could not be reached for {self.options.link_lost_timeout_s:.0f} "
+                                   f"s ({error}); start the capture again once it answers") from None
+                await asyncio.sleep(max(self.options.suspend_poll_s, 0.1))
+        if lost_at is not None:
+            self.store.log("resumed", reason="link", boot_id=status.boot_id, found=_found(status),
+                           outage_s=round(time.monotonic() - lost_at, 3))
+        self._reconnects = self.controller.link.reconnects
+        return status
+
+    def _journal_reconnects(self, step: Step) -> None:
+        """Outages that the client's retries rode out (the link reopened, each new connection greeted and its
+        boot identity found unchanged) are journaled with the step they happened in."""
+        reconnects = self.controller.link.reconnects
+        if reconnects > self._reconnects:
+            self.store.log("reconnected", step=step.key, reconnects=reconnects - self._reconnects,
+                           boot_id=self._boot_id)
+        self._reconnects = reconnects
 
     def _journaled_boot(self) -> tuple[int | None, int]:
         """The last boot identity the journal holds, and the highest sequence number it holds."""
@@ -296,6 +331,9 @@ class Engine:
             except ControllerRestarted as restarted:  # power-cycled while suspended: a fresh controller
                 self._restarted(restarted)
                 continue
+            except LinkLost as lost:  # unreachable while suspended: wait for it (bounded), then poll on
+                await self._wait_for_link(report, lost, verify=False)
+                continue
             if not status.interlocks:  # every interlock closed: RESET can clear the fault
                 break
             if time.monotonic() > deadline:
@@ -307,10 +345,13 @@ class Engine:
         self._set_state(RigState.running)
 
     async def _wait_for_link(self, report: RunReport, error: LinkLost | ControllerRestarted,
-                             step: Step | None = None) -> None:
+                             step: Step | None = None, *, verify: bool = True) -> None:
         """The controller stopped answering, or answers as a new boot (power-cycled): wait (bounded) until it
         answers, journal a new boot identity, and bring it back to IDLE (abort a half-done trigger; wait out
-        an interlock or reset a fault). The step it was on is then repeated from a fresh ARM."""
+        an interlock or reset a fault). The step it was on is then repeated from a fresh ARM. ``verify=False``
+        (while suspended for an interlock, whose loop goes on checking the controller): only wait until it
+        answers, and journal what it found."""
+        lost_at = self.controller.link.last_reply_at  # its last answer: the outage began after it
         report.suspensions += 1
         restarted = isinstance(error, ControllerRestarted)
         reason = str(error) if restarted else f"link lost: {error}"
@@ -327,7 +368,10 @@ class Engine:
                                  "aborted while the controller restarted")
             try:
                 status = await self.controller.status()
+                found = status
                 log.info("the controller answers (state %s, boot id %08x)", status.state.name, status.boot_id)
+                if not verify:
+                    break
                 if status.state in (State.ARMED, State.FIRING, State.READING_OUT):
                     await self.controller.abort()
                 if status.state == State.FAULT or status.interlocks:
@@ -342,8 +386,13 @@ class Engine:
                     raise LinkLost(f"the controller did not answer for {timeout_s:.0f} s ({again}); the capture "
                                    f"can be resumed from its journal once it answers") from None
             await asyncio.sleep(self.options.suspend_poll_s)
-        self.store.log("resumed", reason="controller restarted" if restarted else "link")
-        self._set_state(RigState.running)
+        # What the host verified: the boot identity it talks to now (the same one unless power-cycled, which
+        # is journaled as controller-restarted), and what it found when the controller answered again.
+        self.store.log("resumed", reason="controller restarted" if restarted else "link", boot_id=self._boot_id,
+                       found=_found(found), outage_s=round(time.monotonic() - lost_at, 3))
+        self._reconnects = self.controller.link.reconnects
+        if verify:
+            self._set_state(RigState.running)
 
     async def _run_step(self, step: Step, report: RunReport) -> None:
         attempt = 0
@@ -376,6 +425,7 @@ class Engine:
                     self._last_hash[camera] = frame.metadata["pixel_sha256"]
                 ordered = [frames[c] for c in self.cameras.camera_ids]
                 report.overhead_s.append(time.monotonic() - t0 - hardware_s)
+                self._journal_reconnects(step)
                 await self._commit(step, ordered, controller, attempt, report)
                 return
             report.problems.append(problem)
@@ -425,3 +475,8 @@ class Engine:
                                   for f in frames.values()):
             raise StepProblem(f"dark frames: no camera has more than {MISFIRE_FRACTION:.1%} of its pixels above "
                               f"{MISFIRE_DN} DN; the flash misfired")
+
+
+def _found(status) -> dict:
+    """What the host found when the controller answered again (journaled with ``resumed``)."""
+    return {"state": status.state.name, "fault": status.fault.name, "interlocks": status.to_json()["interlocks"]}

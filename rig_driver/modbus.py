@@ -27,6 +27,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import struct
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from urllib.parse import parse_qs, urlparse
@@ -96,6 +97,7 @@ class ModbusLink:
         self.timeout_s = timeout_s
         self.unit = unit
         self.reconnects = 0  # fresh connections opened after a fault
+        self.last_reply_at = time.monotonic()  # when the controller last answered (a refusal is an answer too)
         # Called with the input registers read first on every connection a request opens (after a fault), before
         # that request; what it raises is raised for the request, which is then not sent.
         self.on_reconnect: Callable[[list[int]], None] | None = None
@@ -174,6 +176,7 @@ class ModbusLink:
         if response is None:
             self._drop_connection()
             raise LinkError(f"{what}: empty reply from {self.describe()}")
+        self.last_reply_at = time.monotonic()
         if response.isError():
             code = getattr(response, "exception_code", 0)
             raise Rejected(int(code))

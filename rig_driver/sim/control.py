@@ -7,6 +7,7 @@ line, one reply per request (docs/rig-protocol.md, section 12.1):
     -> {"cmd": "trip", "interlock": "door", "for_s": 2}   ... and closes again 2 s later
     -> {"cmd": "clear", "interlock": "door"}         the door closes (the FAULT stays until RESET)
     -> {"cmd": "power-cycle", "off_s": 1.0}          power off, 1 s later a new boot
+    -> {"cmd": "outage", "for_s": 2.5, "mode": "refused"}   unreachable for 2.5 s, the same boot after
     -> {"cmd": "status"}
     <- {"ok": true, "state": "FAULT", "fault": "DOOR_OPEN", "interlocks": ["DOOR_OPEN"], "boot_id": ..., ...}
     <- {"ok": false, "error": "unknown interlock 'window'; valid: door, temperature, capacitor"}
@@ -23,12 +24,12 @@ import logging
 import math
 
 from rig_driver.registers import Interlock
-from rig_driver.sim.dome import SimulatedDome
+from rig_driver.sim.dome import OUTAGES, SimulatedDome
 from rig_driver.sim.faultfile import interlock_named
 
 log = logging.getLogger(__name__)
 MAX_LINE_BYTES = 4096
-COMMANDS = ("status", "trip", "clear", "power-cycle")
+COMMANDS = ("status", "trip", "clear", "power-cycle", "outage")
 
 
 class ControlError(ValueError):
@@ -56,7 +57,8 @@ class ControlServer:
                   "interlocks": [i.name for i in Interlock if i and i in controller.interlocks],
                   "boot_id": controller.boot_id, "boots": len(self.dome.boots),
                   "accepted_sequence": controller.accepted_sequence,
-                  "completed_sequence": controller.completed_sequence, "flash_count": controller.flash_count}
+                  "completed_sequence": controller.completed_sequence, "flash_count": controller.flash_count,
+                  "outage": self.dome.outage_mode}
         status["trips"] = [{"time": t, "interlock": i.name, "first_out": first} for t, i, first in controller.trips]
         return status
 
@@ -64,13 +66,21 @@ class ControlServer:
         cmd = request.get("cmd")
         if cmd not in COMMANDS:
             raise ControlError(f"unknown command {cmd!r}; valid: {', '.join(COMMANDS)}")
-        unknown = set(request) - {"cmd", "interlock", "for_s", "off_s"}
+        unknown = set(request) - {"cmd", "interlock", "for_s", "off_s", "mode"}
         if unknown:
             raise ControlError(f"unknown field(s) {', '.join(sorted(unknown))}")
         if cmd == "power-cycle":
             await self.dome.power_cycle(_seconds(request, "off_s", 0.5))
             return self.state()
         if cmd == "status":
+            return self.state()
+        if cmd == "outage":  # the network fails, the controller keeps running; the reply comes once it is over
+            mode = request.get("mode", "refused")
+            if mode not in OUTAGES:
+                raise ControlError(f"outage: mode {mode!r}; valid: {', '.join(OUTAGES)}")
+            if self.dome.controller is None:
+                raise ControlError("the controller is powered off")
+            await self.dome.outage(_seconds(request, "for_s", 2.0), mode)
             return self.state()
         if not isinstance(request.get("interlock"), str):
             raise ControlError(f"{cmd}: which interlock? valid: door, temperature, capacitor")

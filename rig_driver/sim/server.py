@@ -52,6 +52,7 @@ class ModbusDevice:
     def __init__(self, controller: SimulatedController, unit: int = UNIT_ID):
         self.controller = controller
         self.unit = unit
+        self.silent = False  # an outage (SimulatedDome.outage): requests are heard by nobody, answered by nobody
 
     async def respond(self, pdu: bytes) -> bytes | None:
         """The reply PDU to a request PDU addressed to this unit; None: no reply (a dropped-reply fault)."""
@@ -146,6 +147,8 @@ class ModbusTcpServer(_Server):
                     log.warning("modbus tcp: protocol id %d, length %d: closing the connection", protocol, length)
                     return
                 pdu = await reader.readexactly(length - 1)
+                if self.device.silent:
+                    continue  # an outage: the request never arrives
                 if unit != self.device.unit:
                     reply = exception_pdu(pdu[0], GATEWAY_TARGET_FAILED)
                 else:
@@ -251,6 +254,8 @@ class ModbusRtuServer(_Server):
         while True:
             frame = await self._queue.get()
             unit, pdu = frame[0], frame[1:-2]
+            if self.device.silent:
+                continue  # an outage: the request never arrives
             if unit != self.device.unit:
                 continue  # another station's request, or a broadcast: never answered, never executed
             reply = await self.device.respond(pdu)

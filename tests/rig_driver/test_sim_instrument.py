@@ -142,7 +142,35 @@ def test_the_fault_plan_applies_and_the_control_port_trips_clears_and_power_cycl
         result = sim_control(control_port, "trip", "window")
         assert result.returncode == 1 and "unknown interlock 'window'" in json.loads(result.stdout)["error"]
         assert control(control_port, {"cmd": "explode"}) == {
-            "ok": False, "error": "unknown command 'explode'; valid: status, trip, clear, power-cycle"}
+            "ok": False, "error": "unknown command 'explode'; valid: status, trip, clear, power-cycle, outage"}
+        assert control(control_port, {"cmd": "outage", "mode": "cable"}) == {
+            "ok": False, "error": "outage: mode 'cable'; valid: refused, silent"}
+
+        # An outage: the controller keeps running (the same boot, what it holds) but cannot be reached
+        held = inputs()
+        for mode in ("refused", "silent"):
+            verb = subprocess.Popen(paintlab("rig", "sim-control", "outage", "--for", "2", "--mode", mode,
+                                             "--control", f"127.0.0.1:{control_port}"),
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            deadline = time.monotonic() + 20
+            while control(control_port, {"cmd": "status"})["outage"] != mode:
+                assert time.monotonic() < deadline and verb.poll() is None
+                time.sleep(0.02)
+            if mode == "refused":
+                with pytest.raises(AssertionError, match="closed the connection"):  # dropped; a new one is refused
+                    master.request(read_pdu(4, 0, 16))
+                with pytest.raises(ConnectionRefusedError):
+                    TcpMaster(port)
+            else:  # connections stay open, requests go unanswered
+                with pytest.raises(TimeoutError):
+                    master.request(read_pdu(4, 0, 16))
+            out, err = verb.communicate(timeout=10)
+            assert verb.returncode == 0, err
+            reply = json.loads(out)
+            assert reply["ok"] and reply["boot_id"] == first_boot and reply["boots"] == 1
+            master.close()
+            master = TcpMaster(port)
+            assert boot_id() == first_boot and inputs()[Input.ACCEPTED_SEQUENCE] == held[Input.ACCEPTED_SEQUENCE]
 
         # A power cycle: the connection drops, a new boot identity, the fault plan counted afresh
         master.close()
@@ -160,7 +188,8 @@ def test_the_fault_plan_applies_and_the_control_port_trips_clears_and_power_cycl
 @pytest.mark.timeout(120)
 def test_a_door_opened_and_a_power_cycle_through_the_control_port_suspend_a_capture_that_then_completes(tmp_path):
     """The demo's scenario: `paintlab rig run` suspends while the door is open and goes on once it is closed;
-    a power cycle mid-capture is journaled, and the run re-arms and completes, every step from its own trigger."""
+    a 2.5 s network outage is waited for and the run goes on by itself; a power cycle mid-capture is journaled,
+    and the run re-arms and completes, every step from its own trigger."""
     port, control_port = free_port(), free_port()
     capture = tmp_path / "capture"
     sim = start_sim(tmp_path, port, control_port, "--timing-scale", "0.2")
@@ -187,15 +216,27 @@ def test_a_door_opened_and_a_power_cycle_through_the_control_port_suspend_a_capt
         control(control_port, {"cmd": "clear", "interlock": "door"})
         while len(records("step")) < held + 2 and time.monotonic() < deadline:
             time.sleep(0.02)
+        assert control(control_port, {"cmd": "outage", "for_s": 2.5})["boot_id"] == first_boot
+        while not records("resumed")[1:] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        back = len(records("step"))
+        while len(records("step")) < back + 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
         second_boot = control(control_port, {"cmd": "power-cycle", "off_s": 0.3})["boot_id"]
         out, err = run.communicate(timeout=60)
         assert run.returncode == 0, err
-        assert "2 suspensions" in out and "0 retries" in out
+        assert "3 suspensions" in out and "0 retries" in out
     finally:
         stop_sim(sim)
     steps = records("step")
     assert [r["step"]["index"] for r in steps] == list(range(4 * CAMERAS))  # once each, in order
-    assert records("resumed")[0]["reason"] == "DOOR_OPEN"
+    # (the power cut is a lost link first, or a new boot at once, depending on when the host next asks)
+    assert [r["reason"] for r in records("resumed")][:2] == ["DOOR_OPEN", "link"]
+    assert records("resumed")[2]["reason"] in ("link", "controller restarted")
+    assert records("resumed")[2]["boot_id"] == second_boot
+    outage = records("resumed")[1]  # the network cut: the same boot (found IDLE or ARMED), gone on by itself
+    assert outage["boot_id"] == first_boot and outage["found"]["interlocks"] == [] and outage["outage_s"] > 2.0
+    assert "unsafe" not in [r["type"] for r in CaptureStore(capture).records()]
     assert [(r["previous"], r["boot_id"]) for r in records("controller-restarted")] == [(first_boot, second_boot)]
     assert {r["controller"]["boot_id"] for r in steps} == {first_boot, second_boot}
     for r in steps:  # every frame from its own trigger
