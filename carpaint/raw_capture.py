@@ -75,6 +75,9 @@ class RawCapture:
         self.steps_planned = len(planned)
         steps: dict[int, RawStep] = {}
         for record in records[1:]:
+            if record.get("type") == "frame-damaged":  # its file no longer matched: the step was captured again
+                steps.pop(record.get("index"), None)
+                continue
             if record.get("type") != "step":
                 continue
             step = record["step"]

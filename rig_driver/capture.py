@@ -8,10 +8,13 @@
                                (frames/<step-key>.npz, arrays named by camera, when sizes differ);
                                written atomically, fsync'd
 
-A step is complete when its ``step`` record is in the journal. A step's frames are
-written before the record, to a temporary name that is fsync'd and renamed, so after a
-crash a step is either complete (every frame present, checksums recorded) or redone
-from scratch under the same file name: no frame is lost, duplicated or mislabelled.
+A step is complete when its ``step`` record is in the journal (and no ``frame-damaged``
+record after it). A step's frames are written before the record, to a temporary name
+that is fsync'd and renamed, so after a crash a step is either complete (every frame
+present, checksums recorded) or redone from scratch under the same file name: no frame
+is lost, duplicated or mislabelled. A frame file damaged on disk afterwards is caught
+by :meth:`CaptureStore.verify` (the engine runs it on resume and before the manifest)
+and its step captured again.
 The simulated dome's ground truth (poses, intrinsics, response curves, flash energies,
 paint) is written by ``paintlab rig sim --truth DIR`` when the simulator stops.
 
@@ -56,6 +59,14 @@ def _fsync_append(path: Path, record: dict) -> None:
         f.write(line)
         f.flush()
         os.fsync(f.fileno())
+
+
+def _file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -110,8 +121,37 @@ class CaptureStore:
         _fsync_append(self.journal_path, header)
         return header
 
-    def completed_steps(self) -> dict[int, dict]:
-        return {r["step"]["index"]: r for r in self.records() if r.get("type") == "step"}
+    def completed_steps(self, records: list[dict] | None = None) -> dict[int, dict]:
+        """The step record of every complete step, by index: the last one journaled for it, unless a
+        ``frame-damaged`` record came after it (its frame file no longer matched the checksum)."""
+        done: dict[int, dict] = {}
+        for record in self.records() if records is None else records:
+            if record.get("type") == "step":
+                done[record["step"]["index"]] = record
+            elif record.get("type") == "frame-damaged":
+                done.pop(record["index"], None)
+        return done
+
+    def verify(self) -> list[dict]:
+        """Check every complete step's frame file against its journaled checksum; the damaged ones, as
+        ``frame-damaged`` fields: ``step`` (key), ``index``, ``file``, ``sha256`` (journaled), ``found``
+        (the file's, or None when it is missing). Journal them with :meth:`mark_damaged`."""
+        damaged = []
+        for index, record in sorted(self.completed_steps().items()):
+            path = self.root / record["file"]
+            try:
+                found = _file_sha256(path)
+            except FileNotFoundError:
+                found = None
+            if found != record["sha256"]:
+                damaged.append({"step": record["step"]["key"], "index": index, "file": record["file"],
+                                "sha256": record["sha256"], "found": found})
+        return damaged
+
+    def mark_damaged(self, damaged: list[dict], *, when: str) -> None:
+        """Journal damaged frame files (:meth:`verify`): those steps are no longer complete."""
+        for fields in damaged:
+            self.log("frame-damaged", when=when, **fields)
 
     def log(self, kind: str, **fields) -> None:
         _fsync_append(self.journal_path, {"type": kind, "time": time.time(), **fields})
@@ -153,7 +193,7 @@ class CaptureStore:
         if not records:
             raise ValueError(f"{self.root}: no journal, nothing to describe")
         header = records[0]
-        steps = [r for r in records if r.get("type") == "step"]
+        steps = list(self.completed_steps(records).values())  # a damaged or superseded record is not a step
         manifest = {
             "format": FORMAT, "version": VERSION, "status": status,
             "plan": header["plan"]["name"], "cameras": header["cameras"], "rig": header["rig"],

@@ -24,6 +24,10 @@ new identity is journaled, the controller re-verified (disarmed, no fault) and t
 repeated from a fresh ARM; nothing the earlier boot did (a sequence number, a spool
 entry) is trusted. At run start the camera array's stale spool entries are quarantined.
 
+Every committed frame file is checked against the journal's checksum on start (a resume)
+and before the manifest: a damaged one is journaled (``frame-damaged``) and its step
+captured again; damaged again, the run fails naming the file (docs/capture-format.md).
+
 Frames are written by one writer thread while the next step is captured (at most
 ``MAX_PENDING_WRITES`` steps in flight, so memory stays bounded): a step counts as done,
 and its progress event goes out, when its journal record is durable.
@@ -115,6 +119,7 @@ class Engine:
         self._pending: deque = deque()
         self._boot_id: int | None = None  # the controller's boot identity this run started with
         self._reconnects = 0  # the link's reconnect count already journaled
+        self._verified = False  # every committed frame file was checked against the journal at the end
 
     # ------------------------------------------------------------------ control
     def request_pause(self) -> None:
@@ -149,6 +154,7 @@ class Engine:
     async def run(self) -> RunReport:
         started = time.monotonic()
         self.store.begin(self.plan, cameras=list(self.cameras.camera_ids), rig=self.rig)
+        await self._verify_frames("start")  # a committed frame damaged on disk since: its step is captured again
         done = self.store.completed_steps()
         report = RunReport(RigState.failed, len(self.plan.steps), len(done), 0, 0, 0)
         if done:
@@ -170,6 +176,7 @@ class Engine:
                 await self._checkpoint()
                 await self._run_step(step, report)
             await self._drain()
+            await self._recapture_damaged(report)
             report.status, report.message = RigState.complete, f"{report.steps_total} steps complete"
         except RunAborted as error:
             report.status, report.message = RigState.aborted, str(error)
@@ -186,6 +193,8 @@ class Engine:
                 await self._make_safe()
             try:
                 await self._drain()
+                if not self._verified:  # (a run that did not complete) the manifest lists no damaged step
+                    report.steps_done -= len(await self._verify_frames("end"))
             except OSError as error:  # the frames of the last steps could not be written
                 report.status, report.message = RigState.failed, str(error)
             report.seconds = time.monotonic() - started
@@ -194,6 +203,39 @@ class Engine:
             self._writer.shutdown(wait=False)
             self._set_state(report.status, message=report.message, done=report.steps_done, total=report.steps_total)
         return report
+
+    async def _verify_frames(self, when: str) -> list[dict]:
+        """Check every committed frame file against its journaled checksum (in the writer thread: the event
+        loop keeps the heartbeat going); journal the damaged ones (``frame-damaged``): no longer complete."""
+        damaged = await asyncio.get_running_loop().run_in_executor(self._writer, self.store.verify)
+        if damaged:
+            self.store.mark_damaged(damaged, when=when)
+            for fields in damaged:
+                problem = (f"{fields['file']}: " + ("missing" if fields["found"] is None else
+                                                    "does not match its journaled checksum")
+                           + f"; step {fields['step']} is captured again")
+                log.error("%s", problem)
+                self.emit({"event": "fault", "step": fields["index"], "key": fields["step"], "problem": problem})
+        return damaged
+
+    async def _recapture_damaged(self, report: RunReport) -> None:
+        """Before the manifest: every committed frame file is checked; a damaged one's step is captured again,
+        once. A file damaged again after that stops the run with its name."""
+        for check in (1, 2):
+            damaged = await self._verify_frames("end")
+            if not damaged:
+                self._verified = True
+                return
+            report.steps_done -= len(damaged)
+            if check == 2:
+                raise OSError(f"frame file(s) damaged again after they were captured again: "
+                              f"{', '.join(d['file'] for d in damaged)}")
+            indices = {d["index"] for d in damaged}
+            for step in self.plan.steps:
+                if step.index in indices:
+                    await self._checkpoint()
+                    await self._run_step(step, report)
+            await self._drain()
 
     async def _connect(self, report: RunReport):
         """Connect; a controller that cannot be reached yet is waited for (journaled) within the link window."""

@@ -288,3 +288,38 @@ def test_a_power_cycled_controller_does_not_get_sequence_numbers_again(tmp_path)
     quarantined = [r["entries"] for r in records if r["type"] == "spool-quarantined"]
     assert quarantined and quarantined[0][0].endswith(spool_entry(first_boot, stale))  # moved aside at run start
     assert (tmp_path / "spool" / quarantined[0][0] / "complete.json").exists()
+
+
+def test_a_frame_file_damaged_again_after_it_was_captured_again_stops_the_run_with_its_name(tmp_path):
+    """A disk that damages one step's file whenever it is written: the check before the manifest catches it,
+    the step is captured again once, the file is damaged again, and the run fails naming the file; the
+    manifest does not list that step."""
+    plan = plans.measurement(range(CAMERAS), loops=[(FlashQuantity.FQ0, 50)])
+    bad = plan.steps[2]
+
+    class FailingDisk(CaptureStore):
+        def write_step(self, step, frames, **kwargs):
+            record = super().write_step(step, frames, **kwargs)
+            if step.index == bad.index:  # after the commit: the bytes on disk change
+                path = self.root / record["file"]
+                data = bytearray(path.read_bytes())
+                data[-1] ^= 1
+                path.write_bytes(bytes(data))
+            return record
+
+    async def scenario():
+        async with running_dome(tmp_path) as dome:
+            report = await Engine(dome.client, dome.cameras, FailingDisk(tmp_path / "cap"), plan, options=FAST).run()
+            return report, await dome.client.status()
+
+    report, final = run(scenario())
+    assert report.status == "failed" and f"frames/{bad.key}.npy" in report.message
+    assert final.state == State.IDLE  # made safe
+    store = CaptureStore(tmp_path / "cap")
+    damaged = [r for r in store.records() if r["type"] == "frame-damaged"]
+    assert [(r["when"], r["step"]) for r in damaged] == [("end", bad.key), ("end", bad.key)]
+    assert sorted(store.completed_steps()) == [s.index for s in plan.steps if s is not bad]
+    manifest = json.loads((tmp_path / "cap" / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and manifest["steps_completed"] == len(plan.steps) - 1
+    assert bad.key not in [s["key"] for s in manifest["steps"]]
+    assert report.steps_done == len(plan.steps) - 1
