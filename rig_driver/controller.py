@@ -11,7 +11,9 @@ never retries.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import logging
+import socket
 import time
 from dataclasses import dataclass
 
@@ -31,6 +33,7 @@ from rig_driver.registers import (
 log = logging.getLogger(__name__)
 
 BUSY = 6
+DEVICE_FAILURE = 4  # "not allowed now": a state that forbids it, or another master holding control
 
 
 class ControllerError(Exception):
@@ -40,6 +43,16 @@ class ControllerError(Exception):
 class LinkLost(ControllerError):
     """The controller did not answer (or answered garbage) through every retry: the link, not
     the controller's state, is at fault. The engine suspends the run until it answers again."""
+
+
+class NotInControl(ControllerError):
+    """Another master holds control of the controller (its CLAIM): this host's writes are refused."""
+
+
+def host_master_id() -> int:
+    """This host's master id for CLAIM (1..65535): the same for every run on this machine, so that a run started
+    again after a crash takes over its own claim at once (docs/rig-protocol.md, section 2.4)."""
+    return int.from_bytes(hashlib.sha256(socket.gethostname().encode()).digest()[:2], "big") or 1
 
 
 class ControllerRestarted(ControllerError):
@@ -62,13 +75,16 @@ class RetryPolicy:
 
 
 class ControllerClient:
-    def __init__(self, link: ModbusLink, *, retry: RetryPolicy = RetryPolicy(), first_sequence: int = 1):
+    def __init__(self, link: ModbusLink, *, retry: RetryPolicy = RetryPolicy(), first_sequence: int = 1,
+                 master_id: int | None = None):
         self.link = link
+        self.master_id = master_id or host_master_id()  # written to CLAIM at connect and on every reconnect
         self.retry = retry
         self.sequence = first_sequence - 1
         self._watchdog = 0
         self.boot_id: int | None = None  # the boot identity this host accepted (read at connect)
         self.seen_boot_id: int | None = None  # the one the controller reported last
+        self._reclaim = False  # claim control again before the next write (a new boot was accepted)
         link.on_reconnect = self._greet  # every connection opened again reads the boot identity first
 
     def _greet(self, registers: list[int]) -> None:
@@ -85,8 +101,10 @@ class ControllerClient:
             raise ControllerRestarted(self.boot_id, status)
 
     def accept_boot(self, boot_id: int) -> None:
-        """Talk to the controller of this boot from now on (the host has journaled it, and re-verifies its state)."""
+        """Talk to the controller of this boot from now on (the host has journaled it, and re-verifies its state);
+        the next write claims control of it first (a power-cycled controller holds no claim)."""
         self.boot_id = boot_id
+        self._reclaim = self.link.claim is not None or self._reclaim
 
     async def connect(self) -> Status:
         """Connect and read the status: the controller's boot identity is accepted as it is now."""
@@ -101,7 +119,36 @@ class ControllerClient:
         self.sequence = max(self.sequence, status.accepted_sequence)
         # Only a changed WATCHDOG value feeds the watchdog: carry on from the value the controller holds.
         self._watchdog = status.watchdog_echo
+        await self.claim()
         return status
+
+    async def claim(self) -> None:
+        """Claim control (CLAIM = this host's master id): refused while another master holds it."""
+        self.link.claim = None
+        try:
+            await self.link.write(Holding.CLAIM, [self.master_id])
+        except Rejected as error:
+            holder = await self.link.read_holding(Holding.CLAIM, 1)
+            raise NotInControl(f"another master ({holder[0]}) holds control of the controller at "
+                               f"{self.link.describe()}; this host is master {self.master_id} ({error}). One "
+                               f"master at a time: stop the other one, or wait until its claim lapses "
+                               f"(docs/rig-protocol.md, section 2.4)") from None
+        self.link.claim = self.master_id  # presented again on every new connection
+
+    async def _claim_holder(self) -> int | None:
+        """CLAIM as the controller reads it now (None if that read fails)."""
+        try:
+            return (await self.link.read_holding(Holding.CLAIM, 1))[0]
+        except (LinkError, Rejected):
+            return None
+
+    async def release(self) -> None:
+        """Give control up (CLAIM = 0)."""
+        self.link.claim = None
+        try:
+            await self.link.write(Holding.CLAIM, [0])
+        except (LinkError, Rejected) as error:
+            log.warning("releasing the claim failed: %s", error)
 
     def close(self) -> None:
         self.link.close()
@@ -123,11 +170,17 @@ class ControllerClient:
             await asyncio.sleep(self.retry.busy_backoff_s)
         raise LinkLost(f"controller not answering: {last}")
 
+    async def _claim_if_needed(self) -> None:
+        if self._reclaim and (self.boot_id is None or self.seen_boot_id == self.boot_id):
+            await self.claim()
+            self._reclaim = False
+
     async def heartbeat(self) -> None:
         self._watchdog = (self._watchdog + 1) & 0xFFFF
         try:
+            await self._claim_if_needed()
             await self.link.write(Holding.WATCHDOG, [self._watchdog])
-        except (LinkError, Rejected, ControllerRestarted) as error:  # a restart is raised again by the next status
+        except (LinkError, Rejected, ControllerRestarted, NotInControl) as error:  # a restart: raised by next status
             log.warning("heartbeat failed: %s", error)
 
     async def command(self, command: Command, **fields) -> int:
@@ -139,6 +192,7 @@ class ControllerClient:
             if self.boot_id is not None and self.seen_boot_id != self.boot_id:
                 await self.status()  # raises ControllerRestarted while the new boot identity is not accepted
             try:
+                await self._claim_if_needed()
                 await self.link.write(Holding.COMMAND, registers)
                 return request.sequence
             except LinkError as error:  # a timeout, or a reply lost on the way: did the write arrive?
@@ -153,6 +207,10 @@ class ControllerClient:
                 if error.code == BUSY and attempt < self.retry.attempts:
                     await asyncio.sleep(self.retry.busy_backoff_s * attempt)
                     continue
+                holder = await self._claim_holder() if error.code == DEVICE_FAILURE else None
+                if holder not in (None, 0, self.master_id):
+                    raise NotInControl(f"{command.name} #{request.sequence} refused: another master holds control "
+                                       f"of the controller ({holder}; this host is master {self.master_id})") from None
                 status = await self.status()
                 raise ControllerError(f"{command.name} #{request.sequence} refused: {error} "
                                       f"(state {status.state.name}, fault {status.fault.name}, "

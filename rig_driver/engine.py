@@ -49,7 +49,7 @@ import numpy as np
 
 from rig_driver.cameras import CameraArray
 from rig_driver.capture import CaptureStore, Frame
-from rig_driver.controller import ControllerClient, ControllerError, ControllerRestarted, LinkLost
+from rig_driver.controller import ControllerClient, ControllerError, ControllerRestarted, LinkLost, NotInControl
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, State
@@ -354,6 +354,8 @@ class Engine:
             except ControllerRestarted as restarted:  # ABORT is safe for any boot: journal it, then send it
                 self._restarted(restarted)
                 await self.controller.abort()
+        except NotInControl as error:  # another master holds control: it is that master's rig to make safe
+            log.error("could not send ABORT: %s", error)
         except ControllerError as error:
             log.error("could not make the rig safe: %s", error)
             self.store.log("unsafe", message=str(error))

@@ -17,7 +17,11 @@ new connection first, and may refuse the connection by raising. The controller c
 uses it to check the controller's boot identity (docs/rig-protocol.md, section 3.5)
 before any write reaches a controller that may have been power-cycled meanwhile. A read
 of all the input registers is not greeted: its reply is the same registers, which the
-client checks itself.
+client checks itself. Then, when ``claim`` is set (the master id that holds control,
+docs/rig-protocol.md section 2.4), it is written to CLAIM on the new connection, so that
+the controller takes this connection's writes as the holder's; a refusal (another master
+holds control now) is logged, and the request goes on (a read is open to every master; a
+write is then refused by the controller).
 
 URLs: ``tcp://host:port`` and ``rtu:///dev/ttyUSB0?baudrate=115200&parity=N&stopbits=1``.
 """
@@ -35,7 +39,7 @@ from urllib.parse import parse_qs, urlparse
 from pymodbus import FramerType, ModbusException
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 
-from rig_driver.registers import INPUT_COUNT, UNIT_ID
+from rig_driver.registers import INPUT_COUNT, UNIT_ID, Holding
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +105,7 @@ class ModbusLink:
         # Called with the input registers read first on every connection a request opens (after a fault), before
         # that request; what it raises is raised for the request, which is then not sent.
         self.on_reconnect: Callable[[list[int]], None] | None = None
+        self.claim: int | None = None  # presented on every connection opened again (CLAIM)
         self._lock = asyncio.Lock()
         self._client = self._new_client()
 
@@ -156,7 +161,18 @@ class ModbusLink:
                     except LinkError:  # a greeting that does not decode: this connection is no good either
                         self._drop_connection()
                         raise
+                if self.claim:
+                    await self._present_claim(what)
             return await self._request(what, request, registers)
+
+    async def _present_claim(self, what: str) -> None:
+        try:
+            await self._request(f"{what}: write CLAIM on the new connection",
+                                lambda client: client.write_register(Holding.CLAIM, self.claim, device_id=self.unit),
+                                None)
+        except Rejected as error:
+            log.warning("the controller refused this host's claim (master %d) on a new connection: %s", self.claim,
+                        error)
 
     async def _request(self, what: str, request, registers: int | None):
         try:

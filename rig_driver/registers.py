@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 
 UNIT_ID = 1
-PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100); BOOT_ID
+PROTOCOL_VERSION = 2  # 2: INTERLOCKS are trips only (recharging is CHARGE_PERCENT < 100); BOOT_ID; CLAIM
 
 
 class Command(IntEnum):
@@ -74,9 +74,11 @@ class Holding(IntEnum):
     EXPOSURE_US_HI = 5
     EXPOSURE_US_LO = 6
     WATCHDOG = 7
+    CLAIM = 8  # the master that holds control: its id (1..65535), 0 while nobody does (docs/rig-protocol.md 2.4)
 
 
-HOLDING_COUNT = 8
+HOLDING_COUNT = 9
+CLAIM_TIMEOUT_S = 10.0  # a claim lapses when its master has written nothing for this long
 
 
 class Input(IntEnum):

@@ -16,6 +16,7 @@ from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
 from rig_driver.registers import (
+    CLAIM_TIMEOUT_S,
     HOLDING_COUNT,
     INPUT_COUNT,
     ISO_VALUES,
@@ -123,6 +124,11 @@ class SimulatedController:
         self._armed: dict | None = None
         self._triggered = 0  # the sequence of the last trigger that reached the cameras
         self._accepted_block: list[int] | None = None  # registers 0..6 of the last accepted command
+        self.claim_timeout_s = CLAIM_TIMEOUT_S
+        self._claim = 0  # the master id that holds control (CLAIM), 0: nobody
+        self._claim_at = 0.0  # monotonic time of its master's last accepted write
+        self._claimants: set[object] = set()  # the connections its master presented the claim on
+        self.refused_unclaimed = 0  # writes refused because another master holds control
 
     # ------------------------------------------------------------------ registers
     def input_registers(self) -> list[int]:
@@ -145,8 +151,35 @@ class SimulatedController:
         regs[Input.BOOT_ID_HI], regs[Input.BOOT_ID_LO] = split_u32(self.boot_id)
         return regs
 
-    def write_holding(self, address: int, values: list[int]) -> int | None:
-        """Apply a host write; returns a Modbus exception code, or None when accepted.
+    def claim(self) -> int:
+        """CLAIM as it reads now: the holder's id, or 0 when nobody holds it (or its claim lapsed)."""
+        if self._claim and time.monotonic() - self._claim_at > self.claim_timeout_s:
+            log.warning("claim of master %d lapsed (nothing written for %.0f s)", self._claim, self.claim_timeout_s)
+            self._claim, self._claimants = 0, set()
+            self.holding[Holding.CLAIM] = 0
+        return self._claim
+
+    def _write_claim(self, value: int, client: object) -> int | None:
+        held = self.claim()
+        if value == 0:  # release: only by the holder
+            if held and client not in self._claimants:
+                return DEVICE_FAILURE
+            self._claim, self._claimants = 0, set()
+        elif held and value != held:
+            return DEVICE_FAILURE  # another master holds control
+        else:
+            if value != held:
+                log.info("master %d claims control", value)
+                self._claimants = set()
+            self._claim = value
+            self._claimants.add(client)
+            self._claim_at = time.monotonic()
+        self.holding[Holding.CLAIM] = self._claim
+        return None
+
+    def write_holding(self, address: int, values: list[int], client: object = None) -> int | None:
+        """Apply a host write; returns a Modbus exception code, or None when accepted. ``client``: the
+        connection it came on (one master may use several in turn; over RTU there is one line).
 
         The holding registers always show what the controller holds: COMMAND and SEQUENCE of the
         last accepted command, the parameters of the last accepted ARM (what is armed, while ARMED),
@@ -156,6 +189,16 @@ class SimulatedController:
         if address < 0 or end > HOLDING_COUNT:
             return ILLEGAL_ADDRESS
         written = dict(zip(range(address, end), values, strict=True))
+        if Holding.CLAIM in written:
+            if len(written) != 1:
+                return ILLEGAL_ADDRESS  # CLAIM is written alone
+            return self._write_claim(written[Holding.CLAIM], client)
+        held = self.claim()
+        if held and client not in self._claimants:
+            self.refused_unclaimed += 1
+            return DEVICE_FAILURE  # another master holds control: nothing is stored, the watchdog is not fed
+        if held:
+            self._claim_at = time.monotonic()
         self._check_watchdog()  # on every write too: a command that arrives after expiry meets the FAULT
         if Holding.WATCHDOG in written:
             value = written[Holding.WATCHDOG]

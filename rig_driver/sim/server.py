@@ -54,7 +54,7 @@ class ModbusDevice:
         self.unit = unit
         self.silent = False  # an outage (SimulatedDome.outage): requests are heard by nobody, answered by nobody
 
-    async def respond(self, pdu: bytes) -> bytes | None:
+    async def respond(self, pdu: bytes, client: object = None) -> bytes | None:
         """The reply PDU to a request PDU addressed to this unit; None: no reply (a dropped-reply fault)."""
         function_code = pdu[0]
         if function_code not in FUNCTION_CODES:
@@ -77,6 +77,8 @@ class ModbusDevice:
             size = HOLDING_COUNT if function_code == READ_HOLDING else INPUT_COUNT
             if address + count > size:
                 return exception_pdu(function_code, ILLEGAL_ADDRESS)
+            if function_code == READ_HOLDING:
+                controller.claim()  # a lapsed claim reads 0
             registers = controller.holding if function_code == READ_HOLDING else controller.input_registers()
             values = registers[address: address + count]
             return bytes([function_code, 2 * count]) + struct.pack(f">{count}H", *values)
@@ -84,7 +86,7 @@ class ModbusDevice:
             if len(body) != 4:
                 return exception_pdu(function_code, ILLEGAL_VALUE)
             address, value = struct.unpack(">HH", body)
-            code = controller.write_holding(address, [value])
+            code = controller.write_holding(address, [value], client)
             return pdu if code is None else exception_pdu(function_code, code)
         # WRITE_MULTIPLE
         if len(body) < 5:
@@ -93,7 +95,7 @@ class ModbusDevice:
         if not 1 <= count <= MAX_WRITE or byte_count != 2 * count or len(body) != 5 + byte_count:
             return exception_pdu(function_code, ILLEGAL_VALUE)
         values = list(struct.unpack(f">{count}H", body[5:]))
-        code = controller.write_holding(address, values)
+        code = controller.write_holding(address, values, client)
         return pdu[:5] if code is None else exception_pdu(function_code, code)
 
 
@@ -152,7 +154,7 @@ class ModbusTcpServer(_Server):
                 if unit != self.device.unit:
                     reply = exception_pdu(pdu[0], GATEWAY_TARGET_FAILED)
                 else:
-                    reply = await self.device.respond(pdu)
+                    reply = await self.device.respond(pdu, writer)  # the connection: which master's claim
                 if reply is not None:
                     writer.write(struct.pack(">HHHB", transaction, 0, len(reply) + 1, unit) + reply)
                     await writer.drain()
@@ -258,7 +260,7 @@ class ModbusRtuServer(_Server):
                 continue  # an outage: the request never arrives
             if unit != self.device.unit:
                 continue  # another station's request, or a broadcast: never answered, never executed
-            reply = await self.device.respond(pdu)
+            reply = await self.device.respond(pdu, "rtu")  # one line, one master
             if reply is not None:
                 adu = bytes([unit]) + reply
                 self._serial.write(adu + crc16(adu))

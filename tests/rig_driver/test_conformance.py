@@ -173,7 +173,7 @@ def test_holding_registers_show_what_is_armed(master, controller):
     holding = read_pdu(3, 0, HOLDING_COUNT)
     assert master.request(write_pdu(Holding.WATCHDOG, [9])) == bytes([16, 0, 7, 0, 1])
     assert master.request(write_pdu(0, arm(1, 3))) == bytes([16, 0, 0, 0, 7])
-    armed = [*arm(1, 3), 9]
+    armed = [*arm(1, 3), 9, 0]  # CLAIM 0: no master claimed control
     assert registers(master.request(holding)) == armed
     assert master.request(write_pdu(0, arm(1, 3))) == bytes([16, 0, 0, 0, 7])  # a retransmission: acknowledged
     assert master.request(write_pdu(0, arm(1, 2))) == exception(16, ILLEGAL_VALUE)  # another block, used number
@@ -185,14 +185,14 @@ def test_holding_registers_show_what_is_armed(master, controller):
 
     fire = [int(Command.FIRE), 2, 0, 0, 50, 0, 5000]
     assert master.request(write_pdu(0, fire)) == bytes([16, 0, 0, 0, 7])
-    assert registers(master.request(holding)) == [int(Command.FIRE), 2, *arm(1, 3)[2:], 9]  # the fired parameters
+    assert registers(master.request(holding)) == [int(Command.FIRE), 2, *arm(1, 3)[2:], 9, 0]  # the fired parameters
 
     assert master.request(write_pdu(0, arm(3, 1))) == bytes([16, 0, 0, 0, 7])
     assert controller.state == State.ARMED
     abort = [int(Command.ABORT), 3, 0, 0, 50, 0, 5000]  # ABORT under the number just used: it still acts
     assert master.request(write_pdu(0, abort)) == bytes([16, 0, 0, 0, 7])
     assert controller.state == State.IDLE
-    assert registers(master.request(holding)) == [int(Command.ABORT), 3, *arm(3, 1)[2:], 9]
+    assert registers(master.request(holding)) == [int(Command.ABORT), 3, *arm(3, 1)[2:], 9, 0]
 
 
 def test_light_count_is_the_domes_camera_count(master, controller):

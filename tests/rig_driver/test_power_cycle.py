@@ -16,7 +16,7 @@ from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerClient, ControllerRestarted
 from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import ModbusLink
-from rig_driver.registers import FlashQuantity, State
+from rig_driver.registers import HOLDING_COUNT, FlashQuantity, Holding, State
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.dome import SimulatedDome
@@ -162,13 +162,15 @@ def test_no_write_reaches_a_power_cycled_controller_before_the_host_accepts_its_
         host.accept_boot(dome.controller.boot_id)
         await host.heartbeat()
         await host.arm(light=1, flash_quantity=FlashQuantity.FQ0, iso=50, exposure_us=5000)
-        armed = dome.controller.state
+        armed, claim = dome.controller.state, dome.controller.holding[Holding.CLAIM]
         host.close()
         await dome.power_off()
-        return first.boot_id, refusals, untouched, armed
+        return first.boot_id, refusals, untouched, armed, claim, host.master_id
 
-    first_boot, refusals, (writes, holding, state), armed = asyncio.run(asyncio.wait_for(scenario(), 30))
+    first_boot, refusals, (writes, holding, state), armed, claim, master = asyncio.run(
+        asyncio.wait_for(scenario(), 30))
     second_boot = dome.boots[1]
     assert refusals == [(first_boot, second_boot)] * 3
-    assert writes == 0 and holding == [0] * 8 and state == State.IDLE  # nothing reached the new controller
+    assert writes == 0 and holding == [0] * HOLDING_COUNT and state == State.IDLE  # nothing reached it (no CLAIM)
     assert armed == State.ARMED
+    assert claim == master  # once it accepted the new boot, the host claimed control of it before writing

@@ -54,7 +54,7 @@ needs_mbpoll = pytest.mark.skipif(
 
 # ---------------------------------------------------------------------------------------- our client vs modbus-tk
 INPUT_VALUES = [0, 0, 7, 6, 0, 100, 315, 0, 42, 5, 1, LIGHT_COUNT, PROTOCOL_VERSION, 0xBEEF, 0x1234, 0x5678]
-HOLDING_VALUES = [0, 6, 4, 1, 400, 1, 0x86A0, 0xFFFF]  # exposure 100000 us; the top value of a register
+HOLDING_VALUES = [0, 6, 4, 1, 400, 1, 0x86A0, 0xFFFF, 0x1234]  # exposure 100000 us; a register's top; CLAIM
 
 
 def add_modbus_tk_slave(server):
@@ -90,7 +90,7 @@ async def exercise_our_client(url: str, slave) -> None:
         assert list(slave.get_values("holding", 0, 7)) == [1, 7, 150, 2, 50, 0x4C, 0x4B40]
         await link.write(Holding.WATCHDOG, [0xFFFF])  # a one-register block write (FC16, count 1)
         assert list(slave.get_values("holding", Holding.WATCHDOG, 1)) == [0xFFFF]
-        assert await link.read_holding(0, HOLDING_COUNT) == [1, 7, 150, 2, 50, 0x4C, 0x4B40, 0xFFFF]
+        assert await link.read_holding(0, HOLDING_COUNT) == [1, 7, 150, 2, 50, 0x4C, 0x4B40, 0xFFFF, 0x1234]
 
         with pytest.raises(Rejected) as refused:
             await link.read_input(0, INPUT_COUNT + 1)
@@ -99,9 +99,9 @@ async def exercise_our_client(url: str, slave) -> None:
             await link.read_holding(HOLDING_COUNT - 2, 4)
         assert refused.value.code == ILLEGAL_ADDRESS
         with pytest.raises(Rejected) as refused:
-            await link.write(Holding.WATCHDOG, [1, 2])
+            await link.write(Holding.CLAIM, [1, 2])  # past the last register
         assert refused.value.code == ILLEGAL_ADDRESS
-        assert list(slave.get_values("holding", Holding.WATCHDOG, 1)) == [0xFFFF]  # the refused write did nothing
+        assert list(slave.get_values("holding", Holding.WATCHDOG, 2)) == [0xFFFF, 0x1234]  # refused: unchanged
 
         assert await link.read_input(Input.STATE, 3) == INPUT_VALUES[:3]  # the link still works after refusals
     finally:
@@ -173,7 +173,7 @@ def exercise_simulator(target: list[str], controller: SimulatedController) -> No
     inputs = read_registers(target, 3, INPUT_COUNT)
     assert inputs[Input.STATE] == State.ARMED
     assert inputs[Input.ACCEPTED_SEQUENCE] == 1
-    assert read_registers(target, 4, HOLDING_COUNT) == [*arm, 7]
+    assert read_registers(target, 4, HOLDING_COUNT) == [*arm, 7, 0]  # CLAIM 0: nobody claimed control
     assert controller.state == State.ARMED
 
     illegal = [int(Command.ARM), 2, 5, int(FlashQuantity.FQ2), 100, 0, 5000]  # ISO 100 is not a camera setting
@@ -182,7 +182,7 @@ def exercise_simulator(target: list[str], controller: SimulatedController) -> No
     assert "illegal data value" in done.stderr.lower(), done.stderr
     inputs = read_registers(target, 3, INPUT_COUNT)
     assert inputs[Input.STATE] == State.ARMED and inputs[Input.ACCEPTED_SEQUENCE] == 1
-    assert read_registers(target, 4, HOLDING_COUNT) == [*arm, 7]  # the refused write changed nothing
+    assert read_registers(target, 4, HOLDING_COUNT) == [*arm, 7, 0]  # the refused write changed nothing
 
     done = mbpoll(target, "-t", "3", "-r", "1", "-c", str(INPUT_COUNT + 1))
     assert done.returncode != 0 and "illegal data address" in done.stderr.lower(), done.stderr
