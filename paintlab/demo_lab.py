@@ -306,11 +306,22 @@ def failure_report(measurement_id: int, m: dict, data: Path, base: str) -> str:
             + f"  log: {log}\n  next: {next_step}")
 
 
+def _paintlab_program() -> str:
+    """This installation's paintlab, as a shell word."""
+    program = Path(sys.executable).parent / "paintlab"
+    return shlex.quote(str(program)) if program.is_file() else f"{shlex.quote(sys.executable)} -m paintlab"
+
+
+def sim_control_command(control_port: int, *args: str) -> str:
+    """The shell command that drives the demo's simulated dome through its control port (docs/rig-protocol.md
+    section 12.1): trip and clear interlocks, power-cycle it, cut its network."""
+    return f"{_paintlab_program()} rig sim-control {' '.join(args)} --control 127.0.0.1:{control_port}"
+
+
 def apikey_command(data: Path, database_url: str) -> str:
     """The shell command that creates an API key in the demo's database (while the demo runs or after),
     run by this installation's paintlab."""
-    program = Path(sys.executable).parent / "paintlab"
-    paintlab = shlex.quote(str(program)) if program.is_file() else f"{shlex.quote(sys.executable)} -m paintlab"
+    paintlab = _paintlab_program()
     return (f"PAINTLAB_DATA_DIR={shlex.quote(str(data))} PAINTLAB_DATABASE_URL={shlex.quote(database_url)} "
             f"{paintlab} apikey create --name {shlex.quote(os.environ.get('USER') or 'me')} --role technician")
 
@@ -331,13 +342,13 @@ def run_demo(options: DemoOptions, say=print) -> int:
 
     children = Children()
     logs = data / "logs"
-    modbus_port, rig_port = free_port(), free_port()
+    modbus_port, rig_port, control_port = free_port(), free_port(), free_port()
     try:
         sim = children.start("simulated dome", [
             "rig", "sim", "--tcp", f"127.0.0.1:{modbus_port}", "--spool", str(data / "spool"),
             "--cameras", str(options.cameras), "--frame", options.frame, "--seed", str(SEED),
-            "--timing-scale", str(options.timing_scale), "--render-workers", str(options.render_workers)], env=env,
-            log=logs / "dome-sim.log")
+            "--timing-scale", str(options.timing_scale), "--render-workers", str(options.render_workers),
+            "--control", f"127.0.0.1:{control_port}"], env=env, log=logs / "dome-sim.log")
         wait_for_port("127.0.0.1", modbus_port, timeout_s=60, process=sim, name="the simulated dome",
                       log=logs / "dome-sim.log")
         daemon = children.start("rig daemon", [
@@ -356,6 +367,9 @@ def run_demo(options: DemoOptions, say=print) -> int:
             f"{password!r}")
         say(f"  data and logs in {data}; API under /api/v1, docs at /docs; Ctrl-C stops")
         say(f"  an API key for scripts (this demo's database): {apikey_command(data, database_url)}")
+        say(f"  the simulated dome's control port is 127.0.0.1:{control_port}: open its door (the dashboard shows the "
+            f"interlock, a capture suspends) with: {sim_control_command(control_port, 'trip', 'door')}  (then "
+            f"'clear door'; also power-cycle, outage --for 2.5: docs/rig-protocol.md section 12.1)")
         driver.start()
         serve(app, host=options.host, port=options.port)  # until Ctrl-C or SIGTERM, then a graceful shutdown
         driver.stop.set()

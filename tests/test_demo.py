@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import re
 import signal
@@ -60,6 +61,11 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
         url, user, password = login.groups()
         assert url == f"http://127.0.0.1:{port}/"
         command = read_until(demo, r"an API key for scripts \(this demo's database\): (.+)$", 10, seen).group(1)
+        control = read_until(demo, r"the simulated dome's control port is 127\.0\.0\.1:(\d+): open its door .* "
+                                   r"with: (.+ rig sim-control trip door --control 127\.0\.0\.1:(\d+))  \(then", 10,
+                             seen)
+        assert control.group(1) == control.group(3)
+        trip_door = control.group(2)
         read_until(demo, r"calibration: 40 cameras placed, response curves for 40 cameras", 300, seen)
         children = children_of(demo.pid)
         assert len(children) >= 4  # the simulated dome, the rig daemon, the workers, the scheduler
@@ -81,6 +87,13 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
                 time.sleep(0.5)
             assert [r.status_code for r in forced] == [200, 200], [r.text for r in forced]
             assert client.get(f"/api/v1/rigs/{rig['id']}/status").json()["state"] == "idle"
+            env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
+            tripped = subprocess.run(trip_door, shell=True, capture_output=True, text=True, timeout=60, env=env)
+            assert tripped.returncode == 0, tripped.stderr  # the banner's command, as printed: the door opens
+            assert json.loads(tripped.stdout)["interlocks"] == ["DOOR_OPEN"]  # (a capture would suspend now)
+            cleared = subprocess.run(trip_door.replace(" trip door ", " clear door "), shell=True, capture_output=True,
+                                     text=True, timeout=60, env=env)
+            assert cleared.returncode == 0 and json.loads(cleared.stdout)["interlocks"] == [], cleared.stderr
             assert client.get("/").status_code == 200  # the dashboard
         env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
         made = subprocess.run(command, shell=True, capture_output=True, text=True, timeout=60, env=env, cwd=tmp_path)
