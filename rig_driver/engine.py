@@ -377,6 +377,7 @@ class Engine:
                 continue
             except LinkLost as lost:  # unreachable while suspended: wait for it (bounded), then poll on
                 await self._wait_for_link(report, lost, verify=False)
+                self._set_state(RigState.suspended, reason=reason)  # still held by what suspended it
                 continue
             if not status.interlocks:  # every interlock closed: RESET can clear the fault
                 break
