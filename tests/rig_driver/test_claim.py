@@ -120,3 +120,46 @@ def test_one_master_holds_control_and_another_is_refused_until_its_claim_lapses(
     assert seen["other_armed"] == State.ARMED
     assert seen["released"] == 0 and seen["after_release"] == write_pdu(Holding.WATCHDOG, [77])[:5]
     assert time.monotonic() - started < 30
+
+
+def test_a_run_goes_on_undisturbed_while_another_master_keeps_writing(tmp_path):
+    """While the host's run holds control, a second master fires ARM, FIRE, ABORT and heartbeats at the controller
+    every 20 ms over its own connection: every one is refused with 4, and the run completes, every step once at its
+    first attempt. (Without the claim its ABORTs cancel the run's triggers: the run does not complete in 45 s.)"""
+    port = free_port()
+    spool = tmp_path / "spool"
+    virtual = VirtualCameraArray(cameras=CAMERAS, frame_size=(12, 9), spool=spool, texture_resolution=32)
+    controller = SimulatedController(light_count=CAMERAS, timing=TimingModel(scale=0.05), on_trigger=virtual.on_trigger,
+                                     on_abort=virtual.discard)
+    plan = plans.measurement(range(CAMERAS))
+
+    async def scenario():
+        server = tcp_server(controller, "127.0.0.1", port)
+        await server.serve_forever(background=True)
+        host = ControllerClient(ModbusLink.from_url(f"tcp://127.0.0.1:{port}", timeout_s=0.3), master_id=HOST)
+        engine = Engine(host, SpoolCameraArray(spool, virtual.camera_ids), CaptureStore(tmp_path / "capture"), plan,
+                        options=EngineOptions(frame_timeout_s=2.0, heartbeat_s=0.05, suspend_poll_s=0.01))
+        run = asyncio.ensure_future(engine.run())
+        while controller.holding[Holding.CLAIM] != HOST:
+            await asyncio.sleep(0.005)
+        raw = await asyncio.to_thread(TcpMaster, port)
+        replies, sequence = [], 60000
+        while not run.done():
+            sequence += 1
+            for pdu in (write_pdu(0, block(Command.ARM, sequence, light=1)),
+                        write_pdu(0, block(Command.FIRE, sequence)), write_pdu(0, block(Command.ABORT, sequence)),
+                        write_pdu(Holding.WATCHDOG, [sequence])):
+                replies.append(await asyncio.to_thread(raw.request, pdu))
+            await asyncio.sleep(0.02)
+        raw.close()
+        host.close()
+        await server.shutdown()
+        return run.result(), replies
+
+    report, replies = asyncio.run(asyncio.wait_for(scenario(), 45))
+    assert report.status == "complete", report.message
+    assert report.retries == 0 and report.steps_this_run == len(plan.steps)
+    assert len(replies) >= 40 and set(replies) == {exception(16, 4)}
+    steps = [r for r in CaptureStore(tmp_path / "capture").records() if r["type"] == "step"]
+    assert [r["step"]["index"] for r in steps] == [s.index for s in plan.steps]
+    assert all(r["attempts"] == 1 for r in steps)
