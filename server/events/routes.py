@@ -1,9 +1,10 @@
 """``GET /api/v1/events``: the Server-Sent Events stream of one or more channels, with replay.
 
 Each event is ``id:`` (the event's row id), ``event:`` (its type) and ``data:`` (its JSON
-object, with ``channel`` added). A client that reconnects with ``Last-Event-ID`` (the
-header browsers send on reconnecting, or ``?last_event_id=`` on a first connect) first
-gets every later event of its channels, then the live ones. A comment line is sent after
+object, with ``channel`` and ``at`` added: its channel, and when it was published, ISO 8601
+in UTC, so a replayed log line shows its own time). A client that reconnects with
+``Last-Event-ID`` (the header browsers send on reconnecting, or ``?last_event_id=`` on a
+first connect) first gets every later event of its channels, then the live ones. A comment line is sent after
 ``keepalive_s`` of silence, so proxies keep the connection open.
 
 The router has its own lifespan: it puts the :class:`server.events.hub.EventHub` on
@@ -66,7 +67,8 @@ def _last_event_id(header: str | None, query: int | None) -> int | None:
 
 
 def _sse(record: EventRecord) -> ServerSentEvent:
-    return ServerSentEvent(id=str(record.id), event=record.type, data={"channel": record.channel, **record.data})
+    data = {"channel": record.channel, "at": record.created_at.isoformat(), **record.data}
+    return ServerSentEvent(id=str(record.id), event=record.type, data=data)
 
 
 def _channels(channels: Annotated[str, Query(min_length=1, max_length=1400, examples=["rig:1,jobs"],

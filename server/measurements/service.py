@@ -109,6 +109,9 @@ def start_request(measurement: Measurement) -> dict[str, JsonValue]:
     return request
 
 
+PAST_PARTICIPLES = {"pause": "paused", "resume": "resumed", "abort": "aborted"}  # "can be aborted", not "abortd"
+
+
 def _rig_runs_a_capture(rig: Rig, *, timeout_s: float) -> bool:
     reply = rig_client.command(rig.daemon_host, rig.daemon_port, {"cmd": "status"}, timeout_s=timeout_s)
     return reply.get("state") in (RigState.running, RigState.paused, RigState.suspended)
@@ -125,7 +128,7 @@ def control(session: Session, *, measurement: Measurement, command: str, timeout
     allowed = CONTROL_STATES[command]
     if measurement.state not in allowed:
         raise ApiError(409, f"measurement {measurement.id} is {measurement.state}; only a measurement that is "
-                            f"{' or '.join(allowed)} can be {'paused' if command == 'pause' else command + 'd'}")
+                            f"{' or '.join(allowed)} can be {PAST_PARTICIPLES[command]}")
     rig = session.get(Rig, measurement.rig_id) if measurement.rig_id is not None else None
     if rig is None:
         raise ApiError(409, f"measurement {measurement.id} has no rig any more")

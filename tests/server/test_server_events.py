@@ -146,6 +146,11 @@ def _wait(predicate, timeout_s: float = 5.0) -> None:
         time.sleep(0.02)
 
 
+def _without_time(data: dict) -> dict:
+    """An event's data less its ``at`` (the publish time, checked by its own test)."""
+    return {k: v for k, v in data.items() if k != "at"}
+
+
 # ------------------------------------------------------------------ replay and live delivery
 
 
@@ -158,13 +163,28 @@ def test_replay_from_last_event_id_header_then_live(live):
     replay = reader.events(4)
     assert [int(e.id) for e in replay] == [ids[2], ids[3], ids[4], job]
     assert [e.data.get("step") for e in replay[:3]] == [2, 3, 4]
-    assert replay[3].event == "job" and replay[3].data == {"channel": "jobs", "job_id": 7, "state": "running"}
+    assert replay[3].event == "job" and _without_time(replay[3].data) == {"channel": "jobs", "job_id": 7,
+                                                                         "state": "running"}
     assert replay[0].event == "state" and replay[0].data["channel"] == "rig:1"
     live.publish("rig:2", "state", step=100)
     new = live.publish("rig:1", "progress", fraction=0.5)
     event = reader.next()
-    assert (int(event.id), event.event, event.data) == (new, "progress", {"channel": "rig:1", "fraction": 0.5})
+    assert (int(event.id), event.event, _without_time(event.data)) == (new, "progress", {"channel": "rig:1",
+                                                                                         "fraction": 0.5})
     reader.assert_quiet()
+
+
+def test_each_event_carries_the_time_it_was_published(live):
+    before = dt.datetime.now(dt.UTC)
+    replayed = live.publish("rig:3", "state", step=1)
+    reader = live.open("rig:3", params={"last_event_id": replayed - 1})
+    live_one = live.publish("rig:3", "state", step=2)
+    events = [reader.next(), reader.next()]
+    after = dt.datetime.now(dt.UTC)
+    assert [int(e.id) for e in events] == [replayed, live_one]
+    for event in events:  # a replayed event keeps its own time, not the time it was sent again
+        at = dt.datetime.fromisoformat(event.data["at"])
+        assert at.utcoffset() == dt.timedelta(0) and before - dt.timedelta(seconds=1) <= at <= after
 
 
 def test_replay_from_query_parameter_for_a_first_connect(live):

@@ -123,6 +123,8 @@ def test_pause_resume_and_abort_are_relayed_to_the_rig(monitored_api, rig_daemon
     aborted = wait_for(api, mid, lambda m: m["state"] == "aborted")
     assert aborted["finished_at"] and "abort" in aborted["error"] and 0 < aborted["progress"] < 1
     assert api.client.post(f"/api/v1/measurements/{mid}/pause", headers=tech).status_code == 409
+    again = api.client.post(f"/api/v1/measurements/{mid}/abort", headers=tech)  # the refusal reads as English
+    assert again.status_code == 409 and again.json()["error"]["message"].endswith("can be aborted"), again.text
     assert aborted["manifest"]["status"] == "aborted"  # the steps captured before the abort are kept
     states = [e.get("state") for e in events(engine, f"measurement:{mid}") if e.get("event") == "state"]
     assert states.index("paused") < states.index("aborted")
