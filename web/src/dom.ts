@@ -41,6 +41,33 @@ export function fmtDate(iso: string | null | undefined): string {
   return Number.isNaN(d.getTime()) ? iso : d.toLocaleString();
 }
 
+/** A time of day (the date too when it is not today), for log lines. */
+export function fmtTime(iso: string | null | undefined): string {
+  if (!iso) return "";
+  const d = new Date(iso);
+  if (Number.isNaN(d.getTime())) return iso;
+  return d.toDateString() === new Date().toDateString() ? d.toLocaleTimeString() : d.toLocaleString();
+}
+
+/** Bytes in binary units with three significant figures: 512 B, 21.7 MiB, 1.25 GiB. */
+export function fmtBytes(bytes: unknown): string {
+  if (typeof bytes !== "number" || !Number.isFinite(bytes) || bytes < 0) return "-";
+  const units = ["B", "KiB", "MiB", "GiB", "TiB"];
+  let value = bytes;
+  let unit = 0;
+  while (value >= 1024 && unit < units.length - 1) {
+    value /= 1024;
+    unit += 1;
+  }
+  return unit === 0 ? `${value} B` : `${value >= 100 ? value.toFixed(0) : value.toPrecision(3)} ${units[unit]}`;
+}
+
+/** A server's message with its `code` spans as <code> (backticks are Markdown, not text to show). */
+export function rich(text: string): HTMLSpanElement {
+  const parts = text.split(/`([^`]+)`/);
+  return h("span", {}, ...parts.map((part, i) => (i % 2 ? h("code", {}, part) : part.replaceAll("`", ""))));
+}
+
 export function fmtNumber(value: unknown, digits = 3): string {
   return typeof value === "number" && Number.isFinite(value) ? value.toPrecision(digits) : "-";
 }
@@ -58,5 +85,5 @@ export function table(header: Child[], rows: Child[][], attrs: Attrs = {}): HTML
 
 /** A message box: kind "error" | "info" | "unavailable". */
 export function notice(kind: string, text: string): HTMLElement {
-  return h("p", { class: `notice ${kind}`, role: kind === "error" ? "alert" : "status" }, text);
+  return h("p", { class: `notice ${kind}`, role: kind === "error" ? "alert" : "status" }, rich(text));
 }

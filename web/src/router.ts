@@ -45,6 +45,7 @@ export async function render(): Promise<void> {
     entry.names.forEach((name, i) => (params[name] = decodeURIComponent(match[i + 1])));
     root.replaceChildren();
     const result = await entry.page(root, params, new URLSearchParams(location.search));
+    if (ticket === current) document.title = titleOf(root);
     if (ticket !== current) {
       if (result) result();  // the technician moved on while the page loaded
     } else if (result) {
@@ -53,6 +54,14 @@ export async function render(): Promise<void> {
     return;
   }
   root.replaceChildren(Object.assign(document.createElement("h1"), { textContent: "No such page" }));
+  document.title = titleOf(root);
+}
+
+/** The tab's title names the page: its heading (or the heading's data-title), then the application. */
+function titleOf(root: HTMLElement): string {
+  const heading = root.querySelector("h1");
+  const name = heading?.dataset.title ?? heading?.textContent?.trim();
+  return name ? `${name} - paintlab` : "paintlab";
 }
 
 /** Start: links with data-route and the back button go through the router. */

@@ -1,7 +1,7 @@
 // Jobs: the list with failures first to hand, a job's log and error, retry and cancel (GET/POST /api/v1/jobs).
 
 import { ApiError, describe, get, type Job, type JobDetail, type JobPage, post } from "../api";
-import { fill, fmtDate, h, link, notice, table } from "../dom";
+import { fill, fmtDate, h, link, notice, rich, table } from "../dom";
 import { attemptsText, jobFailure } from "../failures";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
@@ -58,7 +58,7 @@ export async function jobsPage(root: HTMLElement, _params: Params, query: URLSea
         h("span", { class: `job-state state-${j.state}` }, j.state), `${Math.round(100 * j.progress)}%`,
         attemptsText(j), j.measurement_id ? link(`/measurements/${j.measurement_id}`,
           `#${j.measurement_id}`) : "-", j.material_id ? link(`/materials/${j.material_id}`, `#${j.material_id}`) : "-",
-        h("span", { class: "error-text" }, j.error ?? ""), fmtDate(j.created_at),
+        h("span", { class: "error-text" }, rich(j.error ?? "")), fmtDate(j.created_at),
         actions(j, () => void load(), message)]), { id: "job-table" })
       : notice("info", state ? `No ${state} job.` : "No job yet."));
     return true;
@@ -76,6 +76,29 @@ export async function jobsPage(root: HTMLElement, _params: Params, query: URLSea
     stream.close();
     if (pending) clearTimeout(pending);
   };
+}
+
+/** The calibrations a pipeline.calibrate job used or computed (its result), on their rig's page. */
+function calibrationsOf(job: JobDetail): HTMLElement[] {
+  const rig = job.payload.rig_id;
+  const found = (job.result?.calibrations ?? {}) as Record<string, { calibration_id?: number | null;
+    version?: number | null }>;
+  return Object.entries(found).filter(([, c]) => c.calibration_id && typeof rig === "number").map(([kind, c]) =>
+    link(`/rigs/${rig}#calibration-${c.calibration_id}`, `${kind} v${c.version ?? "?"}`));
+}
+
+/** What the job belongs to: its measurement, material, rig and calibrations, each linked. */
+function related(job: JobDetail): HTMLElement {
+  const rig = job.payload.rig_id;
+  const parts: [string, HTMLElement[]][] = [
+    ["Measurement", job.measurement_id ? [link(`/measurements/${job.measurement_id}`, `#${job.measurement_id}`)] : []],
+    ["Material", job.material_id ? [link(`/materials/${job.material_id}`, `#${job.material_id}`)] : []],
+    ["Rig", typeof rig === "number" ? [link(`/rigs/${rig}`, `#${rig}`)] : []],
+    ["Calibration", calibrationsOf(job)],
+    ["Fanned out by", job.parent_id ? [link(`/jobs/${job.parent_id}`, `job #${job.parent_id}`)] : []],
+  ];
+  return h("p", { id: "job-related" }, ...parts.filter(([, links]) => links.length).flatMap(([name, links], i) =>
+    [i ? "; " : "", `${name} `, ...links.flatMap((a, j) => [j ? ", " : "", a])]));
 }
 
 export async function jobPage(root: HTMLElement, params: Params): Promise<void> {
@@ -96,10 +119,9 @@ export async function jobPage(root: HTMLElement, params: Params): Promise<void> 
       h("p", { id: "job-status", class: `status state-${job.state}` }, job.state,
         ` - ${Math.round(100 * job.progress)}%${attempts}`),
       job.error ? notice("error", job.error) : null,
-      failure ? h("div", { id: "job-failure", class: "card" }, h("p", { id: "job-failure-why" }, failure.why),
-        h("p", { id: "job-failure-next" }, h("strong", {}, "What to do next: "), failure.next)) : null,
-      job.measurement_id ? h("p", {}, "Measurement ", link(`/measurements/${job.measurement_id}`,
-                                                            `#${job.measurement_id}`)) : null,
+      failure ? h("div", { id: "job-failure", class: "card" }, h("p", { id: "job-failure-why" }, rich(failure.why)),
+        h("p", { id: "job-failure-next" }, h("strong", {}, "What to do next: "), rich(failure.next))) : null,
+      related(job),
       actions(job, (j) => void show(j), message),
       h("dl", {}, ...([["Worker", job.worker ?? "-"], ["Created", fmtDate(job.created_at)],
         ["Started", fmtDate(job.started_at)], ["Finished", fmtDate(job.finished_at)],

@@ -49,6 +49,6 @@ export function loginPage(root: HTMLElement, _params: Params, query: URLSearchPa
     void attempt(keyForm, () => signInWithKey(key.value), "the key was refused");
   });
 
-  root.append(h("h1", {}, "paintlab"), message, h("div", { class: "columns" }, passwordForm, keyForm));
+  root.append(h("h1", { "data-title": "Sign in" }, "paintlab"), message, h("div", { class: "columns" }, passwordForm, keyForm));
   name.focus();
 }

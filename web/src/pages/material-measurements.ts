@@ -2,8 +2,9 @@
 // material without a fitted model says why (rather than only "No fitted model yet").
 
 import { get, type MeasurementDetail, type MeasurementPage } from "../api";
-import { fmtDate, h, link, table } from "../dom";
+import { fmtDate, h, link, rich, table } from "../dom";
 import { measurementFailure } from "../failures";
+import { progressCell } from "../progress";
 
 /** The section, filled once the measurements have loaded (the rest of the page does not wait for it). */
 export function materialMeasurements(materialId: number): HTMLElement {
@@ -24,13 +25,15 @@ async function load(section: HTMLElement, materialId: number): Promise<void> {
     const jobs = m.jobs.filter((j) => j.state === "failed");
     parts.push(h("div", { id: "material-failed-measurement", class: "notice error" },
       h("p", {}, "Measurement ", link(`/measurements/${m.id}`, `#${m.id}`), ` failed (${fmtDate(m.created_at)}). `,
-        why ? `${why.stage} ${why.cause}` : ""),
+        why ? rich(`${why.stage} ${why.cause}`) : ""),
       jobs.length ? h("p", {}, "Failed jobs: ", ...jobs.flatMap((j, i) =>
         [i ? ", " : "", link(`/jobs/${j.id}`, `#${j.id} ${j.kind}`)])) : null,
-      why ? h("p", {}, h("strong", {}, "What to do next: "), why.next) : null));
+      why ? h("p", {}, h("strong", {}, "What to do next: "), rich(why.next)) : null));
   }
-  parts.push(page.items.length ? table(["Measurement", "State", "Created", "Error"], page.items.map((m) =>
-    [link(`/measurements/${m.id}`, `#${m.id}`), m.state, fmtDate(m.created_at), m.error ?? ""]),
+  parts.push(page.items.length ? table(["Measurement", "Rig", "State", "Progress", "Created", "Error"],
+    page.items.map((m) => [link(`/measurements/${m.id}`, `#${m.id}`),
+      m.rig_id ? link(`/rigs/${m.rig_id}`, `rig #${m.rig_id}`) : "-", m.state, progressCell(m), fmtDate(m.created_at),
+      rich(m.error ?? "")]),
     { id: "material-measurement-table" }) : h("p", { class: "hint" }, "No measurement of this material yet."));
   section.replaceChildren(...parts);
 }

@@ -2,7 +2,7 @@
 // flake BTF, versions and artifacts.
 
 import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail } from "../api";
-import { fmtDate, fmtNumber, fmtPercent, h, link, notice, table } from "../dom";
+import { fmtBytes, fmtDate, fmtNumber, fmtPercent, h, link, notice, rich, table } from "../dom";
 import { diagnosticPlots } from "../plots/diagnostics";
 import { type Fit, fitOf } from "../plots/model";
 import type { Params } from "../router";
@@ -25,9 +25,10 @@ export function qualityReport(fit: Fit, model: FittedModel): HTMLElement {
   return h("section", { id: "quality", class: "card" },
     h("h2", {}, "Quality report"),
     h("p", { id: "quality-status", class: ok ? "status ok" : "status failed" },
-      ok ? "Fit succeeded" : "Fit FAILED", fit.status ? ` (${fit.status})` : "", fit.message ? `: ${fit.message}` : ""),
+      ok ? "Fit succeeded" : "Fit FAILED", fit.status ? ` (${fit.status})` : "",
+      fit.message ? rich(`: ${fit.message}`) : ""),
     fit.warnings?.length ? h("ul", { id: "quality-warnings", class: "warnings" },
-      ...fit.warnings.map((w) => h("li", {}, w))) : h("p", { class: "hint" }, "No warnings."),
+      ...fit.warnings.map((w) => h("li", {}, rich(w)))) : h("p", { class: "hint" }, "No warnings."),
     definitions([
       ["Lobes (K)", String(fit.lobe_count ?? fit.brdf?.lobes.length ?? "-")],
       ["Held-out error per K", errors(fit.lobe_errors)],
@@ -65,11 +66,6 @@ function downloadButton(artifact: Artifact): HTMLButtonElement {
   button.addEventListener("click", () => void download(artifact).catch((e) => button.replaceWith(
     notice("error", (e as Error).message))));
   return button;
-}
-
-function fmtBytes(bytes: unknown): string {
-  if (typeof bytes !== "number" || !Number.isFinite(bytes)) return "-";
-  return bytes >= 1024 * 1024 ? `${(bytes / 1024 / 1024).toFixed(2)} MiB` : `${(bytes / 1024).toFixed(1)} KiB`;
 }
 
 function artifactList(artifacts: Artifact[]): HTMLElement {
@@ -151,7 +147,7 @@ export async function materialPage(root: HTMLElement, params: Params, query: URL
       : link(`/materials/${material.id}?version=${v.version}`, `v${v.version}`))) : null;
   const head = h("section", { id: "material-head" },
     h("p", {}, link("/materials", "All materials")),
-    h("h1", { id: "material-name" }, material.name),
+    h("h1", { id: "material-name", "data-title": `Material ${material.name}` }, material.name),
     definitions([
       ["Paint code", material.paint_code ?? "-"], ["Manufacturer", material.manufacturer ?? "-"],
       ["Tags", material.tags.join(", ") || "-"], ["Created", fmtDate(material.created_at)],

@@ -3,16 +3,19 @@
 // The stream: measurement:<id> replayed from its first event (so the grid is whole after a reload), and
 // rig:<id> live only (interlocks, the daemon's connection).
 
-import { describe, get, type Measurement, type MeasurementCreate, type MeasurementDetail, post } from "../api";
+import { describe, get, type JobDetail, type Measurement, type MeasurementCreate, type MeasurementDetail, post }
+  from "../api";
 import { navigate } from "../router";
-import { fmtDate, h, link, notice, table } from "../dom";
+import { fmtDate, h, link, notice, rich, table } from "../dom";
+import { EventLog, eventSentence } from "../event-log";
 import { attemptsText, measurementFailure, resumable } from "../failures";
+import { captured, captureFraction, captureText, processing, stageName } from "../progress";
 import type { Cleanup, Params } from "../router";
 import { can } from "../session";
 import { type StreamEvent, subscribe } from "../sse";
 
 const ENDED = new Set(["completed", "failed", "aborted"]);
-const MAX_LOG = 200;
+const CAPTURING = new Set(["pending", "capturing", "paused"]);
 
 /** Steps seen per (loop, light): frames and attempts of each; drawn as a loop x light grid. */
 class ProgressGrid {
@@ -57,15 +60,19 @@ class ProgressGrid {
   }
 }
 
-function describeEvent(event: StreamEvent): string {
-  const d = event.data;
-  if (event.type === "job") return `job ${d.job_id} (${d.kind}): ${d.state}${d.message ? ` - ${d.message}` : ""}`;
-  const what = String(d.event ?? event.type);
-  if (what === "progress") return `step ${d.key ?? d.step}: ${d.frames} frames (${d.done}/${d.total})`;
-  if (what === "fault") return `FAULT at step ${d.key ?? d.step}: ${d.problem}`;
-  if (what === "state") return `rig ${d.state}${d.reason ? ` (${d.reason})` : ""}${d.message ? `: ${d.message}` : ""}`;
-  if (what === "connection") return `daemon ${d.state}${d.message ? `: ${d.message}` : ""}`;
-  return `${what}: ${JSON.stringify(d)}`;
+/** The calibration its processing used (the pipeline.calibrate job's result), each linked to the rig's list. */
+async function calibrationUsed(m: MeasurementDetail, jobId: number): Promise<HTMLElement> {
+  const job = await get<JobDetail>(`/jobs/${jobId}`);
+  const found = (job.result?.calibrations ?? {}) as Record<string, { calibration_id?: number | null;
+    version?: number | null; source?: string }>;
+  const parts = Object.entries(found).map(([kind, c]) => {
+    const what = `${kind} ${c.version ? `v${c.version}` : "(not stored)"}`;
+    const from = c.source === "session" ? " calibrated from this session's captures" : "";
+    return c.calibration_id && m.rig_id ? [link(`/rigs/${m.rig_id}#calibration-${c.calibration_id}`, what), from]
+                                        : [what, from];
+  });
+  return h("span", {}, "Calibration used: ", ...parts.flatMap((p, i) => [i ? ", " : "", ...p]),
+           " (", link(`/jobs/${jobId}`, `job #${jobId}`), ").");
 }
 
 export async function measurementPage(root: HTMLElement, params: Params): Promise<Cleanup | void> {
@@ -78,11 +85,17 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     return;
   }
   const state = h("p", { id: "measurement-state", class: "status" });
-  const bar = h("progress", { id: "measurement-progress", max: 1, value: m.progress });
+  const bar = h("progress", { id: "measurement-progress", max: 1, value: captureFraction(m),
+                              "aria-label": "capture" });
   const counts = h("p", { id: "measurement-counts", class: "hint" });
+  const processingBar = h("progress", { id: "processing-progress", max: 1, value: 0, hidden: true,
+                                        "aria-label": "processing" });
+  const processingText = h("p", { id: "processing-counts", class: "hint", hidden: true });
+  const calibration = h("p", { id: "measurement-calibration", class: "hint", hidden: true });
+  let calibrationJob: number | null = null;
   const interlock = h("p", { id: "measurement-interlock" });
   const faults = h("ul", { id: "measurement-faults", class: "warnings" });
-  const log = h("ol", { id: "measurement-log", class: "log" });
+  const log = new EventLog();
   const jobs = h("div", { id: "measurement-jobs" });
   const live = h("p", { id: "measurement-live", class: "hint" });
   const message = h("div", {});
@@ -140,12 +153,27 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
       h("p", { id: "failure-next" }, h("strong", {}, "What to do next: "), why.next));
   }
 
+  /** Once its calibrate job has succeeded: which calibration the processing used (fetched once). */
+  function drawCalibration(): void {
+    const job = m.jobs.find((j) => j.kind === "pipeline.calibrate" && j.state === "succeeded");
+    if (!job || job.id === calibrationJob) return;
+    calibrationJob = job.id;
+    void calibrationUsed(m, job.id).then((text) => {
+      calibration.replaceChildren(text);
+      calibration.hidden = false;
+    }).catch(() => { calibrationJob = null; });
+  }
+
   function draw(): void {
     state.className = `status state-${m.state}`;
-    state.replaceChildren(`${m.state}`, m.error ? ` - ${m.error}` : "");
-    bar.value = m.progress;
-    counts.replaceChildren(`${Math.round(100 * m.progress)}% of the steps; ${grid.doneSteps} steps and ` +
-      `${grid.frames} frames seen live`);
+    state.replaceChildren(`${m.state}`, m.error ? rich(` - ${m.error}`) : "");
+    bar.value = captureFraction(m);
+    counts.replaceChildren(captureText(m, `${grid.doneSteps} steps and ${grid.frames} frames seen live`));
+    const processed = processing(m);
+    processingBar.hidden = processingText.hidden = !processed;
+    processingBar.value = m.progress;
+    processingText.replaceChildren(processed?.text ?? "");
+    drawCalibration();
     // A capture that failed on the rig (not in processing) continues from its journal: resume; otherwise re-run.
     const allowed = !can("rig:control") ? [] : resumable(m) ? ["resume"] : ENDED.has(m.state) ? [] :
       m.state === "paused" ? ["resume", "abort"] : m.state === "processing" ? [] : ["pause", "abort"];
@@ -154,20 +182,26 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
       ...(again ? [rerun()] : []));
     drawFailure();
     jobs.replaceChildren(m.jobs.length ? table(["Job", "Stage", "State", "Progress", "Attempts", "Error"],
-      m.jobs.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), j.kind, j.state, `${Math.round(100 * j.progress)}%`,
-                         attemptsText(j), j.error ?? ""]), { id: "measurement-job-table" })
+      m.jobs.map((j) => [link(`/jobs/${j.id}`, `#${j.id}`), h("span", { title: stageName(j.kind) }, j.kind),
+                         j.state, `${Math.round(100 * j.progress)}%`, attemptsText(j), rich(j.error ?? "")]),
+      { id: "measurement-job-table" })
       : h("p", { class: "hint" }, "No processing job yet (they start when the capture is complete)."));
     grid.draw();
   }
 
-  root.append(h("p", {}, link(m.rig_id ? `/rigs/${m.rig_id}` : "/rigs", "Back to the rig")),
+  root.append(h("p", {}, m.rig_id ? link(`/rigs/${m.rig_id}`, "Back to the rig") : link("/rigs", "Rigs")),
     h("h1", {}, `Measurement #${m.id}`),
-    h("p", {}, "Material ", h("a", { id: "measurement-material", href: `/materials/${m.material_id}`,
-                                   "data-route": true }, `#${m.material_id}`),
+    h("p", { id: "measurement-links" }, "Material ", h("a", { id: "measurement-material",
+                                                              href: `/materials/${m.material_id}`, "data-route": true },
+                                                     `#${m.material_id}`),
+      m.rig_id ? ", on " : "",
+      m.rig_id ? h("a", { id: "measurement-rig", href: `/rigs/${m.rig_id}`, "data-route": true }, `rig #${m.rig_id}`)
+               : "",
       `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
-    h("section", { class: "card" }, state, bar, counts, interlock, controls, message, live), failure,
+    h("section", { class: "card" }, state, bar, counts, processingBar, processingText, calibration, interlock,
+      controls, message, live), failure,
     h("h2", {}, "Progress per loop and light"), grid.el,
-    h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log);
+    h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log.el);
   draw();
 
   let refetch: ReturnType<typeof setTimeout> | null = null;
@@ -201,14 +235,15 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     if (what === "progress") grid.step(d, false);
     if (what === "fault") {
       grid.step(d, true);
-      faults.append(h("li", {}, describeEvent(event)));
+      faults.append(h("li", {}, rich(eventSentence(event).text)));
     }
-    if (typeof d.done === "number" && typeof d.total === "number" && d.total > 0 && event.type !== "job") {
+    if (typeof d.done === "number" && typeof d.total === "number" && d.total > 0 && event.type !== "job" &&
+        CAPTURING.has(m.state) && !captured(m)) {  // after the capture, progress is the processing's share
       m.progress = Math.max(m.progress, Math.min(1, d.done / d.total));
     }
-    log.prepend(h("li", {}, describeEvent(event)));
-    while (log.children.length > MAX_LOG) log.lastElementChild!.remove();
-    if (what === "state" || event.type === "job") reload();
+    log.add(event);
+    // a state change (the rig's, or the measurement's own: type measurement without an event) or a job's
+    if (what === "state" || event.type === "job" || (event.type === "measurement" && d.event === undefined)) reload();
     draw();
   }
 

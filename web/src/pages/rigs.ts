@@ -4,7 +4,8 @@ import {
   ApiError, type Calibration, type CalibrationPage, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
   post, type Rig, type RigPage, type RigStatus,
 } from "../api";
-import { fmtDate, h, link, notice, table } from "../dom";
+import { fill, fmtDate, h, link, notice, table } from "../dom";
+import { progressCell } from "../progress";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
 import { subscribe } from "../sse";
@@ -69,7 +70,14 @@ async function materialFor(name: string, paintCode: string): Promise<Material> {
   return post<Material>("/materials", { name, paint_code: paintCode || null });
 }
 
-function startForm(rig: Rig): HTMLElement {
+interface StartForm {
+  el: HTMLElement;
+  button: HTMLButtonElement;
+  /** What Start would use (the calibration in force) and what holds it. */
+  uses: HTMLElement;
+}
+
+function startForm(rig: Rig): StartForm {
   const message = h("div", { id: "start-message" });
   const material = h("input", { id: "start-material", name: "material", required: true,
                                 placeholder: "sample name (new or existing)" });
@@ -77,12 +85,14 @@ function startForm(rig: Rig): HTMLElement {
   const plan = h("select", { id: "start-plan", name: "plan" },
     ...["measurement", "led-board", "exposure-series"].map((p) => h("option", { value: p }, p)));
   const lights = h("input", { id: "start-lights", name: "lights", placeholder: "all, or e.g. 0,1,2" });
-  const form = h("form", { id: "start-form", class: "card" }, h("h2", {}, "Start a measurement"),
+  const uses = h("div", { id: "start-uses" });
+  const start = h("button", { type: "submit" }, "Start");
+  const form = h("form", { id: "start-form", class: "card" }, h("h2", {}, "Start a measurement"), uses,
     h("label", {}, "Sample", material), h("label", {}, "Paint code", paintCode), h("label", {}, "Plan", plan),
-    h("label", {}, "Lights", lights), h("button", { type: "submit" }, "Start"));
+    h("label", {}, "Lights", lights), start);
   form.addEventListener("submit", async (event) => {
     event.preventDefault();
-    const button = form.querySelector("button")!;
+    const button = start;
     button.disabled = true;
     message.replaceChildren(notice("info", "Starting..."));
     try {
@@ -98,13 +108,26 @@ function startForm(rig: Rig): HTMLElement {
     } catch (error) {
       message.replaceChildren(notice("error", describe(error, "not started")));
     } finally {
-      button.disabled = false;
+      button.disabled = busy(form);
     }
   });
-  return h("div", {}, form, message);
+  return { el: h("div", {}, form, message), button: start, uses };
+}
+
+/** The form is held while the rig is busy (data-busy set by the calibration state). */
+function busy(form: HTMLElement): boolean {
+  return form.dataset.busy === "true";
 }
 
 const CALIBRATION_KINDS = ["geometric", "radiometric"] as const;
+type CalibrationKind = (typeof CALIBRATION_KINDS)[number];
+/** The plans that capture a calibration, and which (rig_driver/plan.py). */
+const CALIBRATION_PLANS: Record<string, string> = {
+  "led-board": "geometric calibration (the LED board)",
+  "exposure-series": "radiometric calibration (the exposure series)",
+};
+const CAPTURING = new Set(["pending", "capturing", "paused"]);
+const OPEN = new Set([...CAPTURING, "processing"]);
 
 /** The newest version of one kind: the list is by version, so the last item of the page of one (at most two
  * calls, however many versions the rig has). */
@@ -115,32 +138,94 @@ async function newestCalibration(rigId: number, kind: string): Promise<Calibrati
   return (await get<CalibrationPage>(path, { kind, limit: 1, offset: first.total - 1 })).items[0];
 }
 
-/** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
-async function calibrations(rigId: number): Promise<HTMLElement> {
-  let latest: Calibration[];
+/** The version in force now, or null (404: none is). */
+async function inForce(rigId: number, kind: CalibrationKind): Promise<Calibration | null> {
   try {
-    latest = (await Promise.all(CALIBRATION_KINDS.map((kind) => newestCalibration(rigId, kind))))
-      .filter((c): c is Calibration => c !== undefined);
+    return await get<Calibration>(`/rigs/${rigId}/calibrations/in-force`, { kind });
   } catch (error) {
-    return notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
-                  describe(error, "cannot list calibrations"));
+    if (error instanceof ApiError && error.status === 404 && !error.unavailable) return null;
+    throw error;
   }
-  if (!latest.length) return notice("info", "No calibration yet: processing needs a geometric and a radiometric one.");
-  return table(["Kind", "Version", "Valid from", "Cameras"], latest.map((c) => [c.kind,
-    `v${c.version}`, fmtDate(c.valid_from), String(c.summary?.cameras ?? "-")]), { id: "rig-calibrations" });
 }
 
-async function recentMeasurements(rigId: number): Promise<HTMLElement> {
-  try {
-    const { items } = await get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 10 });
-    if (!items.length) return h("p", { class: "hint" }, "No measurement on this rig yet.");
-    return table(["Measurement", "Material", "State", "Progress", "Operator", "Created"], items.map((m) => [
-      link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, `material ${m.material_id}`),
-      m.state, `${Math.round(100 * m.progress)}%`, m.operator ?? "-", fmtDate(m.created_at)]),
-    { id: "rig-measurements" });
-  } catch (error) {
-    return notice("error", describe(error, "cannot list measurements"));
+/** What the rig holds now: its calibrations and open measurements, read together. */
+interface RigRecords {
+  latest: Calibration[];
+  inForce: Record<CalibrationKind, Calibration | null>;
+  open: Measurement[];
+  recent: Measurement[];
+}
+
+async function records(rigId: number): Promise<RigRecords> {
+  const [latest, recent] = await Promise.all([
+    Promise.all(CALIBRATION_KINDS.map((kind) => newestCalibration(rigId, kind))),
+    get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 })]);
+  // a kind without any version has none in force: no call (and no 404 in the browser's console)
+  const forced = await Promise.all(CALIBRATION_KINDS.map((kind, i) => latest[i] ? inForce(rigId, kind) : null));
+  return { latest: latest.filter((c): c is Calibration => c !== undefined),
+           inForce: { geometric: forced[0], radiometric: forced[1] },
+           open: recent.items.filter((m) => OPEN.has(m.state)), recent: recent.items.slice(0, 10) };
+}
+
+/** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
+function calibrationTable(r: RigRecords): HTMLElement {
+  const running = r.open.some((m) => CALIBRATION_PLANS[String(m.plan.name)]);
+  if (!r.latest.length) {
+    return notice("info", running ? "No calibration is stored yet: the one in progress (above) is the first."
+                                  : "No calibration yet: processing needs a geometric and a radiometric one.");
   }
+  const el = table(["Kind", "Version", "Valid from", "Cameras", "Computed by"], r.latest.map((c) => [c.kind,
+    `v${c.version}`, fmtDate(c.valid_from), String(c.summary?.cameras ?? "-"),
+    c.job_id ? link(`/jobs/${c.job_id}`, `job #${c.job_id}`) : "uploaded"]), { id: "rig-calibrations" });
+  el.querySelectorAll("tbody tr").forEach((row, i) => (row.id = `calibration-${r.latest[i].id}`));
+  return el;
+}
+
+/** A calibration under way: a calibration plan's capture on the rig, or its processing. */
+function calibrationProgress(r: RigRecords): HTMLElement | null {
+  const running = r.open.filter((m) => CALIBRATION_PLANS[String(m.plan.name)]);
+  if (!running.length) return null;
+  return h("section", { id: "calibration-progress", class: "card" }, h("h2", {}, "Calibration in progress"),
+    ...running.map((m) => h("div", { class: "calibration-run" },
+      h("p", {}, `The ${CALIBRATION_PLANS[String(m.plan.name)]}: `,
+        link(`/measurements/${m.id}`, `measurement #${m.id}`),
+        `, ${m.state}, ${progressCell(m)}.`),
+      h("progress", { max: 1, value: m.progress, "aria-label": `measurement ${m.id}` }))));
+}
+
+function calibrationWords(kind: CalibrationKind, c: Calibration | null): string {
+  return c ? `the ${kind} calibration v${c.version} (in force since ${fmtDate(c.valid_from)})`
+           : `no ${kind} calibration (none is in force)`;
+}
+
+/** What Start would use, and what holds it: a capture on the rig, or a calibration not in force yet. */
+function drawStart(form: StartForm, r: RigRecords): void {
+  const capture = r.open.find((m) => CAPTURING.has(m.state));
+  const computing = r.open.find((m) => m.state === "processing" && CALIBRATION_PLANS[String(m.plan.name)]);
+  const missing = CALIBRATION_KINDS.filter((k) => !r.inForce[k]);
+  const formEl = form.button.form!;
+  formEl.dataset.busy = String(capture !== undefined);
+  form.button.disabled = capture !== undefined;
+  fill(form.uses,
+    h("p", { id: "start-calibration" }, `Start would use ${calibrationWords("geometric", r.inForce.geometric)} and `
+      + `${calibrationWords("radiometric", r.inForce.radiometric)}.`),
+    missing.length ? h("p", { class: "hint" }, `Without a ${missing.join(" and a ")} calibration in force, processing `
+      + "calibrates from the session's own calibration captures (plans led-board and exposure-series) and fails "
+      + "without them: capture or upload them first.") : null,
+    computing ? h("p", { class: "hint" }, "The calibration being computed from ",
+      link(`/measurements/${computing.id}`, `measurement #${computing.id}`),
+      " is not in force yet: a measurement started now uses what is in force now.") : null,
+    capture ? notice("info", `The rig is busy with measurement #${capture.id} (${capture.state}${
+      CALIBRATION_PLANS[String(capture.plan.name)] ? `, the ${CALIBRATION_PLANS[String(capture.plan.name)]}` : ""}): `
+      + "Start is possible when it has ended.") : null);
+}
+
+function recentMeasurements(r: RigRecords): HTMLElement {
+  if (!r.recent.length) return h("p", { class: "hint" }, "No measurement on this rig yet.");
+  return table(["Measurement", "Material", "Plan", "State", "Progress", "Operator", "Created"], r.recent.map((m) => [
+    link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, `material #${m.material_id}`),
+    String(m.plan.name ?? "measurement"), m.state, progressCell(m), m.operator ?? "-", fmtDate(m.created_at)]),
+  { id: "rig-measurements" });
 }
 
 export async function rigPage(root: HTMLElement, params: Params): Promise<Cleanup | void> {
@@ -153,21 +238,38 @@ export async function rigPage(root: HTMLElement, params: Params): Promise<Cleanu
   }
   const status = h("div", { id: "rig-status" }, "asking the daemon...");
   const live = h("p", { id: "rig-live", class: "hint" });
-  const refresh = async () => status.replaceChildren(statusView(await statusOf(rig.id)));
-  root.append(h("p", {}, link("/rigs", "All rigs")), h("h1", {}, rig.name),
+  const progress = h("div", { id: "rig-calibration-state" });
+  const calibrationsEl = h("div", {}, h("p", { class: "hint" }, "Loading..."));
+  const recent = h("div", {}, h("p", { class: "hint" }, "Loading..."));
+  const form = can("rig:control") ? startForm(rig) : null;
+  const refreshStatus = async () => status.replaceChildren(statusView(await statusOf(rig.id)));
+  const refreshRecords = async () => {
+    try {
+      const r = await records(rig.id);
+      progress.replaceChildren(calibrationProgress(r) ?? "");
+      calibrationsEl.replaceChildren(calibrationTable(r));
+      recent.replaceChildren(recentMeasurements(r));
+      if (form) drawStart(form, r);
+    } catch (error) {
+      calibrationsEl.replaceChildren(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
+                                            describe(error, "cannot list calibrations and measurements")));
+    }
+  };
+  const refresh = () => Promise.all([refreshStatus(), refreshRecords()]);
+  root.append(h("p", {}, link("/rigs", "All rigs")), h("h1", { "data-title": `Rig ${rig.name}` }, rig.name),
     h("p", { class: "hint" }, `${rig.daemon_host}:${rig.daemon_port}${rig.simulated ? ", simulated" : ""}`),
-    h("section", { class: "card" }, h("h2", {}, "Status and interlocks"), status, live),
-    h("h2", {}, "Calibrations"), await calibrations(rig.id),
-    can("rig:control") ? startForm(rig) : notice("info", "Starting a measurement needs the rig:control scope."),
-    h("h2", {}, "Recent measurements"), await recentMeasurements(rig.id));
+    h("section", { class: "card" }, h("h2", {}, "Status and interlocks"), status, live), progress,
+    h("h2", {}, "Calibrations"), calibrationsEl,
+    form ? form.el : notice("info", "Starting a measurement needs the rig:control scope."),
+    h("h2", {}, "Recent measurements"), recent);
   await refresh();
   let pending: ReturnType<typeof setTimeout> | null = null;
   const stream = subscribe([`rig:${rig.id}`], {
-    onEvent: () => {  // a state change or progress: ask again, at most every half second
+    onEvent: () => {  // a state change or progress: ask again, at most every second
       pending ??= setTimeout(() => {
         pending = null;
         void refresh();
-      }, 500);
+      }, 1000);
     },
     onStatus: (s) => live.replaceChildren(s === "live" ? "following the rig live" : s),
   });

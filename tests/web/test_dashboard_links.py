@@ -1,0 +1,180 @@
+"""Everything linked, every state visible: a calibration in progress on the rig page (and what Start would use), the
+capture's and the processing's progress apart, and material <-> measurement <-> jobs <-> rig <-> calibration linked
+both ways.
+
+The measurements, jobs and calibrations are written to the server's database as the rig monitor and the workers
+leave them (a calibration capture under way; a measurement half-way through its per-view jobs), so no capture runs.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+from browser_harness import ROOT, Server
+from test_dashboard import sign_in_with_key
+
+from paintlab.net import free_port
+
+pytestmark = pytest.mark.timeout(120)
+
+STATES = """
+import datetime as dt, json, sys
+from store.db import make_engine, session_factory
+from store.models import Calibration, Job, Measurement
+from store.settings import get_settings
+calibrating_rig, processing_rig, board, panel = (int(v) for v in sys.argv[1:5])
+now = dt.datetime.now(dt.UTC)
+engine = make_engine(get_settings().database_url)
+with session_factory(engine)() as session:
+    # the first rig captures its LED board: 3 of 8 steps, no calibration stored yet
+    board_capture = Measurement(material_id=board, rig_id=calibrating_rig, plan={"name": "led-board"},
+                                state="capturing", progress=0.375, started_at=now)
+    # the second rig's measurement is captured and half-way through its per-view jobs
+    processing = Measurement(material_id=panel, rig_id=processing_rig, plan={"name": "measurement"},
+                             state="processing", progress=0.2, started_at=now, captured_at=now,
+                             manifest={"steps_completed": 16, "steps_planned": 16})
+    session.add_all([board_capture, processing])
+    session.flush()
+    def job(kind, state, *, progress=1.0, parent=None, payload=None, result=None):
+        row = Job(key=f"{kind}-{processing.id}-{session.info.setdefault('n', 0)}", kind=kind, state=state,
+                  progress=progress, attempts=1 if state != "queued" else 0, measurement_id=processing.id,
+                  material_id=panel, parent_id=parent, payload=payload or {}, result=result)
+        session.info["n"] += 1
+        session.add(row)
+        session.flush()
+        return row
+    calibrate = job("pipeline.calibrate", "succeeded", payload={"measurement_id": processing.id,
+                                                               "rig_id": processing_rig})
+    calibrations = {}
+    for kind in ("geometric", "radiometric"):
+        row = Calibration(rig_id=processing_rig, kind=kind, version=1, valid_from=now - dt.timedelta(hours=1),
+                          sha256=kind[0] * 64, summary={"cameras": 4}, job_id=calibrate.id)
+        session.add(row)
+        session.flush()
+        calibrations[kind] = row.id
+    calibrate.result = {"calibrations": {kind: {"calibration_id": cid, "version": 1, "source": "session"}
+                                         for kind, cid in calibrations.items()}}
+    prepare = job("pipeline.prepare", "succeeded")
+    for state, progress in (("succeeded", 1.0), ("succeeded", 1.0), ("running", 0.5), ("queued", 0.0)):
+        job("pipeline.view", state, progress=progress, parent=prepare.id)
+    session.commit()
+    print(json.dumps({"board_capture": board_capture.id, "processing": processing.id, "calibrate_job": calibrate.id,
+                      "prepare_job": prepare.id, **{f"{k}_calibration": v for k, v in calibrations.items()}}))
+engine.dispose()
+"""
+
+
+@pytest.fixture(scope="module")
+def technician(server: Server) -> str:
+    return server.key("theo", "technician")
+
+
+@pytest.fixture(scope="module")
+def lab(server: Server) -> dict[str, int]:
+    ids = {}
+    for name in ("dome-calibrating", "dome-processing"):  # daemons that are not there: the records tell the state
+        status, body = server.api("POST", "/rigs", {"name": name, "daemon_host": "127.0.0.1",
+                                                    "daemon_port": free_port(), "simulated": True})
+        assert status == 201, body
+        ids[name] = body["id"]
+    for name in ("LED board", "Processing panel"):
+        status, body = server.api("POST", "/materials", {"name": name})
+        assert status == 201, body
+        ids[name] = body["id"]
+    done = subprocess.run([sys.executable, "-c", STATES, str(ids["dome-calibrating"]), str(ids["dome-processing"]),
+                           str(ids["LED board"]), str(ids["Processing panel"])], env=server.env, capture_output=True,
+                          text=True, timeout=60, cwd=ROOT)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return {**ids, **json.loads(done.stdout)}
+
+
+@pytest.fixture
+def console(page) -> list[str]:
+    """The console's errors, but for two answers the page expects: who is signed in before anyone is (401), and
+    the status of a rig daemon that is not there (503/504, shown as "unreachable": the state under test)."""
+    return console_errors(page)
+
+
+def console_errors(page) -> list[str]:
+    errors: list[str] = []
+    expected = re.compile(r"/api/v1/(me|rigs/\d+/status)$")
+    page.on("console", lambda m: errors.append(f"{m.text} ({m.location.get('url')})")
+            if m.type == "error" and not expected.search(m.location.get("url") or "") else None)
+    return errors
+
+
+def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, server: Server, technician, lab,
+                                                                      console):
+    sign_in_with_key(page, server, technician, f"/rigs/{lab['dome-calibrating']}")
+    page.wait_for_selector("#calibration-progress")
+    progress = page.inner_text("#calibration-progress")
+    assert "geometric calibration (the LED board)" in progress and "capturing, 38% of the steps" in progress
+    assert page.locator("#calibration-progress progress").get_attribute("value") == "0.375"
+    assert "No calibration yet" not in page.inner_text("main")
+    assert "the one in progress" in page.inner_text("main")
+    # Start is held while the rig captures, and says what it would use
+    assert page.locator("#start-form button[type=submit]").is_disabled()
+    uses = page.inner_text("#start-uses")
+    assert f"busy with measurement #{lab['board_capture']}" in uses
+    assert page.inner_text("#start-calibration") == ("Start would use no geometric calibration (none is in force) and "
+                                                    "no radiometric calibration (none is in force).")
+    assert "led-board" in page.inner_text("#rig-measurements")
+    assert page.title() == "Rig dome-calibrating - paintlab"
+
+    page.click(f"#calibration-progress a[href='/measurements/{lab['board_capture']}']")
+    page.wait_for_selector("#measurement-rig")
+    assert "plan led-board" in page.inner_text("#measurement-links")
+    page.click("#measurement-rig")
+    page.wait_for_selector("#calibration-progress")
+    assert not console, console
+
+
+def test_processing_is_shown_apart_from_the_capture(page, server: Server, technician, lab, console):
+    sign_in_with_key(page, server, technician, f"/measurements/{lab['processing']}")
+    page.wait_for_selector("#processing-counts:not([hidden])")
+    assert page.inner_text("#measurement-counts").startswith("Capture complete: 16 of 16 steps")
+    processing = page.inner_text("#processing-counts")
+    assert processing.startswith("Processing: 20% of the processing; 2 of 4 per-view jobs done")
+    assert "now: HDR and rectification per view" in processing and "next" not in processing
+    assert "% of the steps" not in page.inner_text("main")  # the processing's share is not steps
+    assert page.locator("#measurement-progress").get_attribute("value") == "1"
+    assert page.locator("#processing-progress").get_attribute("value") == "0.2"
+    assert page.title() == f"Measurement #{lab['processing']} - paintlab"
+    assert not console, console
+
+
+def test_measurement_calibration_job_rig_and_material_link_both_ways(page, server: Server, technician, lab,
+                                                                    console):
+    rig, geometric = lab["dome-processing"], lab["geometric_calibration"]
+    sign_in_with_key(page, server, technician, f"/measurements/{lab['processing']}")
+    page.wait_for_selector("#measurement-calibration:not([hidden])")
+    used = page.inner_text("#measurement-calibration")
+    assert "geometric v1 calibrated from this session's captures" in used and "radiometric v1" in used
+    # measurement -> calibration on its rig -> the job that computed it
+    page.click(f"#measurement-calibration a[href='/rigs/{rig}#calibration-{geometric}']")
+    page.wait_for_selector(f"#rig-calibrations tr#calibration-{geometric}")
+    assert page.inner_text("#start-calibration").startswith("Start would use the geometric calibration v1")
+    assert page.locator("#start-form button[type=submit]").is_enabled()  # processing does not hold the rig
+    assert "captured; 20% processed" in page.inner_text("#rig-measurements")
+    page.click(f"#calibration-{geometric} a[href='/jobs/{lab['calibrate_job']}']")
+    page.wait_for_selector("#job-related")
+    related = page.inner_text("#job-related")
+    assert f"Measurement #{lab['processing']}" in related and f"Rig #{rig}" in related
+    assert "Calibration geometric v1, radiometric v1" in related
+    assert page.locator(f"#job-related a[href='/rigs/{rig}#calibration-{geometric}']").count() == 1
+    # job -> material -> its measurement (with its rig) -> back
+    page.click(f"#job-related a[href='/materials/{lab['Processing panel']}']")
+    page.wait_for_selector("#material-measurement-table")
+    row = page.locator("#material-measurement-table tbody tr", has_text=f"#{lab['processing']}")
+    assert row.locator(f"a[href='/rigs/{rig}']").count() == 1 and "captured; 20% processed" in row.inner_text()
+    row.locator(f"a[href='/measurements/{lab['processing']}']").click()
+    page.wait_for_selector("#measurement-job-table")
+    view = page.locator("#measurement-job-table tbody tr", has_text="pipeline.view").first
+    view.locator("a").click()
+    page.wait_for_selector("#job-related")
+    assert f"Fanned out by job #{lab['prepare_job']}" in page.inner_text("#job-related")
+    assert not console, console
