@@ -45,6 +45,19 @@ def missing(what: str) -> None:
     pytest.skip(what)
 
 
+EXPECTED_CONSOLE = re.compile(r"/api/v1/(me|rigs/\d+/status)$")
+
+
+def console_errors(page) -> list[str]:
+    """Collect the page's console errors (each with its URL), but for two answers the dashboard expects and
+    shows: who is signed in before anyone is (401 from /me), and the status of a rig daemon that is not there
+    (503/504, shown as "unreachable")."""
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(f"{m.text} ({m.location.get('url')})")
+            if m.type == "error" and not EXPECTED_CONSOLE.search(m.location.get("url") or "") else None)
+    return errors
+
+
 def paintlab(*args: str, env: dict[str, str], stdin: str | None = None) -> subprocess.CompletedProcess:
     """Run a ``paintlab`` command; fails the test with its output if it fails."""
     done = subprocess.run([sys.executable, "-m", "paintlab.cli", *args], env=env, input=stdin, capture_output=True,

@@ -107,9 +107,11 @@ def test_material_page_shows_quality_report_and_plots(page, server: Server, keys
 
     assert page.inner_text("#material-name") == "Green-blue pearl, panel 1"
     status = page.inner_text("#quality-status")
-    assert status.startswith("Fit succeeded (ok)") and fit["message"] in status
+    # the message's `code` spans are shown as code, not as backticks
+    assert status.startswith("Fit succeeded (ok)") and fit["message"].replace("`", "") in status
+    assert page.locator("#quality-status code").count() == fit["message"].count("`") // 2
     for warning in fit["warnings"]:
-        assert warning in page.inner_text("#quality-warnings")
+        assert warning.replace("`", "") in page.inner_text("#quality-warnings")
     lobes = page.locator("#lobe-table tbody tr")
     assert lobes.count() == fit["lobe_count"] == len(fit["brdf"]["lobes"])
     for row, lobe in zip(lobes.all(), fit["brdf"]["lobes"], strict=True):

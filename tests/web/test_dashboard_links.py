@@ -9,12 +9,11 @@ leave them (a calibration capture under way; a measurement half-way through its 
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
 
 import pytest
-from browser_harness import ROOT, Server
+from browser_harness import ROOT, Server, console_errors
 from test_dashboard import sign_in_with_key
 
 from paintlab.net import free_port
@@ -94,17 +93,7 @@ def lab(server: Server) -> dict[str, int]:
 
 @pytest.fixture
 def console(page) -> list[str]:
-    """The console's errors, but for two answers the page expects: who is signed in before anyone is (401), and
-    the status of a rig daemon that is not there (503/504, shown as "unreachable": the state under test)."""
     return console_errors(page)
-
-
-def console_errors(page) -> list[str]:
-    errors: list[str] = []
-    expected = re.compile(r"/api/v1/(me|rigs/\d+/status)$")
-    page.on("console", lambda m: errors.append(f"{m.text} ({m.location.get('url')})")
-            if m.type == "error" and not expected.search(m.location.get("url") or "") else None)
-    return errors
 
 
 def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, server: Server, technician, lab,
