@@ -125,9 +125,9 @@ def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, serv
 def test_processing_is_shown_apart_from_the_capture(page, server: Server, technician, lab, console):
     sign_in_with_key(page, server, technician, f"/measurements/{lab['processing']}")
     page.wait_for_selector("#processing-counts:not([hidden])")
-    assert page.inner_text("#measurement-counts").startswith("Capture complete: 16 of 16 steps")
+    assert page.inner_text("#measurement-counts") == "Capture complete: 16 of 16 steps."
     processing = page.inner_text("#processing-counts")
-    assert processing.startswith("Processing: 20% of the processing; 2 of 4 per-view jobs done")
+    assert processing.startswith("Processing: 20% done; 2 of 4 per-view jobs done")
     assert "now: HDR and rectification per view" in processing and "next" not in processing
     assert "% of the steps" not in page.inner_text("main")  # the processing's share is not steps
     assert page.locator("#measurement-progress").get_attribute("value") == "1"
@@ -142,7 +142,7 @@ def test_measurement_calibration_job_rig_and_material_link_both_ways(page, serve
     sign_in_with_key(page, server, technician, f"/measurements/{lab['processing']}")
     page.wait_for_selector("#measurement-calibration:not([hidden])")
     used = page.inner_text("#measurement-calibration")
-    assert "geometric v1 calibrated from this session's captures" in used and "radiometric v1" in used
+    assert "geometric v1 (calibrated from this session's captures)" in used and "radiometric v1" in used
     # measurement -> calibration on its rig -> the job that computed it
     page.click(f"#measurement-calibration a[href='/rigs/{rig}#calibration-{geometric}']")
     page.wait_for_selector(f"#rig-calibrations tr#calibration-{geometric}")

@@ -35,14 +35,15 @@ function manifestSteps(m: MeasurementDetail): [number, number] | null {
   return typeof done === "number" && typeof planned === "number" ? [done, planned] : null;
 }
 
-/** The capture in words; `live` what the page saw live ("12 steps and 480 frames seen live"). */
+/** The capture in words; `live` what the page saw live ("12 steps and 480 frames seen live"), if anything. */
 export function captureText(m: MeasurementDetail, live: string): string {
+  const seen = live ? `; ${live}` : "";
   if (captured(m)) {
     const steps = manifestSteps(m);
-    return `Capture complete${steps ? `: ${steps[0]} of ${steps[1]} steps` : ""}; ${live}.`;
+    return `Capture complete${steps ? `: ${steps[0]} of ${steps[1]} steps` : ""}${seen}.`;
   }
   const ended = m.state === "failed" || m.state === "aborted";
-  return `Capture${ended ? " stopped at" : ":"} ${Math.round(100 * m.progress)}% of the steps; ${live}.`;
+  return `Capture${ended ? " stopped at" : ":"} ${Math.round(100 * m.progress)}% of the steps${seen}.`;
 }
 
 export interface Processing {
@@ -61,7 +62,7 @@ export function processing(m: MeasurementDetail): Processing | null {
   const active = (state: Job["state"]) => [...new Set(m.jobs.filter((j) => j.state === state).map((j) => j.kind))];
   const running = active("running");
   const now = (running.length ? running : active("queued")).map(stageName);
-  const parts = [`${fmtPercent(m.progress, 0)} of the processing`];
+  const parts = [`${fmtPercent(m.progress, 0)} done`];
   if (views.length) parts.push(`${viewsDone} of ${views.length} per-view jobs done`);
   if (now.length) parts.push(`${running.length ? "now" : "next"}: ${now.join(", ")}`);
   else if (m.state === "processing") parts.push("waiting for the next stage");

@@ -67,7 +67,7 @@ async function calibrationUsed(m: MeasurementDetail, jobId: number): Promise<HTM
     version?: number | null; source?: string }>;
   const parts = Object.entries(found).map(([kind, c]) => {
     const what = `${kind} ${c.version ? `v${c.version}` : "(not stored)"}`;
-    const from = c.source === "session" ? " calibrated from this session's captures" : "";
+    const from = c.source === "session" ? " (calibrated from this session's captures)" : "";
     return c.calibration_id && m.rig_id ? [link(`/rigs/${m.rig_id}#calibration-${c.calibration_id}`, what), from]
                                         : [what, from];
   });
@@ -168,7 +168,10 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     state.className = `status state-${m.state}`;
     state.replaceChildren(`${m.state}`, m.error ? rich(` - ${m.error}`) : "");
     bar.value = captureFraction(m);
-    counts.replaceChildren(captureText(m, `${grid.doneSteps} steps and ${grid.frames} frames seen live`));
+    const plural = (n: number, what: string) => `${n} ${what}${n === 1 ? "" : "s"}`;
+    const live = grid.doneSteps || !captured(m)
+      ? `${plural(grid.doneSteps, "step")} and ${plural(grid.frames, "frame")} seen live` : "";
+    counts.replaceChildren(captureText(m, live));
     const processed = processing(m);
     processingBar.hidden = processingText.hidden = !processed;
     processingBar.value = m.progress;
@@ -198,7 +201,7 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
       m.rig_id ? h("a", { id: "measurement-rig", href: `/rigs/${m.rig_id}`, "data-route": true }, `rig #${m.rig_id}`)
                : "",
       `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
-    h("section", { class: "card" }, state, bar, counts, processingBar, processingText, calibration, interlock,
+    h("section", { class: "card" }, state, counts, bar, processingText, processingBar, calibration, interlock,
       controls, message, live), failure,
     h("h2", {}, "Progress per loop and light"), grid.el,
     h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log.el);

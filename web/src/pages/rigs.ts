@@ -4,7 +4,7 @@ import {
   ApiError, type Calibration, type CalibrationPage, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
   post, type Rig, type RigPage, type RigStatus,
 } from "../api";
-import { fill, fmtDate, h, link, notice, table } from "../dom";
+import { fill, fmtDate, h, link, notice, rich, table } from "../dom";
 import { progressCell } from "../progress";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
@@ -16,14 +16,14 @@ const STATUS_POLL_MS = 5000;
 export function statusView(status: RigStatus | ApiError): HTMLElement {
   if (status instanceof ApiError) {
     const text = status.unavailable ? "status not available on this server" : status.message;
-    return h("span", { class: "rig-state state-unreachable", title: text },
-      status.status === 503 || status.status === 504 ? "unreachable" : "unknown", h("small", {}, ` ${text}`));
+    return h("span", { class: "rig-state state-unreachable", title: text.replaceAll("`", "") },
+      status.status === 503 || status.status === 504 ? "unreachable" : "unknown", h("small", {}, " ", rich(text)));
   }
   return h("span", { class: `rig-state state-${status.state}` }, status.state,
     status.total ? h("small", {}, ` ${status.done ?? 0}/${status.total} steps`) : null,
     status.interlocks.length ? h("span", { class: "interlocks" },
       ...status.interlocks.map((i) => h("span", { class: "interlock" }, i))) : null,
-    status.message ? h("small", {}, ` ${status.message}`) : null);
+    status.message ? h("small", {}, " ", rich(status.message)) : null);
 }
 
 async function statusOf(rigId: number): Promise<RigStatus | ApiError> {
@@ -215,8 +215,8 @@ function drawStart(form: StartForm, r: RigRecords): void {
     computing ? h("p", { class: "hint" }, "The calibration being computed from ",
       link(`/measurements/${computing.id}`, `measurement #${computing.id}`),
       " is not in force yet: a measurement started now uses what is in force now.") : null,
-    capture ? notice("info", `The rig is busy with measurement #${capture.id} (${capture.state}${
-      CALIBRATION_PLANS[String(capture.plan.name)] ? `, the ${CALIBRATION_PLANS[String(capture.plan.name)]}` : ""}): `
+    capture ? notice("info", `The rig is busy with measurement #${capture.id}, ${capture.state}${
+      CALIBRATION_PLANS[String(capture.plan.name)] ? `: the ${CALIBRATION_PLANS[String(capture.plan.name)]}` : ""}. `
       + "Start is possible when it has ended.") : null);
 }
 
