@@ -25,7 +25,7 @@ import datetime as dt, json, sys
 from store.db import make_engine, session_factory
 from store.models import Calibration, Job, Measurement
 from store.settings import get_settings
-calibrating_rig, processing_rig, board, panel = (int(v) for v in sys.argv[1:5])
+calibrating_rig, processing_rig, computing_rig, board, panel = (int(v) for v in sys.argv[1:6])
 now = dt.datetime.now(dt.UTC)
 engine = make_engine(get_settings().database_url)
 with session_factory(engine)() as session:
@@ -36,7 +36,15 @@ with session_factory(engine)() as session:
     processing = Measurement(material_id=panel, rig_id=processing_rig, plan={"name": "measurement"},
                              state="processing", progress=0.2, started_at=now, captured_at=now,
                              manifest={"steps_completed": 16, "steps_planned": 16})
-    session.add_all([board_capture, processing])
+    # the third rig has no calibration in force: its measurement's calibrate job computes one from the session
+    computed = Measurement(material_id=panel, rig_id=computing_rig, plan={"name": "measurement"},
+                           state="processing", progress=0.05, started_at=now, captured_at=now)
+    session.add_all([board_capture, processing, computed])
+    session.flush()
+    computing = Job(key=f"calibrate-{computed.id}", kind="pipeline.calibrate", state="running", progress=0.4,
+                    attempts=1, measurement_id=computed.id, material_id=panel, started_at=now,
+                    payload={"measurement_id": computed.id, "rig_id": computing_rig})
+    session.add(computing)
     session.flush()
     def job(kind, state, *, progress=1.0, parent=None, payload=None, result=None):
         row = Job(key=f"{kind}-{processing.id}-{session.info.setdefault('n', 0)}", kind=kind, state=state,
@@ -62,6 +70,7 @@ with session_factory(engine)() as session:
         job("pipeline.view", state, progress=progress, parent=prepare.id)
     session.commit()
     print(json.dumps({"board_capture": board_capture.id, "processing": processing.id, "calibrate_job": calibrate.id,
+                      "computed": computed.id, "computing_job": computing.id,
                       "prepare_job": prepare.id, **{f"{k}_calibration": v for k, v in calibrations.items()}}))
 engine.dispose()
 """
@@ -75,7 +84,8 @@ def technician(server: Server) -> str:
 @pytest.fixture(scope="module")
 def lab(server: Server) -> dict[str, int]:
     ids = {}
-    for name in ("dome-calibrating", "dome-processing"):  # daemons that are not there: the records tell the state
+    # daemons that are not there: the records tell the state
+    for name in ("dome-calibrating", "dome-processing", "dome-computing"):
         status, body = server.api("POST", "/rigs", {"name": name, "daemon_host": "127.0.0.1",
                                                     "daemon_port": free_port(), "simulated": True})
         assert status == 201, body
@@ -84,9 +94,10 @@ def lab(server: Server) -> dict[str, int]:
         status, body = server.api("POST", "/materials", {"name": name})
         assert status == 201, body
         ids[name] = body["id"]
-    done = subprocess.run([sys.executable, "-c", STATES, str(ids["dome-calibrating"]), str(ids["dome-processing"]),
-                           str(ids["LED board"]), str(ids["Processing panel"])], env=server.env, capture_output=True,
-                          text=True, timeout=60, cwd=ROOT)
+    args = [str(ids[name]) for name in ("dome-calibrating", "dome-processing", "dome-computing", "LED board",
+                                        "Processing panel")]
+    done = subprocess.run([sys.executable, "-c", STATES, *args], env=server.env, capture_output=True, text=True,
+                          timeout=60, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
     return {**ids, **json.loads(done.stdout)}
 
@@ -119,6 +130,21 @@ def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, serv
     assert "plan led-board" in page.inner_text("#measurement-links")
     page.click("#measurement-rig")
     page.wait_for_selector("#calibration-progress")
+    assert not console, console
+
+
+def test_a_calibration_computed_in_processing_is_in_progress_too(page, server: Server, technician, lab, console):
+    sign_in_with_key(page, server, technician, f"/rigs/{lab['dome-computing']}")
+    page.wait_for_selector("#calibration-progress")
+    progress = page.inner_text("#calibration-progress")
+    assert (f"Job #{lab['computing_job']} computes the rig's calibration from the session of measurement "
+            f"#{lab['computed']}: running, 40% done.") in progress
+    assert "the one in progress" in page.inner_text("main") and "No calibration yet" not in page.inner_text("main")
+    assert page.locator("#start-form button[type=submit]").is_enabled()  # processing does not hold the rig
+    assert page.inner_text("#start-calibration").startswith("Start would use no geometric calibration")
+    page.click(f"#calibration-progress a[href='/jobs/{lab['computing_job']}']")
+    page.wait_for_selector("#job-related")
+    assert f"Rig #{lab['dome-computing']}" in page.inner_text("#job-related")
     assert not console, console
 
 

@@ -1,10 +1,10 @@
 // Rigs: each one's state and interlocks (GET /api/v1/rigs, /rigs/{id}/status); a rig's page starts a measurement.
 
 import {
-  ApiError, type Calibration, type CalibrationPage, describe, get, type Material, type MaterialPage, type Measurement, type MeasurementPage,
-  post, type Rig, type RigPage, type RigStatus,
+  ApiError, type Calibration, type CalibrationPage, describe, get, type Job, type Material, type MaterialPage,
+  type Measurement, type MeasurementDetail, type MeasurementPage, post, type Rig, type RigPage, type RigStatus,
 } from "../api";
-import { fill, fmtDate, h, link, notice, rich, table } from "../dom";
+import { fill, fmtDate, fmtPercent, h, link, notice, rich, table } from "../dom";
 import { progressCell } from "../progress";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
@@ -154,6 +154,19 @@ interface RigRecords {
   inForce: Record<CalibrationKind, Calibration | null>;
   open: Measurement[];
   recent: Measurement[];
+  /** pipeline.calibrate jobs computing a calibration from a measurement's session (none is in force). */
+  computing: Job[];
+}
+
+const MAX_PROCESSING_LOOKED_AT = 3;  // a rig processes one or two measurements at a time
+
+/** With a kind not in force, a processing measurement's pipeline.calibrate job computes it from the session. */
+async function computingJobs(open: Measurement[], missing: boolean): Promise<Job[]> {
+  if (!missing) return [];  // with both in force, the job only looks them up
+  const processing = open.filter((m) => m.state === "processing").slice(0, MAX_PROCESSING_LOOKED_AT);
+  const details = await Promise.all(processing.map((m) => get<MeasurementDetail>(`/measurements/${m.id}`)));
+  return details.flatMap((m) => m.jobs.filter((j) => j.kind === "pipeline.calibrate" &&
+                                                   (j.state === "running" || j.state === "queued")));
 }
 
 async function records(rigId: number): Promise<RigRecords> {
@@ -162,14 +175,15 @@ async function records(rigId: number): Promise<RigRecords> {
     get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 })]);
   // a kind without any version has none in force: no call (and no 404 in the browser's console)
   const forced = await Promise.all(CALIBRATION_KINDS.map((kind, i) => latest[i] ? inForce(rigId, kind) : null));
+  const open = recent.items.filter((m) => OPEN.has(m.state));
   return { latest: latest.filter((c): c is Calibration => c !== undefined),
-           inForce: { geometric: forced[0], radiometric: forced[1] },
-           open: recent.items.filter((m) => OPEN.has(m.state)), recent: recent.items.slice(0, 10) };
+           inForce: { geometric: forced[0], radiometric: forced[1] }, open, recent: recent.items.slice(0, 10),
+           computing: await computingJobs(open, forced.some((c) => c === null)) };
 }
 
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
 function calibrationTable(r: RigRecords): HTMLElement {
-  const running = r.open.some((m) => CALIBRATION_PLANS[String(m.plan.name)]);
+  const running = r.open.some((m) => CALIBRATION_PLANS[String(m.plan.name)]) || r.computing.length > 0;
   if (!r.latest.length) {
     return notice("info", running ? "No calibration is stored yet: the one in progress (above) is the first."
                                   : "No calibration yet: processing needs a geometric and a radiometric one.");
@@ -184,13 +198,18 @@ function calibrationTable(r: RigRecords): HTMLElement {
 /** A calibration under way: a calibration plan's capture on the rig, or its processing. */
 function calibrationProgress(r: RigRecords): HTMLElement | null {
   const running = r.open.filter((m) => CALIBRATION_PLANS[String(m.plan.name)]);
-  if (!running.length) return null;
+  if (!running.length && !r.computing.length) return null;
   return h("section", { id: "calibration-progress", class: "card" }, h("h2", {}, "Calibration in progress"),
     ...running.map((m) => h("div", { class: "calibration-run" },
       h("p", {}, `The ${CALIBRATION_PLANS[String(m.plan.name)]}: `,
         link(`/measurements/${m.id}`, `measurement #${m.id}`),
         `, ${m.state}, ${progressCell(m)}.`),
-      h("progress", { max: 1, value: m.progress, "aria-label": `measurement ${m.id}` }))));
+      h("progress", { max: 1, value: m.progress, "aria-label": `measurement ${m.id}` }))),
+    ...r.computing.map((j) => h("div", { class: "calibration-run" },
+      h("p", {}, link(`/jobs/${j.id}`, `Job #${j.id}`), " computes the rig's calibration from the session of ",
+        link(`/measurements/${j.measurement_id}`, `measurement #${j.measurement_id}`),
+        `: ${j.state}, ${fmtPercent(j.progress, 0)} done.`),
+      h("progress", { max: 1, value: j.progress, "aria-label": `job ${j.id}` }))));
 }
 
 function calibrationWords(kind: CalibrationKind, c: Calibration | null): string {
