@@ -49,6 +49,11 @@ export function fmtTime(iso: string | null | undefined): string {
   return d.toDateString() === new Date().toDateString() ? d.toLocaleTimeString() : d.toLocaleString();
 }
 
+/** "1 step", "3 steps": a count with its noun (regular plurals only). */
+export function plural(count: number, noun: string): string {
+  return `${count} ${noun}${count === 1 ? "" : "s"}`;
+}
+
 /** Bytes in binary units with three significant figures: 512 B, 21.7 MiB, 1.25 GiB. */
 export function fmtBytes(bytes: unknown): string {
   if (typeof bytes !== "number" || !Number.isFinite(bytes) || bytes < 0) return "-";

@@ -4,7 +4,7 @@
 // monitor), the measurement's own state changes (store/measurements.py) and its jobs' (workers/events.py); each
 // carries `at`, when it was published, so a replayed line shows its own time.
 
-import { fmtPercent, fmtTime, h, rich } from "./dom";
+import { fmtPercent, fmtTime, h, plural, rich } from "./dom";
 import type { StreamEvent } from "./sse";
 
 export type EventKind = "step" | "fault" | "state" | "job" | "rig";
@@ -48,7 +48,8 @@ export function eventSentence(event: StreamEvent): { kind: EventKind; text: stri
     const at = d.loop !== undefined && d.light !== undefined ? ` (loop ${str(d.loop)}, light ${str(d.light)})` : "";
     const count = typeof d.done === "number" && typeof d.total === "number"
       ? `; ${d.done} of ${d.total} steps done` : "";
-    return { kind: "step", text: `Step ${step}${at} captured: ${str(d.frames)} frames${count}.` };
+    const frames = typeof d.frames === "number" ? plural(d.frames, "frame") : "its frames";
+    return { kind: "step", text: `Step ${step}${at} captured: ${frames}${count}.` };
   }
   if (what === "fault") return { kind: "fault", text: `Fault at step ${step}${tail(d.problem)}` };
   if (what === "connection") {

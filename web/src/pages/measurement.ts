@@ -6,7 +6,7 @@
 import { describe, get, type JobDetail, type Measurement, type MeasurementCreate, type MeasurementDetail, post }
   from "../api";
 import { navigate } from "../router";
-import { fmtDate, h, link, notice, rich, table } from "../dom";
+import { fmtDate, h, link, notice, plural, rich, table } from "../dom";
 import { EventLog, eventSentence } from "../event-log";
 import { attemptsText, measurementFailure, resumable } from "../failures";
 import { captured, captureFraction, captureText, processing, stageName } from "../progress";
@@ -44,7 +44,7 @@ class ProgressGrid {
         const cell = this.cells.get(`${loop}:${light}`);
         const cls = !cell ? "cell" : cell.fault ? "cell fault" : cell.frames ? "cell done" : "cell";
         return h("td", { class: cls, title: cell ? `loop ${loop}, light ${light}: ${cell.frames} frames, ` +
-                                                   `${cell.attempts} attempt(s)${cell.fault ? ", fault" : ""}` : "" });
+                                                   `${plural(cell.attempts, "attempt")}${cell.fault ? ", fault" : ""}` : "" });
       })));
     this.el.replaceChildren(lights.length ? h("table", {},
       h("thead", {}, h("tr", {}, h("th", {}, ""), ...lights.map((l) => h("th", {}, String(l))))),
@@ -148,7 +148,7 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     const seen = faults.children.length;
     failure.replaceChildren(h("h2", {}, "Why it failed"),
       h("p", { id: "failure-stage" }, why.stage), h("p", { id: "failure-cause" }, why.cause),
-      h("p", { id: "failure-faults" }, seen ? `The rig reported ${seen} fault(s) during the capture, listed ` +
+      h("p", { id: "failure-faults" }, seen ? `The rig reported ${plural(seen, "fault")} during the capture, listed ` +
         "under Faults below." : "The rig reported no fault at a step before it stopped."),
       h("p", { id: "failure-next" }, h("strong", {}, "What to do next: "), why.next));
   }
@@ -168,7 +168,6 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     state.className = `status state-${m.state}`;
     state.replaceChildren(`${m.state}`, m.error ? rich(` - ${m.error}`) : "");
     bar.value = captureFraction(m);
-    const plural = (n: number, what: string) => `${n} ${what}${n === 1 ? "" : "s"}`;
     const live = grid.doneSteps || !captured(m)
       ? `${plural(grid.doneSteps, "step")} and ${plural(grid.frames, "frame")} seen live` : "";
     counts.replaceChildren(captureText(m, live));
