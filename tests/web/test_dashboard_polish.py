@@ -165,3 +165,23 @@ def test_every_control_shows_its_focus(page, server: Server, technician, records
         seen.add(focused["tag"])
     assert {"a", "button", "select", "input"} <= seen, seen  # the bar's links and Sign out; the log's filter
     assert not console, console
+
+
+def test_the_keyboard_steps_through_the_job_filter(page, server: Server, technician, records, console):
+    """Arrow keys change a select at each press: the list is filtered in place, and the select keeps the focus."""
+    sign_in_with_key(page, server, technician, "/jobs")
+    page.wait_for_selector("#job-table")
+    page.focus("#job-state")
+    page.keyboard.press("ArrowDown")
+    page.keyboard.press("ArrowDown")
+    page.wait_for_url(f"{server.url}/jobs?state=running")
+    assert page.evaluate("() => document.activeElement?.id") == "job-state"
+    page.wait_for_selector("#job-list .notice")  # no job runs
+    assert page.inner_text("#job-list") == "No running job."
+    page.keyboard.press("ArrowUp")
+    page.wait_for_url(f"{server.url}/jobs?state=failed")
+    page.locator("#job-table tbody tr", has_text=f"#{records['job']}").wait_for()
+    assert page.evaluate("() => document.activeElement?.id") == "job-state"
+    page.go_back()  # the filter replaced the address: back leaves the jobs page
+    page.wait_for_function("() => location.pathname !== '/jobs'")
+    assert not console, console

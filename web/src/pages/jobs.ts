@@ -3,7 +3,7 @@
 import { ApiError, describe, get, type Job, type JobDetail, type JobPage, post } from "../api";
 import { fill, fmtDate, h, link, notice, rich, table } from "../dom";
 import { attemptsText, jobFailure } from "../failures";
-import { navigate, type Cleanup, type Params } from "../router";
+import type { Cleanup, Params } from "../router";
 import { can } from "../session";
 import { subscribe } from "../sse";
 
@@ -35,18 +35,27 @@ function actions(job: Job, done: (job: JobDetail) => void, out: HTMLElement): HT
 }
 
 export async function jobsPage(root: HTMLElement, _params: Params, query: URLSearchParams): Promise<Cleanup | void> {
-  const state = query.get("state") ?? "";
+  let state = query.get("state") ?? "";
+  let loads = 0;
   const filter = h("select", { id: "job-state", name: "state" },
     ...STATES.map((s) => h("option", { value: s, selected: s === state }, s || "every state")));
-  filter.addEventListener("change", () => navigate(filter.value ? `/jobs?state=${filter.value}` : "/jobs"));
+  // Filtered in place (the address replaced, not a new page): the select keeps the keyboard's focus, and its
+  // arrow keys, which change it at each press, step through the states.
+  filter.addEventListener("change", () => {
+    state = filter.value;
+    history.replaceState(null, "", state ? `/jobs?state=${state}` : "/jobs");
+    void load();
+  });
   const message = h("div", {});
   const list = h("div", { id: "job-list" }, h("p", { class: "hint" }, "Loading..."));
   root.append(h("h1", {}, "Jobs"), h("p", {}, h("label", {}, "Show ", filter)), message, list);
 
   async function load(): Promise<boolean> {
+    const ticket = ++loads;
     let page: JobPage;
     try {
       page = await get<JobPage>("/jobs", { state, limit: 100 });
+      if (ticket !== loads) return true;  // a later filter's answer draws the list
     } catch (error) {
       list.replaceChildren(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",
                                   describe(error, "cannot list jobs")));
