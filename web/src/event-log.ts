@@ -69,6 +69,14 @@ export function eventSentence(event: StreamEvent): { kind: EventKind; text: stri
   return { kind: "state", text: `${what || event.type}${tail(fields.join(", "))}` };
 }
 
+/** One event as a list item: its time, then its sentence (its kind in data-kind). */
+export function eventLine(event: StreamEvent): HTMLLIElement {
+  const { kind, text } = eventSentence(event);
+  const at = str(event.data.at);
+  return h("li", { "data-kind": kind, class: `log-${kind}` }, h("time", { datetime: at }, fmtTime(at)), " ",
+           rich(text));
+}
+
 /** The log: newest first, at most `max` lines, with a kind filter and a text search. */
 export class EventLog {
   readonly list = h("ol", { id: "measurement-log", class: "log" });
@@ -86,10 +94,7 @@ export class EventLog {
   }
 
   add(event: StreamEvent): void {
-    const { kind, text } = eventSentence(event);
-    const at = str(event.data.at);
-    const line = h("li", { "data-kind": kind, class: `log-${kind}` },
-      h("time", { datetime: at }, fmtTime(at)), " ", rich(text));
+    const line = eventLine(event);
     line.hidden = !this.shows(line);
     this.list.prepend(line);
     while (this.list.children.length > this.max) this.list.lastElementChild!.remove();

@@ -7,7 +7,7 @@ import { describe, get, type JobDetail, type Measurement, type MeasurementCreate
   from "../api";
 import { navigate } from "../router";
 import { fmtDate, h, link, notice, plural, rich, table } from "../dom";
-import { EventLog, eventSentence } from "../event-log";
+import { EventLog, eventLine } from "../event-log";
 import { attemptsText, measurementFailure, resumable } from "../failures";
 import { captured, captureFraction, captureText, processing, stageName } from "../progress";
 import type { Cleanup, Params } from "../router";
@@ -43,8 +43,9 @@ class ProgressGrid {
       ...lights.map((light) => {
         const cell = this.cells.get(`${loop}:${light}`);
         const cls = !cell ? "cell" : cell.fault ? "cell fault" : cell.frames ? "cell done" : "cell";
-        return h("td", { class: cls, title: cell ? `loop ${loop}, light ${light}: ${cell.frames} frames, ` +
-                                                   `${plural(cell.attempts, "attempt")}${cell.fault ? ", fault" : ""}` : "" });
+        const what = cell ? `loop ${loop}, light ${light}: ${plural(cell.frames, "frame")}, ` +
+                            `${plural(cell.attempts, "attempt")}${cell.fault ? ", fault" : ""}` : "";
+        return h("td", { class: cls, title: what, "aria-label": what || `loop ${loop}, light ${light}: not yet` });
       })));
     this.el.replaceChildren(lights.length ? h("table", {},
       h("thead", {}, h("tr", {}, h("th", {}, ""), ...lights.map((l) => h("th", {}, String(l))))),
@@ -237,7 +238,7 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     if (what === "progress") grid.step(d, false);
     if (what === "fault") {
       grid.step(d, true);
-      faults.append(h("li", {}, rich(eventSentence(event).text)));
+      faults.append(eventLine(event));
     }
     if (typeof d.done === "number" && typeof d.total === "number" && d.total > 0 && event.type !== "job" &&
         CAPTURING.has(m.state) && !captured(m)) {  // after the capture, progress is the processing's share
