@@ -133,6 +133,20 @@ def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, serv
     assert not console, console
 
 
+def test_the_rig_list_says_what_each_rig_measures_now(page, server: Server, technician, lab, console):
+    sign_in_with_key(page, server, technician, "/rigs")
+    now = {name: page.locator("#rig-table tbody tr", has_text=name).locator(".rig-now")
+           for name in ("dome-calibrating", "dome-processing")}
+    now["dome-calibrating"].locator("a").wait_for()
+    assert now["dome-calibrating"].inner_text() == (f"#{lab['board_capture']} the geometric calibration (the LED "
+                                                   "board), capturing, 38% of the steps")
+    processing = now["dome-processing"].inner_text()
+    assert processing == f"#{lab['processing']} measurement, processing, captured; 20% processed"
+    now["dome-calibrating"].locator("a").click()
+    page.wait_for_url(f"{server.url}/measurements/{lab['board_capture']}")
+    assert not console, console
+
+
 def test_a_calibration_computed_in_processing_is_in_progress_too(page, server: Server, technician, lab, console):
     sign_in_with_key(page, server, technician, f"/rigs/{lab['dome-computing']}")
     page.wait_for_selector("#calibration-progress")

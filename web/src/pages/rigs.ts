@@ -49,14 +49,28 @@ export async function rigsPage(root: HTMLElement): Promise<Cleanup | void> {
     return;
   }
   const cells = new Map<number, HTMLElement>();
-  root.append(table(["Rig", "Daemon", "State and interlocks"], rigs.map((rig) => {
+  const busy = new Map<number, HTMLElement>();
+  root.append(table(["Rig", "Daemon", "State and interlocks", "Measuring now"], rigs.map((rig) => {
     const cell = h("span", {}, "asking...");
     cells.set(rig.id, cell);
+    busy.set(rig.id, h("span", { class: "rig-now" }));
     return [link(`/rigs/${rig.id}`, rig.name, rig.simulated ? " (simulated)" : ""),
-            `${rig.daemon_host}:${rig.daemon_port}`, cell];
+            `${rig.daemon_host}:${rig.daemon_port}`, cell, busy.get(rig.id)];
   }), { id: "rig-table" }));
-  const refresh = () => rigs.forEach(async (rig) => cells.get(rig.id)!.replaceChildren(statusView(
-    await statusOf(rig.id))));
+  const refreshOpen = async () => {
+    const open = await openMeasurements().catch(() => null);
+    if (!open) return;  // the state column still says what the daemons do
+    for (const [rigId, cell] of busy) {
+      const here = open.filter((m) => m.rig_id === rigId);
+      fill(cell, ...(here.length ? here.flatMap((m, i) => [i ? "; " : "", link(`/measurements/${m.id}`, `#${m.id}`),
+        ` ${calibrationPlanName(m) ?? String(m.plan.name ?? "measurement")}, ${m.state}, ${progressCell(m)}`])
+        : ["-"]));
+    }
+  };
+  const refresh = () => {
+    rigs.forEach(async (rig) => cells.get(rig.id)!.replaceChildren(statusView(await statusOf(rig.id))));
+    void refreshOpen();
+  };
   refresh();
   const timer = setInterval(refresh, STATUS_POLL_MS);
   return () => clearInterval(timer);
@@ -128,6 +142,19 @@ const CALIBRATION_PLANS: Record<string, string> = {
 };
 const CAPTURING = new Set(["pending", "capturing", "paused"]);
 const OPEN = new Set([...CAPTURING, "processing"]);
+
+/** "the geometric calibration (the LED board)" for a calibration plan's measurement, else undefined. */
+function calibrationPlanName(m: Measurement): string | undefined {
+  const name = CALIBRATION_PLANS[String(m.plan.name)];
+  return name && `the ${name}`;
+}
+
+/** Every open measurement of every rig: one call per open state (the list filters by one state). */
+async function openMeasurements(): Promise<Measurement[]> {
+  const pages = await Promise.all([...OPEN].map((state) => get<MeasurementPage>("/measurements",
+                                                                               { state, limit: 200 })));
+  return pages.flatMap((p) => p.items);
+}
 
 /** The newest version of one kind: the list is by version, so the last item of the page of one (at most two
  * calls, however many versions the rig has). */
