@@ -148,10 +148,10 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     if (!why) return;
     const seen = faults.children.length;
     failure.replaceChildren(h("h2", {}, "Why it failed"),
-      h("p", { id: "failure-stage" }, why.stage), h("p", { id: "failure-cause" }, why.cause),
+      h("p", { id: "failure-stage" }, why.stage), h("p", { id: "failure-cause" }, rich(why.cause)),
       h("p", { id: "failure-faults" }, seen ? `The rig reported ${plural(seen, "fault")} during the capture, listed ` +
         "under Faults below." : "The rig reported no fault at a step before it stopped."),
-      h("p", { id: "failure-next" }, h("strong", {}, "What to do next: "), why.next));
+      h("p", { id: "failure-next" }, h("strong", {}, "What to do next: "), rich(why.next)));
   }
 
   /** Once its calibrate job has succeeded: which calibration the processing used (fetched once). */
