@@ -200,8 +200,23 @@ def test_measurement_calibration_job_rig_and_material_link_both_ways(page, serve
     page.wait_for_selector("#material-measurement-table")
     row = page.locator("#material-measurement-table tbody tr", has_text=f"#{lab['processing']}")
     assert row.locator(f"a[href='/rigs/{rig}']").count() == 1 and "captured; 20% processed" in row.inner_text()
+    # material -> every job of it (narrowed by state too) -> back
+    material = lab["Processing panel"]
+    page.click(f"#material-measurements a[href='/jobs?material_id={material}']")
+    page.wait_for_selector("#job-table")
+    assert page.inner_text("main h1") == f"Jobs of material #{material}"
+    rows = page.locator("#job-table tbody tr")
+    assert rows.count() == 7  # this measurement's six, and the calibrate job of the third rig's
+    assert page.locator(f"#job-table tbody a[href='/materials/{material}']").count() == 7
+    page.select_option("#job-state", "running")
+    page.wait_for_url(f"{server.url}/jobs?material_id={material}&state=running")
+    page.wait_for_function("() => document.querySelectorAll('#job-table tbody tr').length === 2")
+    page.click(f"#job-owner a[href='/materials/{material}']")
+    page.wait_for_selector("#material-measurement-table")
+    row = page.locator("#material-measurement-table tbody tr", has_text=f"#{lab['processing']}")
     row.locator(f"a[href='/measurements/{lab['processing']}']").click()
     page.wait_for_selector("#measurement-job-table")
+    assert page.locator(f"a[href='/jobs?measurement_id={lab['processing']}']").count() == 1
     view = page.locator("#measurement-job-table tbody tr", has_text="pipeline.view").first
     view.locator("a").click()
     page.wait_for_selector("#job-related")

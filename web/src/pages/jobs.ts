@@ -1,7 +1,7 @@
 // Jobs: the list with failures first to hand, a job's log and error, retry and cancel (GET/POST /api/v1/jobs).
 
 import { ApiError, describe, get, type Job, type JobDetail, type JobPage, post } from "../api";
-import { fill, fmtDate, h, link, notice, rich, table } from "../dom";
+import { append, fill, fmtDate, h, link, notice, rich, table } from "../dom";
 import { attemptsText, jobFailure } from "../failures";
 import type { Cleanup, Params } from "../router";
 import { can } from "../session";
@@ -10,6 +10,9 @@ import { subscribe } from "../sse";
 const STATES = ["", "failed", "running", "queued", "succeeded", "cancelled"];
 const RETRYABLE = new Set(["failed", "cancelled"]);
 const CANCELLABLE = new Set(["queued", "running"]);
+/** The owners a list of jobs can be narrowed to: query name, page, and what it is called. */
+const OWNERS: [string, string, string][] = [["measurement_id", "/measurements", "measurement"],
+                                            ["material_id", "/materials", "material"]];
 
 function action(job: Job, verb: "retry" | "cancel", done: (job: JobDetail) => void, out: HTMLElement):
     HTMLButtonElement {
@@ -41,20 +44,32 @@ export async function jobsPage(root: HTMLElement, _params: Params, query: URLSea
     ...STATES.map((s) => h("option", { value: s, selected: s === state }, s || "every state")));
   // Filtered in place (the address replaced, not a new page): the select keeps the keyboard's focus, and its
   // arrow keys, which change it at each press, step through the states.
+  // the jobs of one measurement or material (their pages link here), kept with the state filter
+  const owner = OWNERS.map(([name, path, what]) => ({ name, path, what, id: Number(query.get(name)) || null }))
+    .find((o) => o.id !== null);
+  const address = () => {
+    const next = new URLSearchParams();
+    if (owner) next.set(owner.name, String(owner.id));
+    if (state) next.set("state", state);
+    return next.size ? `/jobs?${next}` : "/jobs";
+  };
   filter.addEventListener("change", () => {
     state = filter.value;
-    history.replaceState(null, "", state ? `/jobs?state=${state}` : "/jobs");
+    history.replaceState(null, "", address());
     void load();
   });
   const message = h("div", {});
   const list = h("div", { id: "job-list" }, h("p", { class: "hint" }, "Loading..."));
-  root.append(h("h1", {}, "Jobs"), h("p", {}, h("label", {}, "Show ", filter)), message, list);
+  append(root, h("h1", {}, owner ? `Jobs of ${owner.what} #${owner.id}` : "Jobs"),
+    owner ? h("p", { id: "job-owner" }, link(`${owner.path}/${owner.id}`, `The ${owner.what}`), "; ",
+              link(state ? `/jobs?state=${state}` : "/jobs", "every job")) : null,
+    h("p", {}, h("label", {}, "Show ", filter)), message, list);
 
   async function load(): Promise<boolean> {
     const ticket = ++loads;
     let page: JobPage;
     try {
-      page = await get<JobPage>("/jobs", { state, limit: 100 });
+      page = await get<JobPage>("/jobs", { state, limit: 100, ...(owner ? { [owner.name]: owner.id } : {}) });
       if (ticket !== loads) return true;  // a later filter's answer draws the list
     } catch (error) {
       list.replaceChildren(notice(error instanceof ApiError && error.unavailable ? "unavailable" : "error",

@@ -204,7 +204,8 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     h("section", { class: "card" }, state, counts, bar, processingText, processingBar, calibration, interlock,
       controls, message, live), failure,
     h("h2", {}, "Progress per loop and light"), grid.el,
-    h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs, h("h2", {}, "Events"), log.el);
+    h("h2", {}, "Faults"), faults, h("h2", {}, "Jobs"), jobs,
+    h("p", { class: "hint" }, link(`/jobs?measurement_id=${m.id}`, "These jobs in the jobs list"), " (retry, cancel)."), h("h2", {}, "Events"), log.el);
   draw();
 
   let refetch: ReturnType<typeof setTimeout> | null = null;
