@@ -156,6 +156,8 @@ def test_a_calibration_computed_in_processing_is_in_progress_too(page, server: S
     assert "the one in progress" in page.inner_text("main") and "No calibration yet" not in page.inner_text("main")
     assert page.locator("#start-form button[type=submit]").is_enabled()  # processing does not hold the rig
     assert page.inner_text("#start-calibration").startswith("Start would use no geometric calibration")
+    assert f"The calibration being computed from measurement #{lab['computed']} is not in force yet" in \
+        page.inner_text("#start-uses")
     page.click(f"#calibration-progress a[href='/jobs/{lab['computing_job']}']")
     page.wait_for_selector("#job-related")
     assert f"Rig #{lab['dome-computing']}" in page.inner_text("#job-related")

@@ -128,7 +128,7 @@ function startForm(rig: Rig): StartForm {
   return { el: h("div", {}, form, message), button: start, uses };
 }
 
-/** The form is held while the rig is busy (data-busy set by the calibration state). */
+/** The form is held while a capture has the rig (data-busy, set by drawStart). */
 function busy(form: HTMLElement): boolean {
   return form.dataset.busy === "true";
 }
@@ -147,6 +147,10 @@ const OPEN = new Set([...CAPTURING, "processing"]);
 function calibrationPlanName(m: Measurement): string | undefined {
   const name = CALIBRATION_PLANS[String(m.plan.name)];
   return name && `the ${name}`;
+}
+
+function capitalised(text: string): string {
+  return text.charAt(0).toUpperCase() + text.slice(1);
 }
 
 /** Every open measurement of every rig: one call per open state (the list filters by one state). */
@@ -210,7 +214,7 @@ async function records(rigId: number): Promise<RigRecords> {
 
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
 function calibrationTable(r: RigRecords): HTMLElement {
-  const running = r.open.some((m) => CALIBRATION_PLANS[String(m.plan.name)]) || r.computing.length > 0;
+  const running = r.open.some((m) => calibrationPlanName(m)) || r.computing.length > 0;
   if (!r.latest.length) {
     return notice("info", running ? "No calibration is stored yet: the one in progress (above) is the first."
                                   : "No calibration yet: processing needs a geometric and a radiometric one.");
@@ -224,11 +228,11 @@ function calibrationTable(r: RigRecords): HTMLElement {
 
 /** A calibration under way: a calibration plan's capture on the rig, or its processing. */
 function calibrationProgress(r: RigRecords): HTMLElement | null {
-  const running = r.open.filter((m) => CALIBRATION_PLANS[String(m.plan.name)]);
+  const running = r.open.filter((m) => calibrationPlanName(m));
   if (!running.length && !r.computing.length) return null;
   return h("section", { id: "calibration-progress", class: "card" }, h("h2", {}, "Calibration in progress"),
     ...running.map((m) => h("div", { class: "calibration-run" },
-      h("p", {}, `The ${CALIBRATION_PLANS[String(m.plan.name)]}: `,
+      h("p", {}, `${capitalised(calibrationPlanName(m)!)}: `,
         link(`/measurements/${m.id}`, `measurement #${m.id}`),
         `, ${m.state}, ${progressCell(m)}.`),
       h("progress", { max: 1, value: m.progress, "aria-label": `measurement ${m.id}` }))),
@@ -247,7 +251,8 @@ function calibrationWords(kind: CalibrationKind, c: Calibration | null): string 
 /** What Start would use, and what holds it: a capture on the rig, or a calibration not in force yet. */
 function drawStart(form: StartForm, r: RigRecords): void {
   const capture = r.open.find((m) => CAPTURING.has(m.state));
-  const computing = r.open.find((m) => m.state === "processing" && CALIBRATION_PLANS[String(m.plan.name)]);
+  const computing = r.open.find((m) => m.state === "processing" && calibrationPlanName(m))?.id ??
+    r.computing[0]?.measurement_id;
   const missing = CALIBRATION_KINDS.filter((k) => !r.inForce[k]);
   const formEl = form.button.form!;
   formEl.dataset.busy = String(capture !== undefined);
@@ -259,11 +264,11 @@ function drawStart(form: StartForm, r: RigRecords): void {
       + "calibrates from the session's own calibration captures (plans led-board and exposure-series) and fails "
       + "without them: capture or upload them first.") : null,
     computing ? h("p", { class: "hint" }, "The calibration being computed from ",
-      link(`/measurements/${computing.id}`, `measurement #${computing.id}`),
+      link(`/measurements/${computing}`, `measurement #${computing}`),
       " is not in force yet: a measurement started now uses what is in force now.") : null,
     capture ? notice("info", `The rig is busy with measurement #${capture.id}, ${capture.state}${
-      CALIBRATION_PLANS[String(capture.plan.name)] ? `: the ${CALIBRATION_PLANS[String(capture.plan.name)]}` : ""}. `
-      + "Start is possible when it has ended.") : null);
+      calibrationPlanName(capture) ? `: ${calibrationPlanName(capture)}` : ""}. Start is possible when it has ended.`)
+      : null);
 }
 
 function recentMeasurements(r: RigRecords): HTMLElement {
