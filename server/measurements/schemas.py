@@ -50,13 +50,16 @@ class MeasurementCreate(BaseModel):
 
 class MeasurementPublic(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{
-        "id": 5, "material_id": 7, "rig_id": 1, "plan": {"name": "measurement", "lights": [0, 1, 2]},
+        "id": 5, "material_id": 7, "material_name": "Silver metallic 7", "rig_id": 1, "rig_name": "dome-1",
+        "plan": {"name": "measurement", "lights": [0, 1, 2]},
         "state": "capturing", "progress": 0.25, "operator": "alice", "capture_path": "/data/captures/m-5",
         "error": None, "fitted_model_id": None, **EXAMPLE_TIMES}]})
 
     id: int
     material_id: int
+    material_name: str = Field(description="the material's name, for a list that names the sample")
     rig_id: int | None
+    rig_name: str | None = Field(description="the rig's name (none once the rig is deleted)")
     plan: dict[str, JsonValue]
     state: MeasurementState = Field(description="pending -> capturing (paused) -> processing -> completed, or "
                                                 "failed / aborted")
@@ -72,7 +75,9 @@ class MeasurementPublic(BaseModel):
 
     @classmethod
     def fields_of(cls, row: Measurement, operator: str | None) -> dict:
-        return {**{name: getattr(row, name) for name in cls.model_fields if name != "operator"}, "operator": operator}
+        named = {"operator": operator, "material_name": row.material.name,
+                 "rig_name": row.rig.name if row.rig is not None else None}
+        return {**{name: getattr(row, name) for name in cls.model_fields if name not in named}, **named}
 
     @classmethod
     def from_row(cls, row: Measurement, operator: str | None) -> MeasurementPublic:

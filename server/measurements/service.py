@@ -19,7 +19,7 @@ from pathlib import Path
 
 from pydantic import JsonValue
 from sqlalchemy import Select, func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, selectinload
 
 from rig_driver.states import RUN_ENDS, RigState
 from server import rig_client
@@ -192,6 +192,7 @@ def list_measurements(session: Session, *, state: str | None = None, material_id
     filters = dict(state=state, material_id=material_id, rig_id=rig_id)
     total = session.scalar(_filtered(select(func.count(Measurement.id)), **filters)) or 0
     rows = session.scalars(_filtered(select(Measurement), **filters)
+                           .options(selectinload(Measurement.material), selectinload(Measurement.rig))  # their names
                            .order_by(Measurement.created_at.desc(), Measurement.id.desc()).limit(limit).offset(offset))
     return list(rows), total
 

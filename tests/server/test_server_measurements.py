@@ -222,6 +222,15 @@ def test_list_filters_and_paginates(api, engine, sample_materials):
     assert api.client.get(f"/api/v1/measurements?material_id={second}&state=completed",
                           headers=viewer).json()["total"] == 1
     assert api.client.get("/api/v1/measurements?state=sleeping", headers=viewer).status_code == 422
+    # each names its sample and rig (the dashboard's lists show names, not ids); a deleted rig's is none
+    names = {(m["material_id"], m["material_name"], m["rig_name"]) for m in page["items"]}
+    material_names = {first: sample_materials["silver"]["name"], second: sample_materials["red"]["name"]}
+    assert names <= {(mid, material_names[mid], "dome-1") for mid in (first, second)}
+    one = api.client.get(f"/api/v1/measurements/{everything[0]}", headers=viewer).json()
+    assert (one["material_name"], one["rig_name"]) == (material_names[second], "dome-1")
+    with db.session_scope(engine) as session:
+        session.add(Measurement(material_id=first, rig_id=None, state="failed", plan={"name": "measurement"}))
+    assert api.client.get("/api/v1/measurements?limit=1", headers=viewer).json()["items"][0]["rig_name"] is None
     assert api.client.get("/api/v1/measurements/999999", headers=viewer).status_code == 404
 
 

@@ -122,12 +122,13 @@ def test_the_rig_page_shows_a_calibration_in_progress_and_holds_start(page, serv
     assert f"busy with measurement #{lab['board_capture']}" in uses
     assert page.inner_text("#start-calibration") == ("Start would use no geometric calibration (none is in force) and "
                                                     "no radiometric calibration (none is in force).")
-    assert "led-board" in page.inner_text("#rig-measurements")
+    assert "LED board" in page.inner_text("#rig-measurements") and "led-board" in page.inner_text("#rig-measurements")
     assert page.title() == "Rig dome-calibrating - paintlab"
 
     page.click(f"#calibration-progress a[href='/measurements/{lab['board_capture']}']")
     page.wait_for_selector("#measurement-rig")
-    assert "plan led-board" in page.inner_text("#measurement-links")
+    links = page.inner_text("#measurement-links")
+    assert links.startswith("Material LED board, on rig dome-calibrating, plan led-board")
     page.click("#measurement-rig")
     page.wait_for_selector("#calibration-progress")
     assert not console, console
@@ -201,7 +202,8 @@ def test_measurement_calibration_job_rig_and_material_link_both_ways(page, serve
     page.click(f"#job-related a[href='/materials/{lab['Processing panel']}']")
     page.wait_for_selector("#material-measurement-table")
     row = page.locator("#material-measurement-table tbody tr", has_text=f"#{lab['processing']}")
-    assert row.locator(f"a[href='/rigs/{rig}']").count() == 1 and "captured; 20% processed" in row.inner_text()
+    assert row.locator(f"a[href='/rigs/{rig}']").inner_text() == "dome-processing"
+    assert "captured; 20% processed" in row.inner_text()
     # material -> every job of it (narrowed by state too) -> back
     material = lab["Processing panel"]
     page.click(f"#material-measurements a[href='/jobs?material_id={material}']")

@@ -32,7 +32,7 @@ async function load(section: HTMLElement, materialId: number): Promise<void> {
   }
   parts.push(page.items.length ? table(["Measurement", "Rig", "State", "Progress", "Created", "Error"],
     page.items.map((m) => [link(`/measurements/${m.id}`, `#${m.id}`),
-      m.rig_id ? link(`/rigs/${m.rig_id}`, `rig #${m.rig_id}`) : "-", m.state, progressCell(m), fmtDate(m.created_at),
+      m.rig_id ? link(`/rigs/${m.rig_id}`, m.rig_name ?? `rig #${m.rig_id}`) : "-", m.state, progressCell(m), fmtDate(m.created_at),
       rich(m.error ?? "")]),
     { id: "material-measurement-table" }) : h("p", { class: "hint" }, "No measurement of this material yet."));
   parts.push(h("p", {}, link(`/jobs?material_id=${materialId}`, "Every job of this material"),

@@ -196,10 +196,10 @@ export async function measurementPage(root: HTMLElement, params: Params): Promis
     h("h1", {}, `Measurement #${m.id}`),
     h("p", { id: "measurement-links" }, "Material ", h("a", { id: "measurement-material",
                                                               href: `/materials/${m.material_id}`, "data-route": true },
-                                                     `#${m.material_id}`),
+                                                     m.material_name),
       m.rig_id ? ", on " : "",
-      m.rig_id ? h("a", { id: "measurement-rig", href: `/rigs/${m.rig_id}`, "data-route": true }, `rig #${m.rig_id}`)
-               : "",
+      m.rig_id ? h("a", { id: "measurement-rig", href: `/rigs/${m.rig_id}`, "data-route": true },
+                   `rig ${m.rig_name ?? `#${m.rig_id}`}`) : "",
       `, plan ${String(m.plan.name ?? "measurement")}, by ${m.operator ?? "-"}, created ${fmtDate(m.created_at)}`),
     h("section", { class: "card" }, state, counts, bar, processingText, processingBar, calibration, interlock,
       controls, message, live), failure,

@@ -274,7 +274,7 @@ function drawStart(form: StartForm, r: RigRecords): void {
 function recentMeasurements(r: RigRecords): HTMLElement {
   if (!r.recent.length) return h("p", { class: "hint" }, "No measurement on this rig yet.");
   return table(["Measurement", "Material", "Plan", "State", "Progress", "Operator", "Created"], r.recent.map((m) => [
-    link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, `material #${m.material_id}`),
+    link(`/measurements/${m.id}`, `#${m.id}`), link(`/materials/${m.material_id}`, m.material_name),
     String(m.plan.name ?? "measurement"), m.state, progressCell(m), m.operator ?? "-", fmtDate(m.created_at)]),
   { id: "rig-measurements" });
 }
