@@ -32,6 +32,7 @@ from carpaint.process import ProcessPlan, assemble_bundle, exposure_factors, pla
 from carpaint.raw_capture import RawCapture
 from store.calibrations import CalibrationKind, add_calibration, in_force
 from store.db import utcnow
+from store.fit_file import save_fit
 from store.models import Calibration, Measurement, Rig
 from workers.files import blob_store, get_bytes, get_directory, put_directory, put_file
 from workers.pipeline import (
@@ -214,7 +215,7 @@ def fit(context) -> dict:
     t2 = time.perf_counter()
     if not result.success:
         raise ValueError(f"the fit failed ({result.status}): {result.message}")
-    result.save(out / "fit.json")
+    save_fit(result, out / "fit.json")  # checked against FIT.json's schema first
     stored = put_file(blobs, out / "fit.json")
     (out / "samples.json").write_text(json.dumps(plot_samples(samples, result)))
     return {"fit_sha256": stored.sha256, "lobe_count": result.lobe_count, "residuals": result.residuals,

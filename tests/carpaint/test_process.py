@@ -24,6 +24,10 @@ CAMERAS = 40  # the fewest Fibonacci dome positions with mirror pairs inside the
 FRAME = (160, 120)
 RESOLUTION = 32
 PAINT = "silver-metallic"
+# The module's session (6,400 frames of 40 cameras rendered in this process) takes about 210 s
+# on a quiet core and passed 600 s in a suite run beside a demo loop with both cores busy; the
+# timeout counts the first test's setup, which builds it.
+pytestmark = pytest.mark.timeout(1800)
 
 
 @pytest.fixture(scope="module")
