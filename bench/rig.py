@@ -20,11 +20,19 @@
    baseline of rendering in a thread of the controller's process (``--render-workers 0``), and
    the control: the same burners and poller for 30 s with no capture (what the machine's load
    alone costs a reply); the ratio of the two p99s says how much the rendering adds.
+5. ``timing``: the timing table of docs/rig-protocol.md 9.2 measured, not computed: a
+   151-camera ``paintlab rig sim`` at timing scale 1 (``--frame``, default 16x12) captures
+   ``--timing-lights`` lights in each of the 4 loops, driven by an engine in this process,
+   while the independent poller times every reply. Per loop, the mean flash-to-flash
+   interval (from the times the controller accepted each FIRE) against the overlapped model's
+   (the previous flash's recharge + exposure + flash), the whole run against the model's
+   total, and the slowest reply against the daemon's 0.5 s timeout.
 
 Targets (issue 3): overhead median under 5 ms on both transports; the 604-event plan
 under 60 s. Issue 10: reply time p99 under 20 ms at 40 and 151 cameras with both cores busy.
 
     .venv/bin/python bench/rig.py --only reply-time
+    .venv/bin/python bench/rig.py --only timing
 """
 
 from __future__ import annotations
@@ -52,7 +60,7 @@ from rig_driver.capture import CaptureStore
 from rig_driver.controller import ControllerClient
 from rig_driver.engine import Engine, EngineOptions
 from rig_driver.modbus import ModbusLink
-from rig_driver.registers import INPUT_COUNT
+from rig_driver.registers import INPUT_COUNT, Command
 from rig_driver.sim.cameras import VirtualCameraArray
 from rig_driver.sim.controller import SimulatedController, TimingModel
 from rig_driver.sim.server import rtu_server, tcp_server
@@ -217,6 +225,85 @@ def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nic
             "reply_ms_max": float(times.max()), "replies_over_500ms": int((times > 500).sum())}
 
 
+def overlapped_model(timing: TimingModel, steps) -> tuple[list[float], float]:
+    """docs/rig-protocol.md 9.2's overlapped model: each flash waits for the previous flash's recharge (the
+    first for nothing: the controller is charged at power-up), then exposure and flash; the last readout
+    ends the run. Returns each step's flash-to-flash seconds after the first, and the run's total."""
+    intervals, total, previous = [], 0.0, None
+    for step in steps:
+        charge = 0.0 if previous is None else timing.charge_s[int(previous.flash_quantity)]
+        seconds = charge + step.exposure_us / 1e6 + timing.flash_s
+        if previous is not None:
+            intervals.append(seconds)
+        total += seconds
+        previous = step
+    return intervals, total + timing.readout_s
+
+
+def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
+    """A 151-camera capture at timing scale 1 against the overlapped model, with the poller timing replies."""
+    import multiprocessing
+
+    port = free_port()
+    url = f"tcp://127.0.0.1:{port}"
+    spool = workdir / "spool-timing"
+    sim = subprocess.Popen([sys.executable, "-m", "paintlab.cli", "rig", "sim", "--tcp", f"127.0.0.1:{port}",
+                            "--spool", str(spool), "--cameras", str(CAMERAS), "--frame", frame,
+                            "--timing-scale", "1"], stdout=subprocess.PIPE, text=True)
+    sim.stdout.readline()  # serving
+    seconds_path, stop_path = workdir / "reply-timing.txt", workdir / "stop-timing"
+    poller = multiprocessing.get_context("spawn").Process(target=_poll, args=(url, str(seconds_path),
+                                                                              str(stop_path)))
+    lights = list(range(0, CAMERAS, CAMERAS // lights_per_loop))[:lights_per_loop]
+    plan = plans.measurement(lights)
+    fired: list[float] = []  # when each FIRE was accepted: the flash (the controller fires only when charged)
+
+    async def capture():
+        client = ControllerClient(ModbusLink.from_url(url, timeout_s=0.5))
+        command = client.command
+
+        async def timed_command(which: Command, **fields) -> int:
+            sequence = await command(which, **fields)
+            if which == Command.FIRE:
+                fired.append(time.perf_counter())
+            return sequence
+
+        client.command = timed_command
+        engine = Engine(client, SpoolCameraArray(spool, tuple(f"c{n:03d}" for n in range(CAMERAS))),
+                        CaptureStore(workdir / "cap-timing"), plan, options=OPTIONS)
+        try:
+            return await engine.run()
+        finally:
+            client.close()
+
+    try:
+        poller.start()
+        report = asyncio.run(capture())
+    finally:
+        stop_path.write_text("")
+        poller.join(timeout=60)
+        if poller.is_alive():
+            poller.kill()
+        sim.send_signal(signal.SIGINT)
+        sim.wait(timeout=60)
+    assert report.status == "complete" and len(fired) == len(plan.steps), report.message
+    model_intervals, model_total = overlapped_model(TimingModel(), plan.steps)
+    loops = []
+    for loop, (fq, iso) in enumerate(plans.EXPOSURE_LOOPS):
+        indices = [s.index for s in plan.steps if s.loop == loop]
+        # A loop's first step also waits for the previous loop's recharge: the mean over the loop's span.
+        measured = (fired[indices[-1]] - fired[indices[0]]) / (len(indices) - 1)
+        model = float(np.mean([model_intervals[i - 1] for i in indices[1:]]))
+        loops.append({"loop": loop, "flash_quantity": int(fq), "iso": iso, "steps": len(indices),
+                      "measured_interval_s": measured, "model_interval_s": model, "ratio": measured / model})
+    times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
+    return {"cameras": CAMERAS, "frame_size": frame, "timing_scale": 1, "lights_per_loop": lights_per_loop,
+            "steps": len(plan.steps), "run_seconds": report.seconds, "model_seconds": model_total,
+            "run_over_model": report.seconds / model_total, "loops": loops, "replies": len(times),
+            "reply_ms_p99": float(np.percentile(times, 99)), "reply_ms_max": float(times.max()),
+            "replies_over_500ms": int((times > 500).sum()), "retries": report.retries}
+
+
 def real_dome_time() -> dict:
     timing = TimingModel()
     plan = plans.measurement(range(CAMERAS))
@@ -236,12 +323,27 @@ def main() -> int:
                         help="capture steps per reply-time run at 40 cameras (half that at 151)")
     parser.add_argument("--render-nice", type=int, default=2, help="the render processes' niceness (reply-time)")
     parser.add_argument("--cameras", type=int, nargs="+", default=[40, 151], help="camera counts (reply-time)")
-    parser.add_argument("--only", choices=["reply-time"], help="run only this section (merged into rig.json)")
+    parser.add_argument("--timing-lights", type=int, default=6, help="lights per loop (timing)")
+    parser.add_argument("--only", choices=["reply-time", "timing"], help="run only this section (merged into rig.json)")
     args = parser.parse_args()
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # its errors are ours, as LinkErrors
     workdir = Path(tempfile.mkdtemp(prefix="paintlab-rig-bench-"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.only == "timing":
+        results = json.loads((out / "rig.json").read_text()) if (out / "rig.json").exists() else {}
+        r = results["timing"] = measured_timing(workdir, args.frame, args.timing_lights)
+        print(f"timing at {r['cameras']} cameras, scale 1: {r['steps']} steps in {r['run_seconds']:.2f} s, the "
+              f"overlapped model {r['model_seconds']:.2f} s (measured / model = {r['run_over_model']:.3f})")
+        for loop in r["loops"]:
+            print(f"  loop {loop['loop']} (FQ{loop['flash_quantity']}, ISO {loop['iso']}): flash to flash "
+                  f"{loop['measured_interval_s']:.3f} s, model {loop['model_interval_s']:.3f} s "
+                  f"(ratio {loop['ratio']:.3f})")
+        print(f"  replies: {r['replies']}, p99 {r['reply_ms_p99']:.1f} ms, max {r['reply_ms_max']:.1f} ms, "
+              f"{r['replies_over_500ms']} over the 500 ms timeout; {r['retries']} retries")
+        (out / "rig.json").write_text(json.dumps(results, indent=1))
+        print(f"wrote {out / 'rig.json'}")
+        return 0
     if args.only == "reply-time":
         results = json.loads((out / "rig.json").read_text()) if (out / "rig.json").exists() else {}
         results["reply_time"] = []
