@@ -78,6 +78,8 @@ class Holding(IntEnum):
 
 
 HOLDING_COUNT = 9
+SEQUENCE_MEMORY = 256  # the controller remembers the blocks of its last 256 new sequence numbers (section 3.2)
+SAFE_COMMANDS = frozenset({Command.ABORT, Command.LED_BOARD_OFF})  # act under any number, in any state
 CLAIM_TIMEOUT_S = 10.0  # a claim lapses when its master has written nothing for this long
 
 

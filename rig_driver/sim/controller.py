@@ -12,6 +12,7 @@ import asyncio
 import logging
 import secrets
 import time
+from collections import OrderedDict
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass, field
 
@@ -21,6 +22,8 @@ from rig_driver.registers import (
     INPUT_COUNT,
     ISO_VALUES,
     PROTOCOL_VERSION,
+    SAFE_COMMANDS,
+    SEQUENCE_MEMORY,
     Command,
     Fault,
     FlashQuantity,
@@ -123,7 +126,8 @@ class SimulatedController:
         self._task: asyncio.Task | None = None
         self._armed: dict | None = None
         self._triggered = 0  # the sequence of the last trigger that reached the cameras
-        self._accepted_block: list[int] | None = None  # registers 0..6 of the last accepted command
+        # registers 0..6 of each number accepted as a new command, the last SEQUENCE_MEMORY of them (since power-up)
+        self._used: OrderedDict[int, list[int]] = OrderedDict()
         self.claim_timeout_s = CLAIM_TIMEOUT_S
         self._claim = 0  # the master id that holds control (CLAIM), 0: nobody
         self._claim_at = 0.0  # monotonic time of its master's last accepted write
@@ -218,14 +222,18 @@ class SimulatedController:
         sequence, code = new[Holding.SEQUENCE], new[Holding.COMMAND]
         if sequence == 0:
             return ILLEGAL_VALUE
-        if sequence == self.accepted_sequence and code != Command.ABORT:
-            # The same number again: a retransmission of the accepted block is acknowledged and does
-            # nothing; a different block under a used number is refused.
-            return None if new == self._accepted_block else ILLEGAL_VALUE
+        used = self._used.get(sequence)
+        if used is not None and code not in SAFE_COMMANDS:
+            # A used number: a retransmission of the block it was accepted with is acknowledged and does
+            # nothing; a different block under it is refused (it is not the command that number stands for).
+            return None if new == used else ILLEGAL_VALUE
         error = self._accept(Command(code) if code in Command._value2member_map_ else None, new)
         if error is None:
-            self._accepted_block = new
-            self.accepted_sequence = sequence
+            if used is None:  # a new number (ABORT / LED_BOARD_OFF under a used one act, and renumber nothing)
+                self._used[sequence] = new
+                while len(self._used) > SEQUENCE_MEMORY:
+                    self._used.popitem(last=False)
+                self.accepted_sequence = sequence
             self.holding[Holding.COMMAND], self.holding[Holding.SEQUENCE] = code, sequence
             if code == Command.ARM:
                 self.holding[Holding.LIGHT: Holding.EXPOSURE_US_LO + 1] = new[Holding.LIGHT:]
@@ -252,12 +260,15 @@ class SimulatedController:
             self.state, self.fault = State.IDLE, Fault.NONE
             self.last_watchdog = time.monotonic()
             return None
+        if command == Command.LED_BOARD_OFF:  # the LED board's way out: in every state (a trigger goes on)
+            self.led_board = False
+            return None
         if self.state == State.FAULT:
             return DEVICE_FAILURE
         if busy:
             return DEVICE_BUSY
-        if command in (Command.LED_BOARD_ON, Command.LED_BOARD_OFF):
-            self.led_board = command == Command.LED_BOARD_ON
+        if command == Command.LED_BOARD_ON:
+            self.led_board = True
             return None
         if command == Command.ARM:
             light, fq, iso = regs[Holding.LIGHT], regs[Holding.FLASH_QUANTITY], regs[Holding.ISO]

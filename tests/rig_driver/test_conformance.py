@@ -195,6 +195,65 @@ def test_holding_registers_show_what_is_armed(master, controller):
     assert registers(master.request(holding)) == [int(Command.ABORT), 3, *arm(3, 1)[2:], 9, 0]
 
 
+def command(code: Command, sequence: int) -> list[int]:
+    return [int(code), sequence, 0, 0, 50, 0, 5000]
+
+
+def test_used_numbers_are_remembered_and_abort_and_led_off_always_act(master, controller):
+    """A command under any number the controller has used (not only the last) is either the retransmission
+    of the block it was accepted with (acknowledged, nothing else happens) or refused with 3; ABORT and
+    LED_BOARD_OFF act whatever their number. With only the last number remembered, the late copy of FIRE #2
+    fired a second time, with the parameters of ARM #3."""
+    ok, holding = bytes([16, 0, 0, 0, 7]), read_pdu(3, 0, HOLDING_COUNT)
+    inputs = read_pdu(4, 0, INPUT_COUNT)
+
+    def wait_completed(sequence: int) -> list[int]:
+        deadline = time.monotonic() + 2
+        while (regs := registers(master.request(inputs)))[Input.COMPLETED_SEQUENCE] != sequence:
+            assert time.monotonic() < deadline, regs
+        return regs
+
+    assert master.request(write_pdu(Holding.WATCHDOG, [9])) == bytes([16, 0, 7, 0, 1])
+    assert master.request(write_pdu(0, arm(1, 3))) == ok
+    assert master.request(write_pdu(0, command(Command.FIRE, 2))) == ok
+    wait_completed(2)
+    assert master.request(write_pdu(0, arm(3, 1))) == ok
+    assert master.request(write_pdu(0, command(Command.FIRE, 2))) == ok  # a late copy of FIRE #2: acknowledged
+    assert master.request(write_pdu(0, arm(1, 2))) == exception(16, ILLEGAL_VALUE)  # another block under #1
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_ON, 2))) == exception(16, ILLEGAL_VALUE)
+    regs = registers(master.request(inputs))
+    assert (regs[Input.STATE], regs[Input.ACCEPTED_SEQUENCE], regs[Input.FLASH_COUNT_LO]) == (State.ARMED, 3, 1)
+    assert controller.fires == 1 and not controller.led_board  # nothing of it ran: one flash, the LEDs off
+    assert registers(master.request(holding)) == [*arm(3, 1), 9, 0]  # what is armed: ARM #3's light 1
+
+    assert master.request(write_pdu(0, command(Command.ABORT, 1))) == ok  # ABORT under an old number acts
+    regs = registers(master.request(inputs))
+    assert (regs[Input.STATE], regs[Input.ACCEPTED_SEQUENCE]) == (State.IDLE, 3)  # numbering not moved back
+    assert registers(master.request(holding)) == [int(Command.ABORT), 1, *arm(3, 1)[2:], 9, 0]
+    assert master.request(write_pdu(0, arm(3, 1))) == ok  # ARM #3 again: a retransmission, it does not re-arm
+    assert controller.state == State.IDLE
+
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_ON, 4))) == ok
+    assert registers(master.request(read_pdu(4, Input.LED_BOARD, 1))) == [1]
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_OFF, 4))) == ok  # under the used #4: it acts
+    assert registers(master.request(read_pdu(4, Input.LED_BOARD, 1))) == [0]
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_ON, 4))) == ok  # #4's block: a retransmission
+    assert registers(master.request(read_pdu(4, Input.LED_BOARD, 1))) == [0]  # ... which does not switch it on
+
+    assert master.request(write_pdu(0, arm(5, 2))) == ok  # a new number is a new command
+    assert master.request(write_pdu(0, command(Command.FIRE, 6))) == ok
+    regs = wait_completed(6)
+    assert (regs[Input.ACTIVE_LIGHT], regs[Input.FLASH_COUNT_LO], regs[Input.ACCEPTED_SEQUENCE]) == (2, 2, 6)
+
+
+def test_led_board_off_is_accepted_in_fault(master, controller):
+    ok = bytes([16, 0, 0, 0, 7])
+    controller.trip(Interlock.DOOR_OPEN)
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_ON, 1))) == exception(16, 4)
+    assert master.request(write_pdu(0, command(Command.LED_BOARD_OFF, 2))) == ok  # in FAULT too: it is safe
+    assert controller.accepted_sequence == 2 and controller.state == State.FAULT and not controller.led_board
+
+
 def test_light_count_is_the_domes_camera_count(master, controller):
     assert registers(master.request(read_pdu(4, Input.LIGHT_COUNT, 1))) == [LIGHTS]
     assert master.request(write_pdu(Holding.WATCHDOG, [1])) is not None
