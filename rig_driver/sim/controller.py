@@ -42,6 +42,7 @@ ILLEGAL_ADDRESS = 2
 ILLEGAL_VALUE = 3
 DEVICE_FAILURE = 4
 DEVICE_BUSY = 6
+WATCHDOG_SCAN_S = 0.05  # how often the controller checks its watchdog on its own (a PLC's scan)
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,7 @@ class SimulatedController:
         self.last_watchdog = time.monotonic()
         self._watchdog_value = 0
         self._task: asyncio.Task | None = None
+        self._watch: asyncio.Task | None = None  # the watchdog's own scan, while something it guards is live
         self._armed: dict | None = None
         self._triggered = 0  # the sequence of the last trigger that reached the cameras
         # registers 0..6 of each number accepted as a new command, the last SEQUENCE_MEMORY of them (since power-up)
@@ -268,7 +270,10 @@ class SimulatedController:
         if busy:
             return DEVICE_BUSY
         if command == Command.LED_BOARD_ON:
+            if self._watchdog_expired():
+                return DEVICE_FAILURE  # a host whose heartbeat has stopped cannot switch light on
             self.led_board = True
+            self._start_watch()
             return None
         if command == Command.ARM:
             light, fq, iso = regs[Holding.LIGHT], regs[Holding.FLASH_QUANTITY], regs[Holding.ISO]
@@ -281,6 +286,7 @@ class SimulatedController:
                 return DEVICE_FAILURE  # an open interlock, or a host whose heartbeat has stopped
             self._armed = {"light": light, "fq": FlashQuantity(fq), "iso": iso, "exposure_us": exposure}
             self.state = State.ARMED
+            self._start_watch()
             return None
         if command in (Command.FIRE, Command.EXPOSE):
             if self.state != State.ARMED:
@@ -346,6 +352,8 @@ class SimulatedController:
         """The supply drops (:class:`rig_driver.sim.dome.SimulatedDome`): a trigger in flight stops where it is, and
         nothing tidies up after it (no ``on_abort``: what the cameras spooled for it stays)."""
         self.on_abort = None
+        if self._watch is not None:
+            self._watch.cancel()
         if self._task is not None and not self._task.done():
             self._task.cancel()
 
@@ -360,8 +368,33 @@ class SimulatedController:
     def _watchdog_expired(self) -> bool:
         return time.monotonic() - self.last_watchdog > self.timing.watchdog_s
 
+    def _guarded(self) -> bool:
+        """Something the watchdog guards is live: the flash armed, a trigger in progress (an exposure open,
+        however long), or the LED board on."""
+        return self.led_board or self.state in (State.ARMED, State.FIRING, State.READING_OUT)
+
     def _check_watchdog(self) -> None:
-        if self.state == State.ARMED and self._watchdog_expired():
-            self._disarm()
+        if not (self._guarded() and self._watchdog_expired()):
+            return
+        log.warning("watchdog expired (%.1f s without a new heartbeat) in %s%s: disarmed, LED board off",
+                    time.monotonic() - self.last_watchdog, self.state.name,
+                    ", LED board on" if self.led_board else "")
+        if self.state == State.FAULT:  # (the LED board alone: FAULT keeps its first cause)
             self.led_board = False
-            self.state, self.fault = State.FAULT, Fault.WATCHDOG
+            return
+        self.state, self.fault = State.FAULT, Fault.WATCHDOG
+        self.led_board = False
+        if self._task is not None and not self._task.done():
+            self._task.cancel()  # the trigger stops: it never completes, and its spool entry goes
+        self._disarm()
+
+    def _start_watch(self) -> None:
+        """Run the watchdog on a timer while something it guards is live, so that a host that vanishes (no request
+        at all) still has the flash disarmed and the light switched off within watchdog_s + one scan."""
+        if self._watch is None or self._watch.done():
+            self._watch = asyncio.get_running_loop().create_task(self._scan())
+
+    async def _scan(self) -> None:
+        while self._guarded():
+            await asyncio.sleep(WATCHDOG_SCAN_S)
+            self._check_watchdog()

@@ -188,3 +188,61 @@ def test_a_new_host_carries_on_from_the_watchdog_value_the_controller_holds(wire
 
     fed, echo = run(scenario())
     assert echo == 2 and controller.last_watchdog > fed
+
+
+# ------------------------------------------------- the watchdog on a timer: long exposures, the LED board
+@pytest.fixture
+def timed(tcp):
+    """A controller at timing scale 1 (a 5 s exposure takes 5 s) with the 0.3 s watchdog, and the master."""
+    server, master, _ = tcp
+    server.device.controller = SimulatedController(light_count=4, timing=TimingModel(scale=1.0,
+                                                                                      watchdog_s=WATCHDOG_S))
+    return server.device.controller, master
+
+
+def test_a_long_exposure_is_stopped_when_the_host_vanishes(timed):
+    """The host falls silent during a 5 s exposure (no request of any kind): the controller's own scan stops the
+    trigger within the watchdog (no flash, never completed) and faults; nothing waits for a read to notice."""
+    controller, master = timed
+    heartbeat(master, 1)
+    assert master.request(write_pdu(0, [int(Command.ARM), 1, 2, 0, 50, 76, 19264])) == OK  # 5,000,000 us
+    assert master.request(write_pdu(0, block(Command.FIRE, 2))) == OK
+    assert controller.state == State.FIRING
+    time.sleep(WATCHDOG_S + 0.25)  # silence: not a read, not a write
+    assert (controller.state, controller.fault) == (State.FAULT, Fault.WATCHDOG)  # its own attributes: no request
+    assert controller.fires == 0 and controller.flash_count == 0 and controller.completed_sequence == 0
+    regs = inputs(master)
+    assert (regs[Input.STATE], regs[Input.FAULT], regs[Input.COMPLETED_SEQUENCE]) == (State.FAULT, Fault.WATCHDOG, 0)
+
+
+def test_a_long_exposure_runs_to_its_end_while_the_heartbeat_goes_on(timed):
+    controller, master = timed
+    heartbeat(master, 1)
+    assert master.request(write_pdu(0, [int(Command.ARM), 1, 2, 0, 50, 0, 60000])) == OK  # 60 ms ...
+    assert master.request(write_pdu(0, block(Command.FIRE, 2))) == OK
+    for value in range(2, 12):  # ... plus the 0.15 s readout, heartbeats every 50 ms for 0.5 s
+        heartbeat(master, value)
+        time.sleep(0.05)
+    regs = inputs(master)
+    assert (regs[Input.STATE], regs[Input.COMPLETED_SEQUENCE], regs[Input.FLASH_COUNT_LO]) == (State.IDLE, 2, 1)
+
+
+def test_the_led_board_goes_off_when_the_host_vanishes(timed):
+    controller, master = timed
+    heartbeat(master, 1)
+    assert master.request(write_pdu(0, block(Command.LED_BOARD_ON, 1))) == OK
+    for value in range(2, 14):  # 0.6 s of a changing heartbeat: the LED board stays on
+        heartbeat(master, value)
+        time.sleep(0.05)
+    assert controller.led_board and controller.state == State.IDLE
+    time.sleep(WATCHDOG_S + 0.25)  # silence
+    assert not controller.led_board and (controller.state, controller.fault) == (State.FAULT, Fault.WATCHDOG)
+    regs = inputs(master)
+    assert (regs[Input.LED_BOARD], regs[Input.STATE], regs[Input.FAULT]) == (0, State.FAULT, Fault.WATCHDOG)
+    assert master.request(write_pdu(0, block(Command.RESET, 2))) == OK  # RESET restarts the watchdog
+    time.sleep(PAST_EXPIRY_S)
+    assert master.request(write_pdu(0, block(Command.LED_BOARD_ON, 3))) == exception(16, DEVICE_FAILURE)  # expired
+    assert not controller.led_board and controller.state == State.IDLE  # refused in IDLE: no fault
+    heartbeat(master, 20)
+    assert master.request(write_pdu(0, block(Command.LED_BOARD_ON, 3))) == OK  # the refused number, again
+    assert inputs(master)[Input.LED_BOARD] == 1
