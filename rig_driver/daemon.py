@@ -5,13 +5,15 @@ client sends commands and receives replies (with the command's ``id``) and, on t
 connection, every event the daemon publishes:
 
     -> {"id": 1, "cmd": "start", "plan": "measurement", "lights": [0, 1, 2], "capture": "m-0001"}
-    <- {"id": 1, "ok": true, "capture": "/data/captures/m-0001"}
     <- {"event": "state", "state": "running", "done": 0, "total": 12}
+    <- {"id": 1, "ok": true, "capture": "/data/captures/m-0001", "state": "running", "pending": null}
     <- {"event": "progress", "step": 0, "key": "...", "loop": 0, "light": 0, "done": 1, "total": 12, ...}
     -> {"id": 2, "cmd": "pause"}          (deferred: takes effect at the next step boundary)
     -> {"id": 3, "cmd": "resume"} | {"cmd": "abort"} | {"cmd": "status"}
 
 Starting a capture whose directory already holds a journal of the same plan resumes it.
+A reply shows the state after its command (it waits up to ``settle_s`` for it to take
+effect; what takes effect later is named in ``pending``).
 
 Every line is validated at the boundary (:data:`Request`, pydantic, strict): a line that is
 not one well-formed command gets ``{"ok": false, "error": ...}`` and changes nothing, and
@@ -59,6 +61,7 @@ SLOW_CLIENT_BYTES = 1 << 20  # a client this far behind on events is dropped, no
 CLIENT_TIMEOUT_S = 10.0  # a reply that cannot be handed to the client's connection within this long: dropped
 CLIENT_SNDBUF = 1 << 16  # each client's socket send buffer (fixed: the kernel does not grow it for a stuck client)
 MAX_LINE_BYTES = 1 << 16  # a command line longer than this is refused (and skipped to its newline)
+SETTLE_S = 0.25  # a reply waits this long at most for its command to take effect (well inside a client's timeout)
 COMMANDS = ("start", "pause", "resume", "abort", "status")
 PlanName = Literal[tuple(plans.PLANS)]
 
@@ -141,7 +144,7 @@ def _request_id(line: bytes) -> int | str | None:
 class RigDaemon:
     def __init__(self, controller: ControllerClient, cameras: CameraArray, captures: Path, *,
                  options: EngineOptions | None = None, rig: dict | None = None,
-                 client_timeout_s: float = CLIENT_TIMEOUT_S):
+                 client_timeout_s: float = CLIENT_TIMEOUT_S, settle_s: float = SETTLE_S):
         self.controller = controller
         self.cameras = cameras
         self.captures = Path(captures)
@@ -152,6 +155,8 @@ class RigDaemon:
         self.last_report: RunReport | None = None
         self.last_event: dict = {"event": "state", "state": RigState.idle}
         self.client_timeout_s = client_timeout_s
+        self.settle_s = settle_s
+        self._changed = asyncio.Event()  # set (and replaced) on every state event
         self.dropped = 0  # clients dropped because they did not read
         self._clients: set[asyncio.StreamWriter] = set()
 
@@ -166,7 +171,10 @@ class RigDaemon:
         writer.transport.abort()
 
     def publish(self, event: dict) -> None:
-        self.last_event = event if event.get("event") == "state" else self.last_event
+        if event.get("event") == "state":
+            self.last_event = event
+            self._changed.set()  # wakes the replies waiting for their command to take effect
+            self._changed = asyncio.Event()
         line = (json.dumps(event) + "\n").encode()
         for writer in list(self._clients):
             if writer.transport.get_write_buffer_size() > SLOW_CLIENT_BYTES:
@@ -209,9 +217,26 @@ class RigDaemon:
             log.exception("capture run crashed")
             self.publish({"event": "state", "state": RigState.failed, "message": f"internal error: {error}"})
 
+    async def _settled(self, cmd: str) -> dict:
+        """The state after a command: wait (``settle_s`` at most) until it has taken effect, so that the reply
+        shows the state it led to; a command that takes effect later (a pause at the next step boundary, an
+        abort while a step runs) is named as ``pending``."""
+        engine = self.engine
+        deadline = asyncio.get_running_loop().time() + self.settle_s
+        while engine.pending is not None or (cmd == "resume" and engine.state == RigState.paused):
+            remaining = deadline - asyncio.get_running_loop().time()
+            if remaining <= 0:
+                break
+            try:
+                await asyncio.wait_for(self._changed.wait(), remaining)
+            except TimeoutError:
+                break
+        return {"state": engine.state, "pending": engine.pending}
+
     def status(self) -> dict:
         report = self.last_report
-        return {"state": self.engine.state if self.engine else RigState.idle, "last_event": self.last_event,
+        return {"state": self.engine.state if self.engine else RigState.idle,
+                "pending": self.engine.pending if self.engine else None, "last_event": self.last_event,
                 "last_report": None if report is None else {"status": report.status, "message": report.message,
                                                              "steps_done": report.steps_done,
                                                              "steps_total": report.steps_total}}
@@ -220,12 +245,12 @@ class RigDaemon:
         cmd = request.cmd
         if isinstance(request, StartRequest):
             root = self.start(plan_name=request.plan, lights=request.lights, capture=request.capture)
-            return {"capture": str(root)}
+            return {"capture": str(root), **(await self._settled(cmd))}
         if cmd in ("pause", "resume", "abort"):
             if self.run_task is None or self.run_task.done():
                 raise ValueError(f"nothing to {cmd}: no capture is running")
             {"pause": self.engine.request_pause, "resume": self.engine.resume, "abort": self.engine.abort}[cmd]()
-            return {"state": self.engine.state}
+            return await self._settled(cmd)
         return self.status()
 
     async def reply(self, line: bytes) -> dict:

@@ -53,7 +53,7 @@ from rig_driver.controller import ControllerClient, ControllerError, ControllerR
 from rig_driver.modbus import LinkError
 from rig_driver.plan import Plan, Step
 from rig_driver.registers import Fault, State
-from rig_driver.states import RigState
+from rig_driver.states import RUN_ENDS, RigState
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +134,18 @@ class Engine:
     def abort(self) -> None:
         self._abort = True
         self._resume.set()
+
+    @property
+    def pending(self) -> str | None:
+        """A control request accepted but not yet in effect: ``start`` (not yet connected), ``pause`` (until the
+        next step boundary), ``abort`` (until the run has ended); None when the state is what was asked for."""
+        if self.state in RUN_ENDS:
+            return None
+        if self._abort:
+            return "abort"
+        if self._pause.is_set() and self.state != RigState.paused:
+            return "pause"
+        return "start" if self.state == RigState.idle else None
 
     def _set_state(self, state: RigState, **extra) -> None:
         self.state = state

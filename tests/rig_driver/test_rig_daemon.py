@@ -65,6 +65,37 @@ def test_daemon_start_pause_resume_status_and_errors(tmp_path):
     assert {(e["loop"], e["light"]) for e in progress} == {(loop, light) for loop in range(4) for light in (0, 1)}
 
 
+def test_replies_show_the_state_after_the_command(tmp_path):
+    """Each reply waits (here up to 5 s) for its command to take effect and shows the state it led to; one that takes
+    effect later is named as pending. Before, resume answered "paused" and abort while paused "paused"."""
+    async def scenario():
+        async with running_dome(tmp_path, cameras=4, timing_scale=0.02) as dome:
+            daemon = RigDaemon(dome.client, dome.cameras, tmp_path / "captures", options=FAST, settle_s=5.0)
+            server = await daemon.serve("127.0.0.1", 0)
+            reader, writer = await asyncio.open_connection("127.0.0.1", server.sockets[0].getsockname()[1])
+            events = [json.loads(await reader.readline())]
+            replies = {"start": await _send(writer, reader, {"id": 1, "cmd": "start", "plan": "measurement",
+                                                             "lights": [0, 1, 2, 3], "capture": "m-1"}, events)}
+            replies["pause"] = await _send(writer, reader, {"id": 2, "cmd": "pause"}, events)
+            replies["status"] = await _send(writer, reader, {"id": 3, "cmd": "status"}, events)
+            replies["resume"] = await _send(writer, reader, {"id": 4, "cmd": "resume"}, events)
+            daemon.settle_s = 0  # a reply that does not wait: the pause is still to come
+            replies["pause-now"] = await _send(writer, reader, {"id": 5, "cmd": "pause"}, events)
+            daemon.settle_s = 5.0
+            n = len(events)  # (events before the reply: none of them is this pause's)
+            while not any(e.get("state") == "paused" for e in events[n:]):
+                events.append(json.loads(await asyncio.wait_for(reader.readline(), 10)))
+            replies["abort"] = await _send(writer, reader, {"id": 6, "cmd": "abort"}, events)
+            writer.close()
+            server.close()
+            return replies
+
+    replies = asyncio.run(asyncio.wait_for(scenario(), 60))
+    assert {k: (r["ok"], r["state"], r["pending"]) for k, r in replies.items()} == {
+        "start": (True, "running", None), "pause": (True, "paused", None), "status": (True, "paused", None),
+        "resume": (True, "running", None), "pause-now": (True, "running", "pause"), "abort": (True, "aborted", None)}
+
+
 def test_engine_over_modbus_rtu_on_a_serial_pty(tmp_path, pty_pair):
     plan = plans.measurement(range(4))
 
