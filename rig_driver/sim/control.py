@@ -58,7 +58,7 @@ class ControlServer:
                   "boot_id": controller.boot_id, "boots": len(self.dome.boots),
                   "accepted_sequence": controller.accepted_sequence,
                   "completed_sequence": controller.completed_sequence, "flash_count": controller.flash_count,
-                  "outage": self.dome.outage_mode}
+                  "led_board": controller.led_board, "outage": self.dome.outage_mode}
         status["trips"] = [{"time": t, "interlock": i.name, "first_out": first} for t, i, first in controller.trips]
         return status
 

@@ -271,3 +271,37 @@ def _write(tmp_path, data) -> Path:
     path = tmp_path / "f.json"
     path.write_text(json.dumps(data))
     return path
+
+
+@pytest.mark.timeout(60)
+def test_the_led_board_goes_off_once_a_killed_host_stops_its_heartbeat(tmp_path):
+    """`paintlab rig run --plan exposure-series` (the LED board lit for every step) is killed with SIGKILL while the
+    board is on; nobody talks to the controller after that. Its own watchdog timer switches the board off and
+    faults WATCHDOG 3 s after the last heartbeat (the run sent one every 0.5 s): seen on the control port, which
+    reads the controller without a Modbus request. Without the timer the board stays lit."""
+    port, control_port = free_port(), free_port()
+    capture = tmp_path / "capture"
+    sim = start_sim(tmp_path, port, control_port, "--timing-scale", "1")
+    try:
+        run = subprocess.Popen(paintlab("rig", "run", "--controller", f"tcp://127.0.0.1:{port}", "--spool",
+                                        str(tmp_path / "spool"), "--cameras", str(CAMERAS), "--capture", str(capture),
+                                        "--plan", "exposure-series"),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            steps = [r for r in CaptureStore(capture).records() if r["type"] == "step"] if capture.exists() else []
+            if steps and control(control_port, {"cmd": "status"})["led_board"]:
+                break
+            time.sleep(0.02)
+        run.kill()
+        killed_at = time.monotonic()
+        run.wait(timeout=10)
+        assert steps and control(control_port, {"cmd": "status"})["led_board"], "the board must be lit at the kill"
+        while (status := control(control_port, {"cmd": "status"}))["led_board"] and time.monotonic() < killed_at + 8:
+            time.sleep(0.05)
+        off_after_s = time.monotonic() - killed_at
+    finally:
+        stop_sim(sim)
+    assert not status["led_board"], "the LED board stayed lit 8 s after its host was killed"
+    assert (status["state"], status["fault"]) == ("FAULT", "WATCHDOG")
+    assert 1.5 < off_after_s < 4.0, off_after_s  # 3 s (+ a 0.05 s scan) after the last heartbeat (0..0.5 s before)
