@@ -199,18 +199,19 @@ class Fitted:
     success: bool
 
 
-def fitted(make_bundle, preset: str, **bundle_args) -> Fitted:
-    return fit_bundle(make_bundle(preset, **bundle_args), preset)
+def fitted(make_bundle, preset: str, *, options=None, **bundle_args) -> Fitted:
+    return fit_bundle(make_bundle(preset, **bundle_args), preset, options=options)
 
 
-def fit_bundle(bundle, preset: str) -> Fitted:
+def fit_bundle(bundle, preset: str, *, options=None) -> Fitted:
+    """Fit ``bundle`` with ``options`` (a ``FitOptions``; the defaults without) as the pipeline's fit stage does."""
     import hashlib
 
     from carpaint import extract
     from carpaint.fit import FitOptions, fit_samples
 
     samples = extract.extract(bundle)
-    result = fit_samples(samples, FitOptions())
+    result = fit_samples(samples, options or FitOptions())
     fit_json = json.loads(json.dumps(result.to_json()))  # what `paintlab fit` writes
     diagnostics = {key: fit_json[key] for key in ("success", "status", "message", "lobe_errors", "colour_errors",
                                                   "residuals", "sample_counts", "warnings")}

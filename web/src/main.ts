@@ -3,6 +3,7 @@
 import "./style.css";
 import { describe } from "./api";
 import { h, link, notice } from "./dom";
+import { comparePage } from "./pages/compare";
 import { jobPage, jobsPage } from "./pages/jobs";
 import { loginPage } from "./pages/login";
 import { materialPage } from "./pages/material";
@@ -61,4 +62,5 @@ route("/jobs", signedIn(jobsPage));
 route("/jobs/:id", signedIn(jobPage));
 route("/materials", signedIn(materialsPage));
 route("/materials/:id", signedIn(materialPage));
+route("/compare", signedIn(comparePage));
 start((path) => drawBar(path));

@@ -1,11 +1,12 @@
 // A material: its fields, the fitted model's quality report, preview renders and diagnostics plots, its compressed
 // flake BTF, versions and artifacts.
 
-import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail } from "../api";
+import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail, type MaterialPage }
+  from "../api";
 import { fmtBytes, fmtDate, fmtNumber, fmtPercent, h, link, notice, rich, table } from "../dom";
 import { diagnosticPlots } from "../plots/diagnostics";
 import { type Fit, fitOf } from "../plots/model";
-import type { Params } from "../router";
+import { navigate, type Params } from "../router";
 import { materialMeasurements } from "./material-measurements";
 
 function definitions(entries: [string, Node | string][]): HTMLDListElement {
@@ -45,7 +46,7 @@ export function qualityReport(fit: Fit, model: FittedModel): HTMLElement {
 }
 
 /** An artifact's bytes fetched with the credential (a plain link or img cannot carry a pasted key). */
-async function fetchArtifact(artifact: Artifact): Promise<Blob> {
+export async function fetchArtifact(artifact: Artifact): Promise<Blob> {
   const response = await fetch(artifact.download_url, { headers: authHeaders(), credentials: "same-origin" });
   if (!response.ok) throw new Error(`download failed: ${response.status}`);
   return response.blob();
@@ -61,7 +62,7 @@ async function download(artifact: Artifact): Promise<void> {
   setTimeout(() => URL.revokeObjectURL(href), 10_000);
 }
 
-function downloadButton(artifact: Artifact): HTMLButtonElement {
+export function downloadButton(artifact: Artifact): HTMLButtonElement {
   const button = h("button", { type: "button" }, "Download");
   button.addEventListener("click", () => void download(artifact).catch((e) => button.replaceWith(
     notice("error", (e as Error).message))));
@@ -86,16 +87,32 @@ function fmtBudget(budget: unknown): string {
   return JSON.stringify(budget);
 }
 
-/** The preview renders of the shown version (pipeline.preview: a sphere under each environment map). */
-function previews(artifacts: Artifact[], model: FittedModel): HTMLElement {
-  const latest = new Map<string, Artifact>(); // per environment the newest (a retried compression renders again)
+/** A version's preview renders (pipeline.preview: a sphere under each environment map), the newest per environment
+ * (a retried compression renders again), in the order they were made. */
+export function previewRenders(artifacts: Artifact[], version: number): Artifact[] {
+  const latest = new Map<string, Artifact>();
   for (const a of artifacts) {
-    if (a.kind === "render" && a.model_version === model.version && a.metadata?.preview === true) {
+    if (a.kind === "render" && a.model_version === version && a.metadata?.preview === true) {
       const environment = String(a.metadata.environment);
       if ((latest.get(environment)?.id ?? -1) < a.id) latest.set(environment, a);
     }
   }
-  const renders = [...latest.values()].sort((a, b) => a.id - b.id);
+  return [...latest.values()].sort((a, b) => a.id - b.id);
+}
+
+/** A preview's image, fetched with the credential. */
+export function previewImage(artifact: Artifact, size = 256): HTMLImageElement {
+  const m = artifact.metadata ?? {};
+  const img = h("img", { alt: `${m.scene ?? "preview"} under ${m.environment ?? "?"}`, width: size, height: size,
+                         "data-environment": String(m.environment ?? "") });
+  void fetchArtifact(artifact).then((blob) => { img.src = URL.createObjectURL(blob); })
+    .catch((e) => img.replaceWith(notice("error", (e as Error).message)));
+  return img;
+}
+
+/** The preview renders of the shown version. */
+function previews(artifacts: Artifact[], model: FittedModel): HTMLElement {
+  const renders = previewRenders(artifacts, model.version);
   const section = h("section", { id: "previews", class: "card" }, h("h2", {}, "Preview"));
   if (!renders.length) {
     section.append(h("p", { class: "hint" }, "No preview of this version yet: the pipeline renders one after "
@@ -104,10 +121,7 @@ function previews(artifacts: Artifact[], model: FittedModel): HTMLElement {
   }
   const figures = renders.map((a) => {
     const m = a.metadata ?? {};
-    const img = h("img", { alt: `${m.scene ?? "preview"} under ${m.environment ?? "?"}`, width: 256, height: 256,
-                           "data-environment": String(m.environment ?? "") });
-    void fetchArtifact(a).then((blob) => { img.src = URL.createObjectURL(blob); })
-      .catch((e) => img.replaceWith(notice("error", (e as Error).message)));
+    const img = previewImage(a);
     const size = Array.isArray(m.size) ? m.size.join(" x ") : "-";
     return h("figure", {}, img, h("figcaption", {}, `${m.environment ?? "?"}: ${m.scene ?? "-"}, ${size} px, `
       + `${m.spp ?? "-"} spp, ${m.flakes ? "with" : "without"} flakes `, downloadButton(a)));
@@ -127,6 +141,30 @@ function compressedFlakes(artifacts: Artifact[], model: FittedModel): HTMLElemen
               `${fmtPercent(m.relative_rms, 2)} relative RMS`, String(m.components ?? "-"),
               `${m.layout ?? "-"}, groups of ${m.group_size ?? "-"}`, downloadButton(a)];
     }), { id: "compressed-table" }));
+}
+
+/** Pick what to compare the shown version with: another version of this material, or another material's newest. */
+function comparePicker(material: MaterialDetail, model: FittedModel): HTMLElement {
+  const select = h("select", { id: "compare-with", name: "with" },
+    h("optgroup", { label: "Versions of this material" }, ...material.versions.filter((v) => v.version !== model.version)
+      .map((v) => h("option", { value: `${material.id}:${v.version}` }, `v${v.version}, fitted ${fmtDate(v.created_at)}`))));
+  const button = h("button", { type: "submit" }, "Compare");
+  const form = h("form", { id: "compare-form", class: "filters" },
+    h("label", { for: "compare-with" }, `Compare v${model.version} with `), select, button);
+  form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    if (select.value) navigate(`/compare?a=${material.id}:${model.version}&b=${select.value}`);
+  });
+  void get<MaterialPage>("/materials", { limit: 200 }).then((page) => {
+    const others = page.items.filter((m) => m.id !== material.id && m.latest_version !== null);
+    if (others.length) {
+      select.append(h("optgroup", { label: "Other materials (their newest version)" }, ...others.map((m) =>
+        h("option", { value: `${m.id}:${m.latest_version}` }, `${m.name}, v${m.latest_version}`))));
+    }
+  }).catch(() => { /* the versions alone can still be compared */ });
+  return h("section", { id: "compare", class: "card" }, h("h2", {}, "Compare"), form,
+    h("p", { class: "hint" }, "Side by side: parameters, held-out errors, the model curves overlaid, the colour "
+      + "tables on one triangle and the previews."));
 }
 
 export async function materialPage(root: HTMLElement, params: Params, query: URLSearchParams): Promise<void> {
@@ -158,7 +196,8 @@ export async function materialPage(root: HTMLElement, params: Params, query: URL
   const parts: HTMLElement[] = [head];
   if (model) {
     const fit = fitOf(model.parameters, model.diagnostics);
-    parts.push(qualityReport(fit, model), previews(material.artifacts, model), diagnosticPlots(fit));
+    parts.push(qualityReport(fit, model), previews(material.artifacts, model), diagnosticPlots(fit),
+               comparePicker(material, model));
     const flakes = compressedFlakes(material.artifacts, model);
     if (flakes) parts.push(flakes);
   } else {

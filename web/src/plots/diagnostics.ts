@@ -2,8 +2,9 @@
 // lobe count, and the colour table in the colour triangle.
 
 import { h, notice } from "../dom";
-import { Chart, extent, svg } from "./svg";
 import { chiPoints, type ColourTable, cookTorrance, type Fit, isSamples, type Samples } from "./model";
+import { Chart, extent } from "./svg";
+import { colourTriangle, thetaColour } from "./triangle";
 
 const DEG = Math.PI / 180;
 const THETA_D_CURVES_DEG = [5, 25, 45];
@@ -13,12 +14,6 @@ const EPSILON_FRACTION = 0.01;  // docs/fitting.md section 2: epsilon = 0.01 x t
 function median(values: number[]): number {
   const sorted = values.filter(Number.isFinite).sort((a, b) => a - b);
   return sorted.length ? sorted[Math.floor(sorted.length / 2)] : NaN;
-}
-
-/** Blue (theta_h = 0) to red (theta_h = 90 degrees). */
-export function thetaColour(thetaHRad: number): string {
-  const t = Math.min(Math.max(thetaHRad / (90 * DEG), 0), 1);
-  return `hsl(${Math.round(240 * (1 - t))}, 75%, 45%)`;
 }
 
 function modelPlot(fit: Fit, samples: Samples | null): SVGSVGElement {
@@ -66,42 +61,6 @@ function lobePlot(fit: Fit): SVGSVGElement {
   return chart.el;
 }
 
-/** The Maxwell triangle: a chromaticity (r, g, b summing to 1) as the weighted mean of the corners R, G, B. */
-function trianglePlot(table: ColourTable): SVGSVGElement {
-  const { chi, thetaH } = chiPoints(table);
-  const width = 520;
-  const size = 300;
-  const side = size - 50;
-  const left = (width - side) / 2;
-  const corners = { r: [left, size - 20], g: [width / 2, size - 20 - side * Math.sqrt(3) / 2],
-                    b: [left + side, size - 20] };
-  const place = (rgb: number[]) => {
-    const sum = rgb[0] + rgb[1] + rgb[2];
-    const [r, g, b] = rgb.map((v) => v / sum);
-    return [r * corners.r[0] + g * corners.g[0] + b * corners.b[0], r * corners.r[1] + g * corners.g[1] + b *
-            corners.b[1]];
-  };
-  const el = svg("svg", { id: "plot-triangle", class: "chart", viewBox: `0 0 ${width} ${size}`, role: "img",
-                          "aria-label": "Colour table in the colour triangle" },
-    svg("title", {}, "Colour table in the colour triangle"),
-    svg("text", { x: width / 2, y: 16, "text-anchor": "middle", class: "chart-title" },
-        "Colour table chi in the colour triangle (by theta_h)"),
-    svg("polygon", { points: [corners.r, corners.g, corners.b].map((p) => p.join(",")).join(" "), class: "frame" }),
-    svg("text", { x: corners.r[0], y: corners.r[1] + 14 }, "R"),
-    svg("text", { x: corners.g[0] - 4, y: corners.g[1] - 4 }, "G"),
-    svg("text", { x: corners.b[0] - 8, y: corners.b[1] + 14 }, "B"));
-  const [wx, wy] = place([1, 1, 1]);
-  el.append(svg("circle", { cx: wx, cy: wy, r: 3, fill: "none", stroke: "#000", class: "white-point" }));
-  const dots = svg("g", { class: "chi-points" });
-  chi.forEach((rgb, i) => {
-    if (!rgb.every(Number.isFinite) || rgb[0] + rgb[1] + rgb[2] <= 0) return;
-    const [x, y] = place(rgb);
-    dots.append(svg("circle", { cx: x.toFixed(1), cy: y.toFixed(1), r: 2, fill: thetaColour(thetaH[i]) }));
-  });
-  el.append(dots);
-  return el;
-}
-
 /** The same chromaticities at a scale that shows their spread: r against g, coloured by theta_h. */
 function chromaticityPlot(table: ColourTable): SVGSVGElement {
   const { chi, thetaH } = chiPoints(table);
@@ -125,7 +84,7 @@ export function diagnosticPlots(fit: Fit): HTMLElement {
   if (samples) box.append(h("figure", {}, residualPlot(samples)));
   if (fit.lobe_errors && Object.keys(fit.lobe_errors).length) box.append(h("figure", {}, lobePlot(fit)));
   if (fit.colour_table) {
-    box.append(h("figure", {}, trianglePlot(fit.colour_table)), h("figure", {}, chromaticityPlot(fit.colour_table)));
+    box.append(h("figure", {}, colourTriangle([{ table: fit.colour_table, name: "chi" }])), h("figure", {}, chromaticityPlot(fit.colour_table)));
   }
   const missing: string[] = [];
   if (!fit.brdf) missing.push("no fitted BRDF (the fit failed or the model has no 'brdf')");

@@ -123,7 +123,7 @@ export class Chart {
   }
 
   /** A polyline through the visible points (broken where a point is not). */
-  line(xs: number[], ys: number[], { colour = "#1f77b4", name = "", cls = "series-line" } = {}): void {
+  line(xs: number[], ys: number[], { colour = "#1f77b4", name = "", cls = "series-line", dash = "" } = {}): void {
     let d = "";
     let pen = false;
     xs.forEach((xv, i) => {
@@ -134,7 +134,9 @@ export class Chart {
       d += `${pen ? "L" : "M"}${this.x(xv).toFixed(1)},${this.y(ys[i]).toFixed(1)}`;
       pen = true;
     });
-    if (d) this.plot.append(svg("path", { d, fill: "none", stroke: colour, "stroke-width": 1.8, class: cls }));
+    const style: Record<string, string | number> = { d, fill: "none", stroke: colour, "stroke-width": 1.8, class: cls };
+    if (dash) style["stroke-dasharray"] = dash;
+    if (d) this.plot.append(svg("path", style));
     if (name) this.legendItems.push([name, colour]);
   }
 

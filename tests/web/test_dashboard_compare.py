@@ -1,0 +1,167 @@
+"""Comparison and pictures: two fitted models side by side (two versions of a material, or two materials), and
+the colour triangle zoomed to a silver paint's chromaticities with an inset of the whole triangle.
+
+The models are real fits of rendered bundles (green-blue pearl with the automatic lobe count and re-fitted with one
+lobe, a silver metallic), stored through the API as the pipeline stores them: about 20 s of rendering and fitting.
+"""
+
+from __future__ import annotations
+
+import pytest
+from browser_harness import Fitted, Server, console_errors, fitted
+from test_dashboard import sign_in_with_key
+
+from carpaint.fit import FitOptions
+
+pytestmark = pytest.mark.timeout(300)
+
+
+@pytest.fixture(scope="module")
+def one_lobe_pearl(make_bundle) -> Fitted:
+    """The pearl re-fitted with a single lobe (FitOptions(lobes=1)): a second version that differs from the first."""
+    return fitted(make_bundle, "green-blue-pearl", resolution=24, options=FitOptions(lobes=1))
+
+
+@pytest.fixture(scope="module")
+def silver_fit(make_bundle) -> Fitted:
+    return fitted(make_bundle, "silver-metallic", resolution=24)
+
+
+@pytest.fixture(scope="module")
+def viewer(server: Server) -> str:
+    return server.key("vera", "viewer")
+
+
+@pytest.fixture(scope="module")
+def materials(server: Server, pearl_fit, one_lobe_pearl, silver_fit) -> dict[str, int]:
+    """A pearl with two versions (v1 automatic K, v2 one lobe) and a silver metallic with one."""
+    ids = {}
+    for name, fits in (("Pearl panel", (pearl_fit, one_lobe_pearl)), ("Silver panel", (silver_fit,))):
+        status, body = server.api("POST", "/materials", {"name": name, "paint_code": name[:2].upper()})
+        assert status == 201, body
+        ids[name] = body["id"]
+        for fit in fits:
+            assert fit.success, fit.fit_json["message"]
+            status, model = server.api("POST", f"/materials/{body['id']}/models", fit.model_body)
+            assert status == 201, model
+    return ids
+
+
+@pytest.fixture
+def console(page) -> list[str]:
+    return console_errors(page)
+
+
+def rows(page, table: str) -> dict[str, list[str]]:
+    """A comparison table as {label: [A, B]}."""
+    out = {}
+    for row in page.locator(f"#{table} tbody tr").all():
+        cells = row.locator("td").all_inner_texts()
+        out[cells[0]] = cells[1:]
+    return out
+
+
+def point_spread(page, selector: str) -> tuple[float, float]:
+    """The width and height (SVG units) of the box around the markers under ``selector``."""
+    return tuple(page.eval_on_selector_all(selector, """marks => {
+        const xy = marks.map((m) => m.tagName === 'circle' ? [+m.getAttribute('cx'), +m.getAttribute('cy')]
+            : [+m.getAttribute('x') + +m.getAttribute('width') / 2,
+               +m.getAttribute('y') + +m.getAttribute('height') / 2]);
+        const xs = xy.map((p) => p[0]), ys = xy.map((p) => p[1]);
+        return [Math.max(...xs) - Math.min(...xs), Math.max(...ys) - Math.min(...ys)];
+    }"""))
+
+
+def chi_count(fit: Fitted) -> int:
+    table = fit.fit_json["colour_table"]
+    return sum(len(row) for row in table["chi"]) if table["kind"] == "half-diff" else len(table["chi"])
+
+
+def test_comparison_of_two_versions_renders_both(page, server: Server, viewer, materials, pearl_fit,
+                                                 one_lobe_pearl, console):
+    pearl = materials["Pearl panel"]
+    sign_in_with_key(page, server, viewer, f"/materials/{pearl}")
+    page.wait_for_selector("#compare-form")
+    page.wait_for_selector(f"#compare-with option[value='{materials['Silver panel']}:1']", state="attached")
+    page.select_option("#compare-with", f"{pearl}:1")
+    page.click("#compare-form button")
+    page.wait_for_selector("#compare-parameters")
+    assert page.url.endswith(f"/compare?a={pearl}:2&b={pearl}:1")
+    assert page.title() == "Compare Pearl panel v2 with Pearl panel v1 - paintlab"
+
+    a, b = one_lobe_pearl.fit_json, pearl_fit.fit_json  # A: the shown (newest) version, B: the one picked
+    assert len(a["brdf"]["lobes"]) == 1 and len(b["brdf"]["lobes"]) == 2
+    parameters = rows(page, "compare-parameters")
+    assert parameters["Lobes (K)"] == ["1", "2"]
+    assert parameters["kd"] == [f"{a['brdf']['kd']:.4g}", f"{b['brdf']['kd']:.4g}"]
+    assert parameters["lobe 2 m"] == ["-", f"{b['brdf']['lobes'][1]['m']:.4g}"]
+    errors = rows(page, "compare-errors")
+    for k, value in b["lobe_errors"].items():
+        assert errors[f"held-out error, K = {k}"][1] == f"{100 * value:.2f}%"
+    assert errors["held-out error, K = 1"][0] == f"{100 * a['lobe_errors']['1']:.2f}%"
+
+    # the curves overlaid: three theta_d per side, the two models' curves differ
+    curves = {side: page.eval_on_selector_all(f"#plot-compare-curves path.side-{side}",
+                                              "paths => paths.map((p) => p.getAttribute('d'))") for side in "ab"}
+    assert len(curves["a"]) == 3 and len(curves["b"]) == 3 and set(curves["a"]).isdisjoint(curves["b"])
+    legend = page.text_content("#plot-compare-curves")
+    assert "A: Pearl panel v2" in legend and "B: Pearl panel v1" in legend
+    # both colour tables on one triangle: circles for A, squares for B, every chi node of each
+    assert page.locator("#plot-compare-triangle g.chi-points[data-series='0'] circle").count() == chi_count(
+        one_lobe_pearl)
+    assert page.locator("#plot-compare-triangle g.chi-points[data-series='1'] rect").count() == chi_count(pearl_fit)
+    assert "No preview of A (Pearl panel v2) nor of B (Pearl panel v1)" in page.inner_text("#compare-previews")
+
+    page.click("#compare-head a:text('Swap')")
+    page.wait_for_function("() => document.title === 'Compare Pearl panel v1 with Pearl panel v2 - paintlab'")
+    assert rows(page, "compare-parameters")["Lobes (K)"] == ["2", "1"]
+    page.click("#compare-models a:text('Pearl panel v2')")  # back to the material at that version
+    page.wait_for_selector("#quality")
+    assert "version 2 of 2" in page.inner_text("#material-head")
+    assert not console, console
+
+
+def test_comparison_of_two_materials_from_the_material_page(page, server: Server, viewer, materials, silver_fit,
+                                                            console):
+    silver, pearl = materials["Silver panel"], materials["Pearl panel"]
+    sign_in_with_key(page, server, viewer, f"/materials/{silver}")
+    page.wait_for_selector(f"#compare-with option[value='{pearl}:2']", state="attached")
+    assert page.locator("#compare-with optgroup[label^='Versions'] option").count() == 0  # silver has one version
+    page.select_option("#compare-with", f"{pearl}:2")
+    page.click("#compare-form button")
+    page.wait_for_selector("#plot-compare-triangle")
+    assert page.title() == "Compare Silver panel v1 with Pearl panel v2 - paintlab"
+    assert rows(page, "compare-models")["Paint code"] == ["SI", "PE"]
+    assert rows(page, "compare-parameters")["kd"][0] == f"{silver_fit.fit_json['brdf']['kd']:.4g}"
+    assert page.locator("#plot-compare-triangle g.chi-points").count() == 2
+    assert not console, console
+
+
+def test_a_compare_address_without_models_says_how_to_get_one(page, server: Server, viewer, materials, console):
+    sign_in_with_key(page, server, viewer, "/compare?a=1")
+    page.wait_for_selector(".notice.error")
+    assert "Pick two models to compare" in page.inner_text(".notice.error")
+    page.goto(f"{server.url}/compare?a={materials['Pearl panel']}:1&b={materials['Pearl panel']}:9")
+    page.wait_for_selector(".notice.error")
+    assert "cannot load the models" in page.inner_text(".notice.error")
+    console[:] = [line for line in console if "/models/9" not in line]  # the 404 of the missing version, shown
+    assert not console, console
+
+
+def test_the_triangle_zooms_to_a_silver_paint_with_an_inset_of_the_whole(page, server: Server, viewer, materials,
+                                                                        silver_fit, console):
+    sign_in_with_key(page, server, viewer, f"/materials/{materials['Silver panel']}")
+    page.wait_for_selector("#plot-triangle")
+    chi = silver_fit.fit_json["colour_table"]["chi"]
+    assert page.locator("#plot-triangle g.chi-points circle").count() == sum(len(row) for row in chi)
+    zoom = float(page.get_attribute("#plot-triangle", "data-zoom"))
+    assert zoom > 10, zoom  # silver's chromaticities lie within a few hundredths of white
+    width, height = point_spread(page, "#plot-triangle g.chi-points circle")
+    assert max(width, height) > 100, (width, height)  # spread over the plot, not one dot
+    # the inset: the whole triangle, the points in it close together, the zoomed region marked
+    assert page.locator("#plot-triangle g.inset polygon").count() == 1
+    assert page.locator("#plot-triangle g.inset rect.zoom-region").count() == 1
+    inset_width, inset_height = point_spread(page, "#plot-triangle g.inset circle")
+    assert max(inset_width, inset_height) < 10
+    assert "zoomed x" in page.text_content("#plot-triangle")
+    assert not console, console
