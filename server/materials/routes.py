@@ -33,9 +33,11 @@ from server.materials.schemas import (
     FittedModelPublic,
     MaterialCreate,
     MaterialDetail,
+    MaterialListItem,
     MaterialPage,
     MaterialPublic,
 )
+from server.materials.swatch import latest_swatches
 from store.fitted_models import FittedModelCreate
 from store.models import Material
 
@@ -95,8 +97,9 @@ def list_materials(
     offset: Offset = 0,
 ) -> Response:
     rows, total = service.search_materials(session, search=search, sort=sort, limit=limit, offset=offset)
-    return json_response(MaterialPage(items=[MaterialPublic.from_row(m, v) for m, v in rows], total=total, limit=limit,
-                              offset=offset))
+    swatches = latest_swatches(session, material_ids=[m.id for m, v in rows if v is not None])
+    return json_response(MaterialPage(items=[MaterialListItem.listed(m, v, swatches.get(m.id)) for m, v in rows],
+                                      total=total, limit=limit, offset=offset))
 
 
 ZIP = {200: {"content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},

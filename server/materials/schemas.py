@@ -44,13 +44,38 @@ class MaterialPublic(MaterialBase):
                    created_at=material.created_at, latest_version=latest_version)
 
 
-class MaterialPage(Page[MaterialPublic]):
-    """Materials that match the search, in the order asked for."""
-
-
 class Provenance(ProvenanceCreate):
     parameters_sha256: Sha256 = Field(description="SHA-256 of the parameters as canonical JSON (server-computed)")
     inputs_sha256: Sha256 = Field(description="SHA-256 of the sorted (role, sha256) inputs (server-computed)")
+
+
+class SwatchColour(BaseModel):
+    """The latest fitted model's colour at one aspecular angle (carpaint.multiangle: lit at 45 degrees)."""
+
+    model_config = ConfigDict(json_schema_serialization_defaults_required=True)
+
+    aspecular_deg: float = Field(description="from the mirror direction towards the light: 15 near specular, 45, "
+                                             "110 the flop")
+    radiance_factor: list[float] = Field(min_length=3, max_length=3,
+                                         description="pi f_hom there: linear RGB, 1 for a white diffuser")
+    hex: str = Field(pattern="^#[0-9a-f]{6}$", description="for display: sRGB, scaled down where a channel exceeds 1")
+
+
+class MaterialListItem(MaterialPublic):
+    """A material as the list shows it: with its latest model's colour swatch."""
+
+    swatch: list[SwatchColour] | None = Field(
+        description="the latest fitted model's colour at aspecular 15, 45 and 110 degrees; null before a "
+                    "successful fit")
+
+    @classmethod
+    def listed(cls, material: Material, latest_version: int | None,
+               swatch: list[SwatchColour] | None) -> MaterialListItem:
+        return cls(**dict(MaterialPublic.from_row(material, latest_version)), swatch=swatch)
+
+
+class MaterialPage(Page[MaterialListItem]):
+    """Materials that match the search, in the order asked for."""
 
 
 class FittedModelPublic(FittedModelBase):

@@ -5,9 +5,12 @@ from __future__ import annotations
 import copy
 import datetime as dt
 
+import numpy as np
 import pytest
 from sqlalchemy import update
 
+from carpaint.fit.result import FitResult
+from carpaint.multiangle import display_colours, hex_colours, radiance_factors
 from server.materials.service import canonical_sha256
 from store.fit_file import EXAMPLE as FIT_EXAMPLE
 from store.models import Material
@@ -213,3 +216,23 @@ def test_a_date_filter_outside_utc_is_a_422_not_a_500(api, when):
     response = api.client.get("/api/v1/materials", params={"created_after": when}, headers=api.headers("viewer"))
     assert response.status_code == 422, response.text
     assert "out of range in UTC" in response.json()["error"]["message"]
+
+
+def test_the_list_gives_each_latest_models_colour_swatch(api, three, fit_body):
+    """At aspecular 15, 45, 110 degrees (carpaint.multiangle) from the latest version's brdf and colour table; none
+    for a model without them or a material without a model. The same answer on a second read (from the cache)."""
+    headers = api.headers("technician")
+    silver, pearl = f"{URL}/{three['silver']}", f"{URL}/{three['pearl']}"
+    assert api.client.post(f"{silver}/models", json=fit_body(0.05), headers=headers).status_code == 201
+    assert api.client.post(f"{silver}/models", json={**fit_body(), "parameters": FIT_EXAMPLE},
+                           headers=headers).status_code == 201
+    assert api.client.post(f"{pearl}/models", json=fit_body(0.05), headers=headers).status_code == 201
+    listed = api.client.get(URL, headers=api.headers("viewer")).json()["items"]
+    swatches = {m["id"]: m["swatch"] for m in listed}
+    assert swatches[three["pearl"]] is None and swatches[three["red"]] is None  # no brdf; no model
+    expected = radiance_factors(FitResult.from_json(FIT_EXAMPLE).f_hom)
+    got = swatches[three["silver"]]
+    assert [c["aspecular_deg"] for c in got] == [15, 45, 110]
+    np.testing.assert_allclose([c["radiance_factor"] for c in got], expected, rtol=1e-5, atol=1e-6)
+    assert [c["hex"] for c in got] == hex_colours(display_colours(np.array([c["radiance_factor"] for c in got])))
+    assert api.client.get(URL, headers=api.headers("viewer")).json()["items"] == listed

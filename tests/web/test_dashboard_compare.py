@@ -1,5 +1,6 @@
-"""Comparison and pictures: two fitted models side by side (two versions of a material, or two materials), and
-the colour triangle zoomed to a silver paint's chromaticities with an inset of the whole triangle.
+"""Comparison and pictures: two fitted models side by side (two versions of a material, or two materials), the
+colour triangle zoomed to a silver paint's chromaticities with an inset of the whole triangle, and each material's
+colour swatch in the list.
 
 The models are real fits of rendered bundles (green-blue pearl with the automatic lobe count and re-fitted with one
 lobe, a silver metallic), stored through the API as the pipeline stores them: about 20 s of rendering and fitting.
@@ -7,11 +8,14 @@ lobe, a silver metallic), stored through the API as the pipeline stores them: ab
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from browser_harness import Fitted, Server, console_errors, fitted
 from test_dashboard import sign_in_with_key
 
 from carpaint.fit import FitOptions
+from carpaint.fit.result import FitResult
+from carpaint.multiangle import radiance_factors
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -36,7 +40,8 @@ def viewer(server: Server) -> str:
 def materials(server: Server, pearl_fit, one_lobe_pearl, silver_fit) -> dict[str, int]:
     """A pearl with two versions (v1 automatic K, v2 one lobe) and a silver metallic with one."""
     ids = {}
-    for name, fits in (("Pearl panel", (pearl_fit, one_lobe_pearl)), ("Silver panel", (silver_fit,))):
+    for name, fits in (("Pearl panel", (pearl_fit, one_lobe_pearl)), ("Silver panel", (silver_fit,)),
+                       ("Unfitted panel", ())):
         status, body = server.api("POST", "/materials", {"name": name, "paint_code": name[:2].upper()})
         assert status == 201, body
         ids[name] = body["id"]
@@ -164,4 +169,36 @@ def test_the_triangle_zooms_to_a_silver_paint_with_an_inset_of_the_whole(page, s
     inset_width, inset_height = point_spread(page, "#plot-triangle g.inset circle")
     assert max(inset_width, inset_height) < 10
     assert "zoomed x" in page.text_content("#plot-triangle")
+    assert not console, console
+
+
+def test_the_materials_list_shows_each_latest_models_colour_swatch(page, server: Server, viewer, materials,
+                                                                    one_lobe_pearl, silver_fit, console):
+    status, listed = server.api("GET", "/materials?q=panel&limit=50")
+    assert status == 200, listed
+    swatches = {item["name"]: item["swatch"] for item in listed["items"]}
+    assert swatches["Unfitted panel"] is None
+    for name, fit in (("Pearl panel", one_lobe_pearl), ("Silver panel", silver_fit)):  # the latest version's
+        assert [c["aspecular_deg"] for c in swatches[name]] == [15, 45, 110]
+        expected = radiance_factors(FitResult.from_json(fit.fit_json).f_hom)
+        np.testing.assert_allclose([c["radiance_factor"] for c in swatches[name]], expected, rtol=1e-5, atol=1e-6)
+    assert server.api("GET", "/materials?q=panel&limit=50")[1]["items"] == listed["items"]  # the same from the cache
+
+    sign_in_with_key(page, server, viewer, "/materials?q=panel")
+    page.wait_for_selector("#material-table")
+    shown = {}
+    for row in page.locator("#material-table tbody tr").all():
+        name = row.locator("td").nth(0).inner_text()
+        shown[name] = row.locator("td").nth(1).locator("svg.swatch rect").evaluate_all(
+            "rects => rects.map((r) => [+r.dataset.aspecular, r.getAttribute('fill')])")
+    assert shown["Unfitted panel"] == []
+    for name in ("Pearl panel", "Silver panel"):
+        assert shown[name] == [[c["aspecular_deg"], c["hex"]] for c in swatches[name]]
+    rgb = [[int(code[i:i + 2], 16) for i in (1, 3, 5)] for _, code in shown["Silver panel"]]
+    assert all(max(c) - min(c) <= 8 for c in rgb), rgb  # silver is grey at every angle
+    assert sum(rgb[0]) > sum(rgb[1]) > sum(rgb[2]), rgb  # bright near specular, dark at the flop
+    pearl = [[int(code[i:i + 2], 16) for i in (1, 3, 5)] for _, code in shown["Pearl panel"]]
+    assert all(c[2] > c[0] for c in pearl), pearl  # green-blue, not grey
+    label = page.locator("#material-table tbody tr", has_text="Silver panel").locator("svg.swatch")
+    assert "near specular (15 deg)" in label.get_attribute("aria-label")
     assert not console, console

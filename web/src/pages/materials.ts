@@ -1,11 +1,26 @@
 // The material list with search: text, tag, paint code, manufacturer (GET /api/v1/materials), paginated.
 
-import { describe, get, type MaterialPage } from "../api";
+import { describe, get, type MaterialPage, type Schemas } from "../api";
 import { fmtDate, h, link, notice, table } from "../dom";
+import { svg } from "../plots/svg";
 import { navigate, type Params } from "../router";
 
 const PAGE_SIZE = 25;
 const FILTERS = ["q", "tag", "paint_code", "manufacturer"] as const;
+
+const SWATCH_NAMES: Record<number, string> = { 15: "near specular", 45: "45 degrees", 110: "flop" };
+
+/** The latest model's colour at aspecular 15, 45 and 110 degrees (lit at 45 degrees), side by side. */
+function swatch(colours: Schemas["SwatchColour"][] | null): Node {
+  if (!colours?.length) return h("span", { class: "hint" }, "-");
+  const size = 18;
+  const words = colours.map((c) => `${SWATCH_NAMES[c.aspecular_deg] ?? ""} (${c.aspecular_deg} deg) ${c.hex}`.trim());
+  return svg("svg", { class: "swatch", width: size * colours.length, height: size, role: "img",
+                      viewBox: `0 0 ${size * colours.length} ${size}`, "aria-label": `Colour: ${words.join(", ")}` },
+    svg("title", {}, `Colour at ${words.join(", ")}`),
+    ...colours.map((c, i) => svg("rect", { x: i * size, y: 0, width: size, height: size, fill: c.hex,
+                                           "data-aspecular": c.aspecular_deg })));
+}
 
 export async function materialsPage(root: HTMLElement, _params: Params, query: URLSearchParams): Promise<void> {
   const offset = Math.max(0, Number(query.get("offset")) || 0);
@@ -49,7 +64,7 @@ export async function materialsPage(root: HTMLElement, _params: Params, query: U
     return;
   }
   const rows = page.items.map((m) => [
-    link(`/materials/${m.id}`, m.name), m.paint_code ?? "-", m.manufacturer ?? "-",
+    link(`/materials/${m.id}`, m.name), swatch(m.swatch), m.paint_code ?? "-", m.manufacturer ?? "-",
     h("span", { class: "tags" }, ...m.tags.map((t) => h("span", { class: "tag" }, t))),
     m.latest_version === null ? "not fitted" : `v${m.latest_version}`, fmtDate(m.created_at),
   ]);
@@ -61,7 +76,7 @@ export async function materialsPage(root: HTMLElement, _params: Params, query: U
   results.replaceChildren(
     h("p", { id: "material-count", class: "hint" },
       `${page.total} material${page.total === 1 ? "" : "s"}; showing ${offset + 1}-${offset + page.items.length}`),
-    table(["Name", "Paint code", "Manufacturer", "Tags", "Model", "Created"], rows, { id: "material-table" }),
+    table(["Name", "Colour", "Paint code", "Manufacturer", "Tags", "Model", "Created"], rows, { id: "material-table" }),
     h("nav", { class: "pager" },
       offset > 0 ? pager("Previous", Math.max(0, offset - PAGE_SIZE)) : null,
       offset + page.items.length < page.total ? pager("Next", offset + PAGE_SIZE) : null));
