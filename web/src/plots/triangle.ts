@@ -155,10 +155,10 @@ export function colourTriangle(series: TriangleSeries[], { id = "plot-triangle",
     el.append(inset);
   }
   if (series.length > 1) {
-    series.forEach((s, i) => {
-      const y = HEIGHT - 8 - (series.length - 1 - i) * 14;
-      el.append(marker(MARKERS[i % MARKERS.length], [WIDTH - 200, y - 4], 3.5, "#888"),
-        svg("text", { x: WIDTH - 192, y, class: "legend" }, s.name));
+    series.forEach((s, i) => {  // top left, where a view centred on the data leaves room
+      const y = AREA.top + 12 + i * 14;
+      el.append(marker(MARKERS[i % MARKERS.length], [AREA.left + 6, y - 4], 3.5, "#888"),
+        svg("text", { x: AREA.left + 14, y, class: "legend" }, s.name));
     });
   }
   return el;
