@@ -2,9 +2,10 @@
 
 Evaluated from the stored model's ``brdf`` and ``colour_table`` (the rest of its parameters is
 not read): about 1.3 ms a model (loading the colour table dominates; three directions), kept by
-the model's ``parameters_sha256`` (content-addressed, so never stale) for the next page, so a
-page of 50 costs one small query once its models were seen, about 65 ms the first time: not work
-for the queue. A failed fit (no ``brdf``) or one whose parameters do not load has no swatch.
+the model's ``parameters_sha256`` (content-addressed, so never stale) for the next page. Measured
+through ``paintlab serve`` on SQLite (a shared, busy machine): a page of 50 answered in 84 ms the
+first time, 12 ms after, against 13 ms for 50 materials without a model: not work for the queue.
+A failed fit (no ``brdf``) or one whose parameters do not load has no swatch.
 """
 
 from __future__ import annotations

@@ -3,16 +3,20 @@ colour triangle zoomed to a silver paint's chromaticities with an inset of the w
 colour swatch in the list.
 
 The models are real fits of rendered bundles (green-blue pearl with the automatic lobe count and re-fitted with one
-lobe, a silver metallic), stored through the API as the pipeline stores them: about 20 s of rendering and fitting.
+lobe, a silver metallic), stored through the API as the pipeline stores them: about 20 s of rendering and fitting;
+the previews of two versions are made by a real worker (pipeline.compress, pipeline.preview): about 60 s more.
 """
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
-from browser_harness import Fitted, Server, console_errors, fitted
+from browser_harness import Fitted, Server, compress_and_preview, console_errors, fitted
 from test_dashboard import sign_in_with_key
 
+from carpaint.difference import difference_bundle
 from carpaint.fit import FitOptions
 from carpaint.fit.result import FitResult
 from carpaint.multiangle import radiance_factors
@@ -201,4 +205,40 @@ def test_the_materials_list_shows_each_latest_models_colour_swatch(page, server:
     assert all(c[2] > c[0] for c in pearl), pearl  # green-blue, not grey
     label = page.locator("#material-table tbody tr", has_text="Silver panel").locator("svg.swatch")
     assert "near specular (15 deg)" in label.get_attribute("aria-label")
+    assert not console, console
+
+
+@pytest.fixture(scope="module")
+def previewed_versions(server: Server, pearl_fit, one_lobe_pearl, make_bundle, tmp_path_factory) -> int:
+    """A pearl whose two versions both went through the pipeline's last stages in a real worker (pipeline.compress
+    of its difference BTF, then pipeline.preview: a sphere under the sunny and the overcast maps)."""
+    status, material = server.api("POST", "/materials", {"name": "Previewed pearl"})
+    assert status == 201, material
+    bundle = make_bundle("green-blue-pearl", resolution=24)
+    for i, fit in enumerate((pearl_fit, one_lobe_pearl)):
+        status, model = server.api("POST", f"/materials/{material['id']}/models", fit.model_body)
+        assert status == 201, model
+        root = tmp_path_factory.mktemp(f"previewed-v{i + 1}")
+        (root / "fit.json").write_text(json.dumps(fit.fit_json))
+        difference_bundle(bundle, FitResult.from_json(fit.fit_json).f_hom, root / "difference")
+        compress_and_preview(server, material["id"], model["id"], root / "fit.json", root / "difference")
+    return material["id"]
+
+
+def test_a_comparison_shows_the_previews_of_both_side_by_side(page, server: Server, viewer, previewed_versions,
+                                                              console):
+    material = previewed_versions
+    sign_in_with_key(page, server, viewer, f"/compare?a={material}:1&b={material}:2")
+    page.wait_for_selector("#compare-previews .preview-images")
+    page.wait_for_function("""() => {
+        const images = [...document.querySelectorAll('#compare-previews img')];
+        return images.length === 4 && images.every((i) => i.complete && i.naturalWidth > 0);
+    }""")
+    rows = page.eval_on_selector_all("#compare-previews .preview-images", """rows => rows.map((r) => [
+        r.dataset.environment, [...r.querySelectorAll('figure')].map((f) => [f.dataset.side,
+        f.querySelector('img').dataset.environment, f.querySelector('img').naturalWidth])])""")
+    assert sorted(rows) == [["overcast", [["A", "overcast", 128], ["B", "overcast", 128]]],
+                            ["sunny", [["A", "sunny", 128], ["B", "sunny", 128]]]]
+    assert "A: Previewed pearl v1, sunny" in page.inner_text("#compare-previews")
+    assert "No preview" not in page.inner_text("#compare-previews")
     assert not console, console
