@@ -25,7 +25,8 @@
    ``--timing-lights`` lights in each of the 4 loops, driven by an engine in this process,
    while the independent poller times every reply. Per loop, the mean flash-to-flash
    interval (from the times the controller accepted each FIRE) against the overlapped model's
-   (the previous flash's recharge + exposure + flash), the whole run against the model's
+   (the previous flash's recharge + exposure + flash), FIRE to COMPLETED against exposure +
+   flash + readout, the whole run against the model's
    total, and the slowest reply against the daemon's 0.5 s timeout.
 
 Targets (issue 3): overhead median under 5 ms on both transports; the 604-event plan
@@ -257,6 +258,7 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
     lights = list(range(0, CAMERAS, CAMERAS // lights_per_loop))[:lights_per_loop]
     plan = plans.measurement(lights)
     fired: list[float] = []  # when each FIRE was accepted: the flash (the controller fires only when charged)
+    completed: list[float] = []  # when the host saw that trigger's COMPLETED (frames in the spool, readout over)
 
     async def capture():
         client = ControllerClient(ModbusLink.from_url(url, timeout_s=0.5))
@@ -268,7 +270,15 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
                 fired.append(time.perf_counter())
             return sequence
 
+        fire = client.fire
+
+        async def timed_fire(**fields) -> int:
+            sequence = await fire(**fields)
+            completed.append(time.perf_counter())
+            return sequence
+
         client.command = timed_command
+        client.fire = timed_fire
         engine = Engine(client, SpoolCameraArray(spool, tuple(f"c{n:03d}" for n in range(CAMERAS))),
                         CaptureStore(workdir / "cap-timing"), plan, options=OPTIONS)
         try:
@@ -287,15 +297,20 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
         sim.send_signal(signal.SIGINT)
         sim.wait(timeout=60)
     assert report.status == "complete" and len(fired) == len(plan.steps), report.message
-    model_intervals, model_total = overlapped_model(TimingModel(), plan.steps)
+    timing = TimingModel()
+    model_intervals, model_total = overlapped_model(timing, plan.steps)
     loops = []
     for loop, (fq, iso) in enumerate(plans.EXPOSURE_LOOPS):
         indices = [s.index for s in plan.steps if s.loop == loop]
         # A loop's first step also waits for the previous loop's recharge: the mean over the loop's span.
         measured = (fired[indices[-1]] - fired[indices[0]]) / (len(indices) - 1)
         model = float(np.mean([model_intervals[i - 1] for i in indices[1:]]))
+        fire_to_complete = float(np.median([completed[i] - fired[i] for i in indices]))
+        model_complete = float(np.median([(s.exposure_us / 1e6 + timing.flash_s + timing.readout_s)
+                                          for s in plan.steps if s.loop == loop]))
         loops.append({"loop": loop, "flash_quantity": int(fq), "iso": iso, "steps": len(indices),
-                      "measured_interval_s": measured, "model_interval_s": model, "ratio": measured / model})
+                      "measured_interval_s": measured, "model_interval_s": model, "ratio": measured / model,
+                      "fire_to_complete_s_median": fire_to_complete, "model_fire_to_complete_s": model_complete})
     times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
     return {"cameras": CAMERAS, "frame_size": frame, "timing_scale": 1, "lights_per_loop": lights_per_loop,
             "steps": len(plan.steps), "run_seconds": report.seconds, "model_seconds": model_total,
@@ -338,7 +353,8 @@ def main() -> int:
         for loop in r["loops"]:
             print(f"  loop {loop['loop']} (FQ{loop['flash_quantity']}, ISO {loop['iso']}): flash to flash "
                   f"{loop['measured_interval_s']:.3f} s, model {loop['model_interval_s']:.3f} s "
-                  f"(ratio {loop['ratio']:.3f})")
+                  f"(ratio {loop['ratio']:.3f}); FIRE to COMPLETED {loop['fire_to_complete_s_median']:.3f} s, "
+                  f"model {loop['model_fire_to_complete_s']:.3f} s")
         print(f"  replies: {r['replies']}, p99 {r['reply_ms_p99']:.1f} ms, max {r['reply_ms_max']:.1f} ms, "
               f"{r['replies_over_500ms']} over the 500 ms timeout; {r['retries']} retries")
         (out / "rig.json").write_text(json.dumps(results, indent=1))
