@@ -40,8 +40,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import logging
+import multiprocessing
 import os
 import re
 import resource
@@ -166,13 +168,30 @@ def _poll(url: str, seconds_path: str, stop_path: str) -> None:
     asyncio.run(poll())
 
 
+@contextlib.contextmanager
+def polled_replies(url: str, workdir: Path, tag: str):
+    """:func:`_poll` in a process of its own for the block's duration; the list it yields holds every
+    reply's time in milliseconds once the block has ended."""
+    seconds_path, stop_path = workdir / f"reply-{tag}.txt", workdir / f"stop-{tag}"
+    poller = multiprocessing.get_context("spawn").Process(target=_poll, args=(url, str(seconds_path),
+                                                                              str(stop_path)))
+    poller.start()
+    times_ms: list[float] = []
+    try:
+        yield times_ms
+    finally:
+        stop_path.write_text("")
+        poller.join(timeout=60)
+        if poller.is_alive():
+            poller.kill()
+    times_ms.extend(1e3 * float(x) for x in seconds_path.read_text().split())
+
+
 def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nice: int = 2,
                idle_seconds: float = 0.0) -> dict:
     """The controller's reply times during a capture of ``steps`` steps, both cores busy. With
     ``idle_seconds`` the control: no capture, the same burners and poller for that long (the
     reply time the machine's load alone gives)."""
-    import multiprocessing
-
     port = free_port()
     url = f"tcp://127.0.0.1:{port}"
     tag = f"{cameras}-{render_workers}-{'idle' if idle_seconds else 'capture'}"
@@ -184,11 +203,7 @@ def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nic
                            stdout=subprocess.PIPE, text=True)
     sim.stdout.readline()  # serving
     burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
-    seconds_path, stop_path = workdir / f"reply-{tag}.txt", workdir / f"stop-{tag}"
-    poller = multiprocessing.get_context("spawn").Process(target=_poll, args=(url, str(seconds_path),
-                                                                              str(stop_path)))
     try:
-        poller.start()
         lights = list(range(0, cameras, max(1, cameras // steps)))[:steps]
         plan = plans.measurement(lights, loops=plans.EXPOSURE_LOOPS[:1])
 
@@ -201,22 +216,19 @@ def reply_time(workdir: Path, cameras: int, render_workers: int, steps: int, nic
             finally:
                 client.close()
 
-        if idle_seconds:
-            time.sleep(idle_seconds)
-            report = None
-        else:
-            report = asyncio.run(capture())
+        with polled_replies(url, workdir, tag) as replies:
+            if idle_seconds:
+                time.sleep(idle_seconds)
+                report = None
+            else:
+                report = asyncio.run(capture())
     finally:
-        stop_path.write_text("")
-        poller.join(timeout=60)
-        if poller.is_alive():
-            poller.kill()
         for burner in burners:
             burner.kill()
             burner.wait()
         sim.send_signal(signal.SIGINT)
         sim.wait(timeout=60)
-    times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
+    times = np.array(replies)
     render = f"{render_workers} processes (nice {nice})" if render_workers else "a thread of the controller's process"
     return {"cameras": cameras, "frame_size": "160x120", "render": "idle (no capture)" if idle_seconds else render,
             "burners": 2, "steps": 0 if idle_seconds else len(plan.steps),
@@ -243,8 +255,6 @@ def overlapped_model(timing: TimingModel, steps) -> tuple[list[float], float]:
 
 def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
     """A 151-camera capture at timing scale 1 against the overlapped model, with the poller timing replies."""
-    import multiprocessing
-
     port = free_port()
     url = f"tcp://127.0.0.1:{port}"
     spool = workdir / "spool-timing"
@@ -252,9 +262,6 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
                             "--spool", str(spool), "--cameras", str(CAMERAS), "--frame", frame,
                             "--timing-scale", "1"], stdout=subprocess.PIPE, text=True)
     sim.stdout.readline()  # serving
-    seconds_path, stop_path = workdir / "reply-timing.txt", workdir / "stop-timing"
-    poller = multiprocessing.get_context("spawn").Process(target=_poll, args=(url, str(seconds_path),
-                                                                              str(stop_path)))
     lights = list(range(0, CAMERAS, CAMERAS // lights_per_loop))[:lights_per_loop]
     plan = plans.measurement(lights)
     fired: list[float] = []  # when each FIRE was accepted: the flash (the controller fires only when charged)
@@ -287,13 +294,9 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
             client.close()
 
     try:
-        poller.start()
-        report = asyncio.run(capture())
+        with polled_replies(url, workdir, "timing") as replies:
+            report = asyncio.run(capture())
     finally:
-        stop_path.write_text("")
-        poller.join(timeout=60)
-        if poller.is_alive():
-            poller.kill()
         sim.send_signal(signal.SIGINT)
         sim.wait(timeout=60)
     assert report.status == "complete" and len(fired) == len(plan.steps), report.message
@@ -311,7 +314,7 @@ def measured_timing(workdir: Path, frame: str, lights_per_loop: int) -> dict:
         loops.append({"loop": loop, "flash_quantity": int(fq), "iso": iso, "steps": len(indices),
                       "measured_interval_s": measured, "model_interval_s": model, "ratio": measured / model,
                       "fire_to_complete_s_median": fire_to_complete, "model_fire_to_complete_s": model_complete})
-    times = np.array([float(x) for x in seconds_path.read_text().split()]) * 1e3
+    times = np.array(replies)
     return {"cameras": CAMERAS, "frame_size": frame, "timing_scale": 1, "lights_per_loop": lights_per_loop,
             "steps": len(plan.steps), "run_seconds": report.seconds, "model_seconds": model_total,
             "run_over_model": report.seconds / model_total, "loops": loops, "replies": len(times),

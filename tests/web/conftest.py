@@ -18,6 +18,8 @@ from browser_harness import (
     stop_server,
 )
 
+from carpaint.fit import FitOptions
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> Iterator[Server]:
@@ -64,6 +66,18 @@ def page(browser) -> Iterator[object]:
 def pearl_fit(make_bundle) -> Fitted:
     """A successful fit: green-blue-pearl, 40 cameras, 24 x 24 (K = 2, a half-diff colour table)."""
     return fitted(make_bundle, "green-blue-pearl", resolution=24)
+
+
+@pytest.fixture(scope="session")
+def one_lobe_pearl(make_bundle) -> Fitted:
+    """The pearl re-fitted with a single lobe (FitOptions(lobes=1)): a second version that differs from the first."""
+    return fitted(make_bundle, "green-blue-pearl", resolution=24, options=FitOptions(lobes=1))
+
+
+@pytest.fixture(scope="session")
+def silver_fit(make_bundle) -> Fitted:
+    """A silver metallic (its colour-table points lie close together)."""
+    return fitted(make_bundle, "silver-metallic", resolution=24)
 
 
 @pytest.fixture(scope="session")

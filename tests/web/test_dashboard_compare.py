@@ -13,26 +13,14 @@ import json
 
 import numpy as np
 import pytest
-from browser_harness import Fitted, Server, compress_and_preview, console_errors, fitted
+from browser_harness import Fitted, Server, compress_and_preview, console_errors
 from test_dashboard import sign_in_with_key
 
 from carpaint.difference import difference_bundle
-from carpaint.fit import FitOptions
 from carpaint.fit.result import FitResult
 from carpaint.multiangle import radiance_factors
 
 pytestmark = pytest.mark.timeout(300)
-
-
-@pytest.fixture(scope="module")
-def one_lobe_pearl(make_bundle) -> Fitted:
-    """The pearl re-fitted with a single lobe (FitOptions(lobes=1)): a second version that differs from the first."""
-    return fitted(make_bundle, "green-blue-pearl", resolution=24, options=FitOptions(lobes=1))
-
-
-@pytest.fixture(scope="module")
-def silver_fit(make_bundle) -> Fitted:
-    return fitted(make_bundle, "silver-metallic", resolution=24)
 
 
 @pytest.fixture(scope="module")

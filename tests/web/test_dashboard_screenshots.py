@@ -10,25 +10,13 @@ from __future__ import annotations
 import re
 
 import pytest
-from browser_harness import ROOT, Fitted, Server, fitted
+from browser_harness import ROOT, Server
 from screenshots import MAX_BYTES, VIEWPORT, build_lab, shots, take
-
-from carpaint.fit import FitOptions
 
 pytestmark = pytest.mark.timeout(300)
 
 DOC = ROOT / "docs" / "dashboard.md"
 PNG = b"\x89PNG\r\n\x1a\n"
-
-
-@pytest.fixture(scope="module")
-def one_lobe_pearl(make_bundle) -> Fitted:
-    return fitted(make_bundle, "green-blue-pearl", resolution=24, options=FitOptions(lobes=1))
-
-
-@pytest.fixture(scope="module")
-def silver_fit(make_bundle) -> Fitted:
-    return fitted(make_bundle, "silver-metallic", resolution=24)
 
 
 def test_every_page_is_photographed_small_and_shown_in_the_doc(browser, server: Server, pearl_fit, one_lobe_pearl,
