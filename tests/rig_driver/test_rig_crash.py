@@ -29,6 +29,17 @@ def step_records(capture):
 
 
 @pytest.mark.timeout(120)
+def kill_9_after(run, capture, steps: int) -> int:
+    """Start ``paintlab rig run``, kill -9 it once ``steps`` steps are journaled; the steps journaled then."""
+    first = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(step_records(capture)) < steps:
+        time.sleep(0.05)
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait(timeout=10)
+    return len(step_records(capture))
+
+
 def test_kill_9_mid_run_then_resume(tmp_path):
     port = free_port()
     spool, capture = tmp_path / "spool", tmp_path / "capture"
@@ -39,13 +50,7 @@ def test_kill_9_mid_run_then_resume(tmp_path):
         assert "simulated dome" in sim.stdout.readline()
         run = paintlab("rig", "run", "--controller", f"tcp://127.0.0.1:{port}", "--spool", str(spool),
                        "--cameras", str(CAMERAS), "--capture", str(capture))
-        first = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(step_records(capture)) < 5:
-            time.sleep(0.05)
-        os.kill(first.pid, signal.SIGKILL)
-        first.wait(timeout=10)
-        done_before = len(step_records(capture))
+        done_before = kill_9_after(run, capture, 5)
         assert 5 <= done_before < 4 * CAMERAS, "the kill must land mid-run"
 
         second = subprocess.run(run, capture_output=True, text=True, timeout=90)
@@ -95,18 +100,13 @@ def test_a_committed_frame_damaged_on_disk_is_caught_and_its_step_captured_again
         assert "simulated dome" in sim.stdout.readline()
         run = paintlab("rig", "run", "--controller", f"tcp://127.0.0.1:{port}", "--spool", str(spool),
                        "--cameras", str(CAMERAS), "--capture", str(capture))
-        first = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and len(step_records(capture)) < 6:
-            time.sleep(0.05)
-        os.kill(first.pid, signal.SIGKILL)
-        first.wait(timeout=10)
-        done_before = len(step_records(capture))
+        done_before = kill_9_after(run, capture, 6)
         assert 6 <= done_before < 4 * CAMERAS - 8, "the kill must land mid-run"
         flip_byte(capture / "frames" / f"{keys[1]}.npy")  # a pixel changed: same size, another checksum
         (capture / "frames" / f"{keys[3]}.npy").unlink()  # gone
 
         second = subprocess.Popen(run, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
         while time.monotonic() < deadline and len(step_records(capture)) < done_before + 4:
             time.sleep(0.02)
         flip_byte(capture / "frames" / f"{keys[0]}.npy", offset=200)  # checked at the start, damaged since
