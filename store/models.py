@@ -306,5 +306,8 @@ class Variant(Base):
     flakes_from_id: Mapped[int | None] = mapped_column(ForeignKey("fitted_models.id", ondelete="SET NULL"))
     name: Mapped[str] = mapped_column(String(200))
     edit: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # the edit itself (hue shift, colour table)
+    # What the edit makes, computed once when it is saved: the edited colour table, entries brought into gamut,
+    # Delta E 2000 at the aspecular angles (server.variants.schemas.VariantResult); null: the colours as fitted.
+    result: Mapped[JsonObject | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))

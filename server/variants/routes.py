@@ -10,7 +10,14 @@ from server.auth import Principal
 from server.deps import MAX_ID, Limit, MaterialDep, Offset, SessionDep, guard, json_response, requires
 from server.errors import error_responses
 from server.variants import service
-from server.variants.schemas import VariantCreate, VariantPage, VariantPublic, VariantSummary
+from server.variants.schemas import (
+    VariantCreate,
+    VariantDraft,
+    VariantPage,
+    VariantPublic,
+    VariantResult,
+    VariantSummary,
+)
 
 router = APIRouter(tags=["variants"])
 
@@ -31,6 +38,17 @@ def create_variant(material: MaterialDep, data: VariantCreate, session: SessionD
     variant, version, flakes, user = service.get_variant(session, variant_id=variant_id)
     body = VariantPublic.from_row(variant, version=version, flakes_from=flakes, created_by=user)
     return json_response(body, 201, {"Location": f"/api/v1/variants/{variant_id}"})
+
+
+@router.post("/materials/{material_id}/variants/preview", summary="What an edit would make, nothing saved",
+             description="The colour table the edit makes of the version `fitted_model_version` (default the "
+                         "latest), how many entries its chromaticity map took out of the colour triangle (brought "
+                         "back in), and Delta E 2000 to the fitted model at aspecular 15, 45 and 110 degrees "
+                         "(the fitted table and 0 for an edit that keeps the colours). Validated as a saved edit is; "
+                         "anyone who reads materials may preview.",
+             responses=error_responses(401, 403, 404, 409, 422), response_model=VariantResult, **READ)
+def preview_variant(material: MaterialDep, data: VariantDraft, session: SessionDep) -> Response:
+    return json_response(service.preview_edit(session, material=material, data=data))
 
 
 @router.get("/materials/{material_id}/variants", summary="A material's variants, newest first",

@@ -1,7 +1,8 @@
 """Request and response bodies of variants: a designer's edit of a fitted model, kept as a new row each time.
 
 An edit is colour adjustments (hue shift, saturation and lightness scales), an edited colour table in the
-format ``carpaint.colour_table``'s ``to_json`` writes, or both; a variant may also take its flakes from
+format ``carpaint.colour_table``'s ``to_json`` writes, an affine map of the colour triangle (``chromaticity_map``,
+applied by ``carpaint.recolour``), or several; a variant may also take its flakes from
 another material's fitted model (``flakes_from``). The JSON Schema says what it can (shapes, ranges); a
 colour table is then loaded with ``carpaint.colour_table.from_json``, and one whose parts
 do not fit together (a ``chi`` grid of another size than its nodes, nodes out of order, fewer ``chi`` than
@@ -15,9 +16,9 @@ import math
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from carpaint import colour_table
+from carpaint import colour_table, recolour
 from server.pages import Page
 from store.models import Variant
 from store.types import Text
@@ -99,6 +100,66 @@ def check_colour_table(table: HalfDiffTableJson | ScatteredTableJson) -> HalfDif
     return table
 
 
+Coordinate = Annotated[float, Field(ge=-1.0, le=2.0, allow_inf_nan=False)]
+Chromaticity = Annotated[list[Coordinate], Field(min_length=2, max_length=2, description="r, g")]
+MatrixRow = Annotated[list[Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)]],
+                      Field(min_length=3, max_length=3)]
+MAX_CONTROL_POINTS = 64
+MATRIX_AGREEMENT = 1e-6  # a matrix sent with its control points is their solution to this
+
+
+class ControlPoint(BaseModel):
+    """One correspondence of the map: the chromaticity ``source`` goes to ``target``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: Chromaticity
+    target: Chromaticity
+
+
+class ChromaticityMap(BaseModel):
+    """The affine map of the colour triangle (DESIGN.md eq. 7): r' = a r + b g + c, g' = d r + e g + f with
+    ``matrix`` [[a, b, c], [d, e, f]], given directly or by ``control_points`` (three pairs define it, more are
+    solved in least squares by ``carpaint.recolour.solve_affine``); with both, the matrix must be the points'
+    solution (to 1e-6). The intensity of every entry is kept."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"matrix": [[1.1, 0.05, -0.03], [-0.02, 0.95, 0.02]]},
+        {"control_points": [{"source": [0.3, 0.3], "target": [0.32, 0.3]},
+                            {"source": [0.5, 0.2], "target": [0.53, 0.2]},
+                            {"source": [0.2, 0.6], "target": [0.2, 0.58]}]}]})
+
+    matrix: Annotated[list[MatrixRow], Field(min_length=2, max_length=2)] | None = Field(
+        default=None, description="2 x 3: [[a, b, c], [d, e, f]]; default the control points' solution")
+    control_points: list[ControlPoint] | None = Field(
+        default=None, min_length=3, max_length=MAX_CONTROL_POINTS,
+        description="source -> target chromaticity pairs the map was made from (kept for the editor)")
+
+
+class ChromaticityMapCreate(ChromaticityMap):
+    @model_validator(mode="after")
+    def _solved(self) -> ChromaticityMapCreate:
+        if self.control_points is None:
+            if self.matrix is None:
+                raise ValueError("give a matrix, control_points, or both")
+            return self
+        fit = recolour.solve_affine([p.source for p in self.control_points], [p.target for p in self.control_points])
+        if not fit.success:
+            raise ValueError(f"control_points: {fit.message}")
+        if self.matrix is not None:
+            off = float(np.max(np.abs(np.asarray(self.matrix) - fit.matrix)))
+            if off > MATRIX_AGREEMENT:
+                raise ValueError(f"the matrix is not the control points' solution (off by {off:.3g}; "
+                                 f"{fit.matrix.round(9).tolist()} solves them): send one, or both agreeing")
+        self.matrix = fit.matrix.tolist()
+        return self
+
+
+MAP_DESCRIPTION = ("an affine map of the colour triangle applied to every entry of the colour table (the edited "
+                   "one if given, else the fitted one), entries it takes out of the triangle brought back in; "
+                   "null: none")
+
+
 class VariantEdit(BaseModel):
     """What is changed: neutral values (0, 1, 1, no table) leave a part as fitted."""
 
@@ -113,9 +174,12 @@ class VariantEdit(BaseModel):
     colour_table: ColourTableJson | None = Field(
         default=None, description="an edited colour table replacing the fitted one, as "
                                   "carpaint.colour_table's to_json writes it (kind half-diff or scattered)")
+    chromaticity_map: ChromaticityMap | None = Field(default=None, description=MAP_DESCRIPTION)
 
 
 class VariantEditCreate(VariantEdit):
+    chromaticity_map: ChromaticityMapCreate | None = Field(default=None, description=MAP_DESCRIPTION)
+
     @field_validator("colour_table")
     @classmethod
     def _loads(cls, table: HalfDiffTableJson | ScatteredTableJson | None):
@@ -137,7 +201,19 @@ EXAMPLE_TABLE = {"kind": "half-diff", "theta_h_nodes_rad": [0.0, 0.3, 1.5707963]
                          [[1.0, 1.0, 1.0], [1.0, 1.0, 1.0]]]}
 
 
-class VariantCreate(BaseModel):
+class VariantDraft(BaseModel):
+    """An edit to preview: what it does to a version's colours, nothing stored."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"fitted_model_version": 2, "edit": {"chromaticity_map": {"matrix": [[1.1, 0.05, -0.03],
+                                                                             [-0.02, 0.95, 0.02]]}}}]})
+
+    fitted_model_version: int | None = Field(default=None, ge=1, le=2**31 - 1,
+                                             description="the material's version it edits; default the latest")
+    edit: VariantEditCreate = Field(default_factory=VariantEditCreate)
+
+
+class VariantCreate(VariantDraft):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"name": "Silver, warmer", "fitted_model_version": 2,
          "edit": {"hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 1.0}},
@@ -145,11 +221,30 @@ class VariantCreate(BaseModel):
          "flakes_from": {"material_id": 4, "version": 1}}]})
 
     name: Text = Field(min_length=1, max_length=200, description="what the designer calls it")
-    fitted_model_version: int | None = Field(default=None, ge=1, le=2**31 - 1,
-                                             description="the material's version it edits; default the latest")
-    edit: VariantEditCreate = Field(default_factory=VariantEditCreate)
     flakes_from: ModelRef | None = Field(default=None, description="take the flakes from this fitted model "
                                                                    "(of any material), the colours from this one")
+
+
+class DeltaE(BaseModel):
+    aspecular_deg: float = Field(description="the aspecular angle (ASTM E2194: 15 near specular, 45, 110 flop)")
+    delta_e_2000: float = Field(description="CIE Delta E 2000 between the fitted and the edited colour there")
+
+
+class VariantResult(BaseModel):
+    """What an edit does to the colours: the colour table it makes and how far it moved them."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "colour_table": EXAMPLE_TABLE, "entries": 6, "out_of_gamut_entries": 1,
+        "delta_e": [{"aspecular_deg": 15.0, "delta_e_2000": 3.1}, {"aspecular_deg": 45.0, "delta_e_2000": 4.0},
+                    {"aspecular_deg": 110.0, "delta_e_2000": 4.6}]}]})
+
+    colour_table: ColourTableJson = Field(description="the edited colour table (carpaint.colour_table's format)")
+    entries: int = Field(description="how many entries the table has")
+    out_of_gamut_entries: int = Field(description="entries the map took out of the colour triangle, brought back "
+                                                  "in towards white (0 without a map)")
+    delta_e: list[DeltaE] | None = Field(description="the colour difference to the fitted model at aspecular 15, "
+                                                     "45 and 110 degrees; null if that model has no BRDF and colour "
+                                                     "table to compare with")
 
 
 class VariantBase(BaseModel):
@@ -170,16 +265,19 @@ EXAMPLE_PUBLIC = {"id": 12, "material_id": 7, "fitted_model_version": 2, "flakes
 class VariantPublic(VariantBase):
     model_config = ConfigDict(json_schema_extra={"examples": [{
         **EXAMPLE_PUBLIC, "edit": {"hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 1.0,
-                                   "colour_table": None}}]})
+                                   "colour_table": None, "chromaticity_map": None}, "result": None}]})
 
     edit: VariantEdit
+    result: VariantResult | None = Field(description="the colour table the edit makes and its colour difference; "
+                                                     "null for an edit that keeps the fitted colours")
 
     @classmethod
     def from_row(cls, row: Variant, *, version: int, flakes_from: ModelRef | None,
                  created_by: str | None) -> VariantPublic:
         return cls(id=row.id, material_id=row.material_id, fitted_model_version=version, flakes_from=flakes_from,
                    name=row.name, edit=VariantEdit.model_validate(row.edit), created_at=row.created_at,
-                   created_by=created_by)
+                   created_by=created_by,
+                   result=None if row.result is None else VariantResult.model_validate(row.result))
 
 
 class VariantSummary(VariantBase):
@@ -187,13 +285,15 @@ class VariantSummary(VariantBase):
 
     model_config = ConfigDict(json_schema_extra={"examples": [{
         **EXAMPLE_PUBLIC, "hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 1.0,
-        "colour_table_kind": None}]})
+        "colour_table_kind": None, "delta_e": None}]})
 
     hue_shift_deg: float
     saturation_scale: float
     lightness_scale: float
     colour_table_kind: Literal["half-diff", "scattered"] | None = Field(
         description="the kind of its edited colour table, null if it keeps the fitted one")
+    delta_e: list[DeltaE] | None = Field(description="its colour difference to the fitted model at aspecular 15, "
+                                                     "45 and 110 degrees; null if it keeps the fitted colours")
 
     @classmethod
     def from_row(cls, row: Variant, *, version: int, flakes_from: ModelRef | None,
@@ -204,7 +304,8 @@ class VariantSummary(VariantBase):
                    name=row.name, created_at=row.created_at, created_by=created_by,
                    hue_shift_deg=edit.get("hue_shift_deg", 0.0), saturation_scale=edit.get("saturation_scale", 1.0),
                    lightness_scale=edit.get("lightness_scale", 1.0),
-                   colour_table_kind=table.get("kind") if isinstance(table, dict) else None)
+                   colour_table_kind=table.get("kind") if isinstance(table, dict) else None,
+                   delta_e=None if row.result is None else row.result.get("delta_e"))
 
 
 class VariantPage(Page[VariantSummary]):

@@ -10,9 +10,10 @@ from hypothesis import settings as hypothesis_settings
 from schema_fuzzing import app_schema
 from schemathesis.checks import positive_data_acceptance
 
-from carpaint import colour_table
+from carpaint import colour_table, recolour
 from server import auth
 from store import db
+from store.fit_file import EXAMPLE as FIT_EXAMPLE
 
 MATERIALS = "/api/v1/materials"
 ADJUST = {"hue_shift_deg": -8.0, "saturation_scale": 1.15, "lightness_scale": 0.9}
@@ -68,7 +69,7 @@ def test_create_returns_the_variant_and_its_location_on_the_latest_version(api, 
     body = response.json()
     assert response.headers["Location"] == f"/api/v1/variants/{body['id']}"
     assert body["material_id"] == fitted["silver"] and body["fitted_model_version"] == 2  # the latest
-    assert body["edit"] == {**ADJUST, "colour_table": None}
+    assert body["edit"] == {**ADJUST, "colour_table": None, "chromaticity_map": None}
     assert body["flakes_from"] is None and body["created_by"] == "designer-user"
     again = api.client.get(response.headers["Location"], headers=api.headers("viewer"))
     assert again.status_code == 200 and again.json() == body
@@ -82,7 +83,7 @@ def test_a_version_and_another_paints_flakes_can_be_named(api, fitted):
     assert body["fitted_model_version"] == 1
     assert body["flakes_from"] == {"material_id": fitted["pearl"], "version": 1}
     assert body["edit"] == {"hue_shift_deg": 0.0, "saturation_scale": 1.0, "lightness_scale": 1.0,
-                            "colour_table": None}  # no edit given: the colours as fitted
+                            "colour_table": None, "chromaticity_map": None}  # no edit given: as fitted
 
 
 def test_an_edited_colour_table_round_trips_and_still_loads_in_carpaint(api, fitted, table):
@@ -235,3 +236,127 @@ def test_the_documented_example_body_is_accepted(api, fitted):
     assert response.status_code == 201, response.text
     second = {k: v for k, v in examples[1].items() if k != "flakes_from"}  # its flakes' material is not here
     assert post(api, fitted["silver"], second).status_code == 201
+
+
+# --- the chromaticity map (carpaint.recolour applied by the server) ------------------------------------------
+
+WARMER = [[1.1, 0.05, -0.03], [-0.02, 0.95, 0.02]]
+
+
+@pytest.fixture
+def real_fit(api, sample_materials) -> int:
+    """A material whose fitted model is a real FIT.json (store/fit_example.json: a BRDF and a half-diff table)."""
+    material = api.client.post(MATERIALS, json=sample_materials["pearl"], headers=api.headers("technician")).json()
+    body = {"parameters": FIT_EXAMPLE, "pipeline_version": "0.1.0",
+            "provenance": {"inputs": [{"role": "bundle", "sha256": "b" * 64}], "producer": "test"}}
+    response = api.client.post(f"{MATERIALS}/{material['id']}/models", json=body, headers=api.headers("technician"))
+    assert response.status_code == 201, response.text
+    return material["id"]
+
+
+def _expected(matrix, table: dict | None = None) -> tuple[np.ndarray, int]:
+    done = recolour.recolour_table(colour_table.from_json(table or FIT_EXAMPLE["colour_table"]), np.asarray(matrix))
+    return done.table.values, done.out_of_gamut
+
+
+def test_a_map_is_applied_by_carpaint_and_the_edited_table_stored_with_its_delta_e(api, real_fit):
+    response = post(api, real_fit, {"name": "warmer", "edit": {"chromaticity_map": {"matrix": WARMER}}})
+    assert response.status_code == 201, response.text
+    body = api.client.get(response.headers["Location"], headers=api.headers("viewer")).json()
+    assert body["edit"]["chromaticity_map"] == {"matrix": WARMER, "control_points": None}
+    assert body["edit"]["colour_table"] is None  # the edit as sent; the table it makes is the result's
+    values, out = _expected(WARMER)
+    result = body["result"]
+    np.testing.assert_allclose(result["colour_table"]["chi"], values, atol=1e-12)
+    assert result["colour_table"]["theta_h_nodes_rad"] == FIT_EXAMPLE["colour_table"]["theta_h_nodes_rad"]
+    assert result["entries"] == values.shape[0] * values.shape[1] and result["out_of_gamut_entries"] == out
+    assert [d["aspecular_deg"] for d in result["delta_e"]] == [15.0, 45.0, 110.0]
+    assert all(d["delta_e_2000"] > 0.1 for d in result["delta_e"])
+    listed = api.client.get(f"{MATERIALS}/{real_fit}/variants", headers=api.headers("viewer")).json()["items"][0]
+    assert listed["delta_e"] == result["delta_e"]
+
+
+def test_control_points_are_solved_on_the_server_and_an_agreeing_matrix_is_accepted(api, real_fit):
+    source = [[0.3, 0.3], [0.5, 0.2], [0.2, 0.6], [0.35, 0.35]]
+    target = recolour.apply_affine(np.asarray(WARMER), np.asarray(source)).tolist()
+    points = [{"source": s, "target": t} for s, t in zip(source, target, strict=True)]
+    response = post(api, real_fit, {"name": "by points", "edit": {"chromaticity_map": {"control_points": points}}})
+    assert response.status_code == 201, response.text
+    stored = response.json()["edit"]["chromaticity_map"]
+    np.testing.assert_allclose(stored["matrix"], WARMER, atol=1e-12)
+    assert stored["control_points"] == points
+    both = {"control_points": points, "matrix": (np.asarray(WARMER) + 4e-7).tolist()}  # within 1e-6
+    assert post(api, real_fit, {"name": "both", "edit": {"chromaticity_map": both}}).status_code == 201
+
+
+def test_a_map_far_out_of_the_triangle_brings_entries_back_and_counts_them(api, real_fit):
+    push = [[1.0, 0.0, 0.4], [0.0, 1.0, 0.0]]  # r + 0.4: most entries leave the triangle
+    result = post(api, real_fit, {"name": "too red", "edit": {"chromaticity_map": {"matrix": push}}}).json()["result"]
+    values, out = _expected(push)
+    assert out > 0 and result["out_of_gamut_entries"] == out
+    chi = np.asarray(result["colour_table"]["chi"])
+    assert np.all(chi >= 0) and np.allclose(chi.mean(-1), np.asarray(FIT_EXAMPLE["colour_table"]["chi"]).mean(-1))
+
+
+def test_a_map_applies_to_an_edited_table_when_one_is_given(api, real_fit, table):
+    response = post(api, real_fit, {"name": "both", "edit": {"colour_table": table,
+                                                              "chromaticity_map": {"matrix": WARMER}}})
+    assert response.status_code == 201, response.text
+    np.testing.assert_allclose(response.json()["result"]["colour_table"]["chi"], _expected(WARMER, table)[0],
+                               atol=1e-12)
+
+
+def test_preview_says_what_an_edit_makes_without_saving_and_a_viewer_may_ask(api, real_fit):
+    url = f"{MATERIALS}/{real_fit}/variants/preview"
+    response = api.client.post(url, json={"edit": {"chromaticity_map": {"matrix": WARMER}}},
+                               headers=api.headers("viewer"))
+    assert response.status_code == 200, response.text
+    saved = post(api, real_fit, {"name": "warmer", "edit": {"chromaticity_map": {"matrix": WARMER}}}).json()
+    assert response.json() == saved["result"]
+    unchanged = api.client.post(url, json={}, headers=api.headers("viewer")).json()
+    assert unchanged["colour_table"] == FIT_EXAMPLE["colour_table"] and unchanged["out_of_gamut_entries"] == 0
+    assert all(d["delta_e_2000"] == 0 for d in unchanged["delta_e"])
+    listed = api.client.get(f"{MATERIALS}/{real_fit}/variants", headers=api.headers("viewer")).json()
+    assert listed["total"] == 1  # previews are not saved
+
+
+def test_an_edit_keeping_the_colours_has_no_result(api, fitted):
+    body = post(api, fitted["silver"], {"name": "adjusted", "edit": ADJUST}).json()
+    assert body["result"] is None
+    assert api.client.get(f"{MATERIALS}/{fitted['silver']}/variants",
+                          headers=api.headers("viewer")).json()["items"][0]["delta_e"] is None
+
+
+def test_a_map_on_a_model_without_a_colour_table_is_a_409(api, fitted):
+    response = post(api, fitted["silver"], {"name": "x", "edit": {"chromaticity_map": {"matrix": WARMER}}})
+    assert response.status_code == 409, response.text
+    assert "no colour table and BRDF to edit" in response.json()["error"]["message"]
+
+
+COLLINEAR = [{"source": [0.1 * i, 0.1 * i], "target": [0.1 * i, 0.2]} for i in (1, 2, 3)]
+
+
+@pytest.mark.parametrize(("case", "mapping", "field", "says"), [
+    ("nothing", {}, "body.edit.chromaticity_map", "give a matrix, control_points, or both"),
+    ("3 x 3", {"matrix": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "body.edit.chromaticity_map.matrix", "at most 2"),
+    ("2 x 2", {"matrix": [[1, 0], [0, 1]]}, "body.edit.chromaticity_map.matrix.0", "at least 3"),
+    ("huge", {"matrix": [[1e9, 0, 0], [0, 1, 0]]}, "body.edit.chromaticity_map.matrix.0.0", "less than or equal"),
+    ("two pairs", {"control_points": COLLINEAR[:2]}, "body.edit.chromaticity_map.control_points", "at least 3"),
+    ("on a line", {"control_points": COLLINEAR}, "body.edit.chromaticity_map", "lie on one line"),
+    ("disagreeing", {"control_points": [{"source": [0.3, 0.3], "target": [0.3, 0.3]},
+                                        {"source": [0.5, 0.2], "target": [0.5, 0.2]},
+                                        {"source": [0.2, 0.6], "target": [0.2, 0.6]}], "matrix": WARMER},
+     "body.edit.chromaticity_map", "not the control points' solution"),
+    ("a point far off", {"control_points": [{"source": [5, 0], "target": [0, 0]}] * 3},
+     "body.edit.chromaticity_map.control_points.0.source.0", "less than or equal"),
+    ("unknown part", {"matrix": WARMER, "shear": 1}, "body.edit.chromaticity_map.shear", "Extra"),
+])
+def test_a_malformed_map_is_a_422_naming_it(api, real_fit, case, mapping, field, says):
+    for url in (f"{MATERIALS}/{real_fit}/variants", f"{MATERIALS}/{real_fit}/variants/preview"):
+        response = api.client.post(url, json={"name": "x", "edit": {"chromaticity_map": mapping}}
+                                   if url.endswith("variants") else {"edit": {"chromaticity_map": mapping}},
+                                   headers=api.headers("designer"))
+        assert response.status_code == 422, f"{case}: {response.text[:300]}"
+        error = response.json()["error"]
+        assert any(d["field"] == field for d in error["details"]), (case, error["details"])
+        assert says in error["message"], (case, error["message"])
