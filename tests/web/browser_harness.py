@@ -33,8 +33,11 @@ from paintlab.net import free_port
 ROOT = Path(__file__).resolve().parents[2]
 DIST = ROOT / "web" / "dist"
 CHROMIUM = Path(os.environ.get("PAINTLAB_TEST_CHROMIUM", "/usr/bin/chromium"))
+# WebGL2 (the colour editor's live preview) through SwiftShader, Chromium's CPU renderer: named, since Chromium
+# is retiring its silent fallback to it.
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
+                 "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic",
+                 "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 PASSWORD = "correct horse battery"
 STARTUP_S = 30
 

@@ -116,3 +116,11 @@ export type MeasurementCreate = Schemas["MeasurementCreate"];
 export type Job = Schemas["JobPublic"];
 export type JobPage = Schemas["JobPage"];
 export type JobDetail = Schemas["JobDetail"];
+export type Variant = Schemas["VariantPublic"];
+export type VariantPage = Schemas["VariantPage"];
+export type VariantSummary = Schemas["VariantSummary"];
+export type VariantResult = Schemas["VariantResult"];
+export type VariantCreate = Schemas["VariantCreate"];
+export type ChromaticityMap = Schemas["ChromaticityMap"];
+
+export const del = <T>(path: string) => request<T>("DELETE", path);

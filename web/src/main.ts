@@ -3,6 +3,7 @@
 import "./style.css";
 import { describe } from "./api";
 import { h, link, notice } from "./dom";
+import { colourEditorPage, editorIndexPage } from "./pages/colour-editor";
 import { comparePage } from "./pages/compare";
 import { jobPage, jobsPage } from "./pages/jobs";
 import { loginPage } from "./pages/login";
@@ -13,7 +14,8 @@ import { rigPage, rigsPage } from "./pages/rigs";
 import { navigate, type Page, route, start } from "./router";
 import { currentUser, signOut, whoAmI } from "./session";
 
-const NAV: [string, string][] = [["/rigs", "Rigs"], ["/jobs", "Jobs"], ["/materials", "Materials"]];
+const NAV: [string, string][] = [["/rigs", "Rigs"], ["/jobs", "Jobs"], ["/materials", "Materials"],
+  ["/editor", "Colour editor"]];
 
 /** A page that needs a signed-in user: otherwise to the login page, and back here after. */
 function signedIn(page: Page): Page {
@@ -62,5 +64,7 @@ route("/jobs", signedIn(jobsPage));
 route("/jobs/:id", signedIn(jobPage));
 route("/materials", signedIn(materialsPage));
 route("/materials/:id", signedIn(materialPage));
+route("/materials/:id/edit", signedIn(colourEditorPage));
+route("/editor", signedIn(editorIndexPage));
 route("/compare", signedIn(comparePage));
 start((path) => drawBar(path));

@@ -1,12 +1,13 @@
 // A material: its fields, the fitted model's quality report, preview renders and diagnostics plots, its compressed
 // flake BTF, versions and artifacts.
 
-import { type Artifact, authHeaders, describe, type FittedModel, get, type MaterialDetail, type MaterialPage }
-  from "../api";
+import { type Artifact, authHeaders, del, describe, type FittedModel, get, type MaterialDetail, type MaterialPage,
+  type VariantPage } from "../api";
 import { fmtBytes, fmtDate, fmtNumber, fmtPercent, h, link, notice, rich, table } from "../dom";
 import { diagnosticPlots } from "../plots/diagnostics";
 import { type Fit, fitOf } from "../plots/model";
 import { navigate, type Params } from "../router";
+import { can } from "../session";
 import { materialMeasurements } from "./material-measurements";
 
 function definitions(entries: [string, Node | string][]): HTMLDListElement {
@@ -167,6 +168,39 @@ function comparePicker(material: MaterialDetail, model: FittedModel): HTMLElemen
       + "tables on one triangle and the previews."));
 }
 
+/** The material's variants (designers' edits, newest first): open one in the colour editor, delete one. */
+function variantList(material: MaterialDetail, model: FittedModel): HTMLElement {
+  const body = h("div", { id: "variant-list" }, h("p", { class: "hint" }, "Loading variants..."));
+  const section = h("section", { id: "variants", class: "card" }, h("h2", {}, "Variants"),
+    h("p", {}, link(`/materials/${material.id}/edit?version=${model.version}`, `Open v${model.version} in the colour `
+      + "editor"), h("span", { class: "hint" }, " (recolour on the colour triangle, take another paint's flakes, "
+      + "save as a variant)")), body);
+  const load = () => get<VariantPage>(`/materials/${material.id}/variants`, { limit: 100 }).then((page) => {
+    if (!page.items.length) {
+      body.replaceChildren(h("p", { class: "hint" }, "No variants yet."));
+      return;
+    }
+    body.replaceChildren(table(["Name", "Edits", "Flakes from", "Delta E 2000 (15 / 45 / 110)", "By", "Saved", ""],
+      page.items.map((v) => {
+        const remove = can("variants:write") ? h("button", { type: "button", class: "delete-variant",
+                                                             "data-variant": v.id }, "Delete") : null;
+        remove?.addEventListener("click", () => {
+          if (!confirm(`Delete the variant "${v.name}"? The fitted model is not changed.`)) return;
+          void del(`/variants/${v.id}`).then(load).catch((e) => remove.replaceWith(
+            notice("error", describe(e, "cannot delete"))));
+        });
+        return [v.name, `v${v.fitted_model_version}`,
+          v.flakes_from ? link(`/materials/${v.flakes_from.material_id}`, `material ${v.flakes_from.material_id} `
+            + `v${v.flakes_from.version}`) : "-",
+          v.delta_e ? v.delta_e.map((d) => fmtNumber(d.delta_e_2000, 3)).join(" / ") : "-",
+          v.created_by ?? "-", fmtDate(v.created_at),
+          h("span", { class: "buttons" }, link(`/materials/${material.id}/edit?variant=${v.id}`, "Open"), remove)];
+      }), { id: "variant-table" }));
+  }).catch((error) => body.replaceChildren(notice("error", describe(error, "cannot list variants"))));
+  void load();
+  return section;
+}
+
 export async function materialPage(root: HTMLElement, params: Params, query: URLSearchParams): Promise<void> {
   root.append(h("p", { class: "hint" }, "Loading..."));
   let material: MaterialDetail;
@@ -197,7 +231,7 @@ export async function materialPage(root: HTMLElement, params: Params, query: URL
   if (model) {
     const fit = fitOf(model.parameters, model.diagnostics);
     parts.push(qualityReport(fit, model), previews(material.artifacts, model), diagnosticPlots(fit),
-               comparePicker(material, model));
+               comparePicker(material, model), variantList(material, model));
     const flakes = compressedFlakes(material.artifacts, model);
     if (flakes) parts.push(flakes);
   } else {

@@ -8,9 +8,9 @@ import { svg } from "./svg";
 
 const DEG = Math.PI / 180;
 const SQRT3_2 = Math.sqrt(3) / 2;
-const WIDTH = 520;
-const HEIGHT = 320;
-const AREA = { left: 16, right: WIDTH - 16, top: 30, bottom: HEIGHT - 26 };
+export const WIDTH = 520;
+export const HEIGHT = 320;
+export const AREA = { left: 16, right: WIDTH - 16, top: 30, bottom: HEIGHT - 26 };
 const INSET = { side: 120, right: WIDTH - 10, top: 30 };
 const MIN_SPAN = 0.02;  // the smallest zoomed view, in triangle sides: a 2 % spread of r, g fills the plot
 const FULL_FRACTION = 0.5;  // data spanning more than half the triangle: show the whole triangle, no inset
@@ -27,7 +27,7 @@ export interface TriangleSeries {
   name: string;
 }
 
-type Point = [number, number];
+export type Point = [number, number];
 
 /** A chromaticity's place in the unit triangle (R at the origin, B at (1, 0), G at the top; y up); null if the
  * RGB is not finite or sums to zero or less. */
@@ -39,7 +39,7 @@ export function trianglePoint(rgb: number[]): Point | null {
   return [0.5 * g + b, SQRT3_2 * g];
 }
 
-interface View {
+export interface View {
   x0: number;
   y0: number;
   x1: number;
@@ -47,7 +47,7 @@ interface View {
 }
 
 /** A view of the given points and the white point, padded and no smaller than MIN_SPAN; null for the whole. */
-function zoomTo(points: Point[]): View | null {
+export function zoomTo(points: Point[]): View | null {
   const white = trianglePoint([1, 1, 1])!;
   const xs = points.map((p) => p[0]).concat(white[0]);
   const ys = points.map((p) => p[1]).concat(white[1]);
@@ -63,16 +63,30 @@ function zoomTo(points: Point[]): View | null {
 }
 
 /** A mapping of a view onto a pixel box, keeping the aspect (centred). */
-function mapping(view: View, box: { left: number; right: number; top: number; bottom: number }) {
+export function mapping(view: View, box: { left: number; right: number; top: number; bottom: number }) {
   const k = Math.min((box.right - box.left) / (view.x1 - view.x0), (box.bottom - box.top) / (view.y1 - view.y0));
   const ox = (box.left + box.right) / 2 - k * (view.x0 + view.x1) / 2;
   const oy = (box.top + box.bottom) / 2 + k * (view.y0 + view.y1) / 2;
-  return { k, at: ([x, y]: Point): Point => [ox + k * x, oy - k * y] };
+  return { k, at: ([x, y]: Point): Point => [ox + k * x, oy - k * y],
+           from: ([px, py]: Point): Point => [(px - ox) / k, (oy - py) / k] };
 }
 
-const CORNERS: [string, Point][] = [["R", [0, 0]], ["G", [0.5, SQRT3_2]], ["B", [1, 0]]];
+/** The triangle's place of a chromaticity (r, g) (b = 1 - r - g), and back. */
+export function rgPoint([r, g]: [number, number]): Point {
+  return [1 - r - 0.5 * g, SQRT3_2 * g];
+}
 
-function triangle(at: (p: Point) => Point, cls = "frame"): SVGPolygonElement {
+export function pointRg([x, y]: Point): [number, number] {
+  const g = y / SQRT3_2;
+  return [1 - x - 0.5 * g, g];
+}
+
+/** The whole triangle with a margin, the view when the data spread over most of it. */
+export const WHOLE: View = { x0: -0.06, x1: 1.06, y0: -0.06, y1: SQRT3_2 + 0.06 };
+
+export const CORNERS: [string, Point][] = [["R", [0, 0]], ["G", [0.5, SQRT3_2]], ["B", [1, 0]]];
+
+export function triangle(at: (p: Point) => Point, cls = "frame"): SVGPolygonElement {
   return svg("polygon", { points: CORNERS.map(([, p]) => at(p).map((v) => v.toFixed(1)).join(",")).join(" "), class: cls });
 }
 
@@ -100,7 +114,7 @@ export function colourTriangle(series: TriangleSeries[], { id = "plot-triangle",
     return { points, colours };
   });
   const zoom = zoomTo(placed.flatMap((s) => s.points));
-  const whole: View = { x0: -0.06, x1: 1.06, y0: -0.06, y1: SQRT3_2 + 0.06 };
+  const whole = WHOLE;
   const main = mapping(zoom ?? whole, AREA);
   const factor = zoom ? (whole.x1 - whole.x0) / (zoom.x1 - zoom.x0) : 1;
   const el = svg("svg", { id, class: "chart triangle", viewBox: `0 0 ${WIDTH} ${HEIGHT}`, role: "img",

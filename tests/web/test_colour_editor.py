@@ -1,0 +1,242 @@
+"""The designers' colour editor (/materials/:id/edit): the colour triangle's crosses, control points dragged with
+the mouse and moved with the keys, a typed matrix, undo and redo, the gamut warning, the server's Delta E, the
+live WebGL2 preview (SwiftShader), flakes from another paint, saving a variant and finding it through the API,
+the variants on the material page, and a viewer who can look but not save.
+
+The models are the session's real fits (tests/web/conftest.py: the pearl fitted with one lobe, whose colour table
+draws a figure along theta_h, and a silver metallic). The browser's map (web/src/recolour.ts) is checked against
+carpaint.recolour, the server's, to 1e-6.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import time
+
+import numpy as np
+import pytest
+from browser_harness import Server, console_errors
+from test_dashboard import sign_in_with_key
+
+from carpaint import colour_table, recolour
+
+pytestmark = pytest.mark.timeout(300)
+AGREEMENT = 1e-6
+
+
+@pytest.fixture(scope="module")
+def materials(server: Server, one_lobe_pearl, silver_fit) -> dict[str, int]:
+    ids = {}
+    for name, fit in (("Editor pearl", one_lobe_pearl), ("Editor silver", silver_fit)):
+        status, body = server.api("POST", "/materials", {"name": name, "paint_code": name[-4:].upper()})
+        assert status == 201, body
+        ids[name] = body["id"]
+        assert fit.success, fit.fit_json["message"]
+        status, model = server.api("POST", f"/materials/{body['id']}/models", fit.model_body)
+        assert status == 201, model
+    return ids
+
+
+@pytest.fixture(scope="module")
+def designer(server: Server) -> str:
+    return server.key("dora", "designer")
+
+
+@pytest.fixture(scope="module")
+def viewer(server: Server) -> str:
+    return server.key("vic", "viewer")
+
+
+def fitted_table(fit) -> colour_table.ColourTable:
+    return colour_table.from_json(fit.fit_json["colour_table"])
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The preview canvas as an RGB array (it keeps its drawing buffer)."""
+    from PIL import Image
+
+    url = page.eval_on_selector("#preview-canvas", "c => c.toDataURL('image/png')")
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB"), dtype=float)
+
+
+def crosses(page) -> list[str]:
+    return page.eval_on_selector_all("#editor-triangle .cross", "els => els.map(e => e.getAttribute('d'))")
+
+
+def page_state(page) -> tuple[np.ndarray, np.ndarray]:
+    """The browser's edited entries and matrix (the editor writes them on its triangle)."""
+    edited = page.get_attribute("#editor-triangle", "data-edited")
+    matrix = page.get_attribute("#editor-triangle", "data-matrix")
+    return np.asarray(json.loads(edited)), np.asarray(json.loads(matrix))
+
+
+def open_editor(page, server: Server, key: str, material_id: int) -> None:
+    sign_in_with_key(page, server, key, f"/materials/{material_id}")
+    page.click("#variants a[href*='/edit']")
+    page.wait_for_selector("#editor-triangle .cross")
+    page.wait_for_function("() => Number(document.querySelector('#preview-canvas')?.dataset.frames) > 0")
+    page.wait_for_selector("#delta-e-table")
+
+
+def drag(page, selector: str, dx: float, dy: float) -> None:
+    box = page.locator(selector).bounding_box()
+    x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(x, y)
+    page.mouse.down()
+    for k in range(1, 9):
+        page.mouse.move(x + dx * k / 8, y + dy * k / 8)
+    page.mouse.up()
+
+
+def check_against_carpaint(edited: np.ndarray, matrix: np.ndarray, table) -> None:
+    reference = recolour.recolour_table(table, matrix).table.values.reshape(-1, 3)
+    np.testing.assert_allclose(edited, reference, atol=AGREEMENT, rtol=0)
+
+
+def test_drag_a_control_point_see_it_live_and_save_the_variant(page, server, materials, designer, one_lobe_pearl):
+    errors = console_errors(page)
+    pearl, silver = materials["Editor pearl"], materials["Editor silver"]
+    open_editor(page, server, designer, pearl)
+    table = fitted_table(one_lobe_pearl)
+    assert len(crosses(page)) == table.values.reshape(-1, 3).shape[0]
+    before_crosses, before_pixels = crosses(page), canvas_pixels(page)
+    frames = int(page.get_attribute("#preview-canvas", "data-frames"))
+    drag(page, "#editor-triangle .handle.target[data-index='0']", 60, -30)
+    page.wait_for_function(f"() => Number(document.querySelector('#preview-canvas').dataset.frames) > {frames}")
+    after_crosses, after_pixels = crosses(page), canvas_pixels(page)
+    moved = sum(a != b for a, b in zip(before_crosses, after_crosses, strict=True))
+    assert moved == len(before_crosses)  # an affine map that is not the identity moves every entry
+    changed = np.abs(after_pixels - before_pixels).max(axis=-1) > 8
+    assert changed.mean() > 0.05, f"only {changed.mean():.1%} of the preview's pixels changed"
+    edited, matrix = page_state(page)
+    assert np.abs(matrix - recolour.IDENTITY).max() > 1e-3
+    check_against_carpaint(edited, matrix, table)  # the browser's map is carpaint's to 1e-6
+    # the server's Delta E of the same map (debounced): non-zero at every angle
+    page.wait_for_function("m => { const d = document.querySelector('#delta-e')?.dataset.matrix; "
+                           "return !!d && JSON.stringify(JSON.parse(d)) === JSON.stringify(m); }",
+                           arg=matrix.tolist(), timeout=10_000)
+    deltas = page.locator("#delta-e-table tbody td:nth-child(2)").all_inner_texts()
+    assert len(deltas) == 3 and all(float(d) > 0 for d in deltas)
+    # the flakes of the silver, chosen from the material search
+    page.fill("#flakes-search", "silver")
+    page.wait_for_selector(f"#flakes-from option[value='{silver}:1']", state="attached")
+    page.select_option("#flakes-from", f"{silver}:1")
+    page.fill("#variant-name", "Pearl, shifted")
+    page.click("#save-variant")
+    page.wait_for_selector("#save-result[data-variant-id]")
+    variant_id = page.get_attribute("#save-result", "data-variant-id")
+    status, variant = server.api("GET", f"/variants/{variant_id}")
+    assert status == 200 and variant["name"] == "Pearl, shifted"
+    assert variant["flakes_from"] == {"material_id": silver, "version": 1}
+    stored = variant["edit"]["chromaticity_map"]
+    np.testing.assert_allclose(stored["matrix"], matrix, atol=AGREEMENT)  # the server solved the same points
+    assert len(stored["control_points"]) == 3
+    np.testing.assert_allclose(np.asarray(variant["result"]["colour_table"]["chi"]).reshape(-1, 3), edited,
+                               atol=AGREEMENT)
+    assert variant["result"]["out_of_gamut_entries"] == int(page.get_attribute("#gamut-warning", "data-count"))
+    assert [float(d) for d in deltas] == pytest.approx([d["delta_e_2000"] for d in variant["result"]["delta_e"]],
+                                                       rel=5e-3)  # shown to three figures
+    # the material page lists it; it opens in the editor with its points
+    page.click("#save-result a")
+    page.wait_for_selector(f"#variant-table button[data-variant='{variant_id}']")
+    row = page.locator("#variant-table tbody tr", has_text="Pearl, shifted")
+    assert "Editor silver" in row.inner_text() or f"material {silver}" in row.inner_text()
+    row.locator("a", has_text="Open").click()
+    page.wait_for_selector("#editor-triangle .cross")
+    reopened = page_state(page)[1]
+    np.testing.assert_allclose(reopened, matrix, atol=1e-9)
+    assert page.input_value("#flakes-from") == f"{silver}:1"
+    assert errors == []
+
+
+def test_typed_matrix_keyboard_moves_undo_and_redo(page, server, materials, designer, one_lobe_pearl):
+    errors = console_errors(page)
+    open_editor(page, server, designer, materials["Editor pearl"])
+    table = fitted_table(one_lobe_pearl)
+    before = crosses(page)
+    typed = [[0.9, 0.1, 0.04], [0.05, 1.05, -0.03]]
+    for name, value in zip("abcdef", [v for row in typed for v in row], strict=True):
+        page.fill(f"#m-{name}", str(value))
+    page.press("#m-f", "Enter")
+    page.wait_for_function("() => !document.querySelector('#editor-triangle').dataset.matrix.startsWith('[[1,0,0]')")
+    edited, matrix = page_state(page)
+    np.testing.assert_allclose(matrix, typed, atol=1e-9)
+    check_against_carpaint(edited, matrix, table)
+    assert crosses(page) != before
+    # a control point moved with the arrow keys
+    page.focus("#editor-triangle .handle.target[data-index='1']")
+    for _ in range(3):
+        page.keyboard.press("Shift+ArrowRight")
+    _, keyed = page_state(page)
+    assert np.abs(keyed - matrix).max() > 1e-4
+    # undo the three moves, then the typed matrix; redo all four
+    page.focus("#undo")
+    for _ in range(3):
+        page.click("#undo")
+    np.testing.assert_allclose(page_state(page)[1], typed, atol=1e-9)
+    page.keyboard.press("Control+z")
+    np.testing.assert_allclose(page_state(page)[1], recolour.IDENTITY, atol=1e-12)
+    assert crosses(page) == before and page.is_disabled("#undo")
+    for _ in range(3):
+        page.click("#redo")
+    page.keyboard.press("Control+y")
+    np.testing.assert_allclose(page_state(page)[1], keyed, atol=1e-12)
+    assert page.is_disabled("#redo")
+    # a map far to the red: entries leave the triangle, are brought back and counted
+    for name, value in zip("abcdef", [1, 0, 0.5, 0, 1, 0], strict=True):
+        page.fill(f"#m-{name}", str(value))
+    page.press("#m-f", "Enter")
+    warning = page.locator("#gamut-warning")
+    warning.wait_for(state="visible")
+    count = int(warning.get_attribute("data-count"))
+    assert count > 0 and f"{count} entr" in warning.inner_text() and "brought into gamut" in warning.inner_text()
+    edited, matrix = page_state(page)
+    check_against_carpaint(edited, matrix, table)
+    assert recolour.recolour_table(table, matrix).out_of_gamut == count
+    assert page.locator("#editor-triangle .cross.out-of-gamut").count() == count
+    assert errors == []
+
+
+def test_a_viewer_can_look_but_not_save(page, server, materials, viewer):
+    errors = console_errors(page)
+    pearl = materials["Editor pearl"]
+    _, listed = server.api("GET", f"/materials/{pearl}/variants")
+    open_editor(page, server, viewer, pearl)
+    assert page.is_disabled("#save-variant")
+    assert "variants:write" in page.inner_text("#save-hint")
+    drag(page, "#editor-triangle .handle.target[data-index='2']", -40, 20)
+    page.wait_for_function("() => document.querySelector('#delta-e')?.dataset.matrix?.startsWith('[[1,0,0]') "
+                           "=== false")
+    page.wait_for_selector("#delta-e-table")  # the preview's Delta E is a read
+    page.locator("#save-variant").click(force=True)
+    page.wait_for_timeout(300)
+    assert server.api("GET", f"/materials/{pearl}/variants")[1]["total"] == listed["total"]
+    page.goto(f"{server.url}/materials/{pearl}")
+    page.wait_for_selector("#variant-list table, #variant-list p")
+    assert page.locator(".delete-variant").count() == 0
+    assert errors == []
+
+
+def test_the_editor_is_in_the_navigation_and_loads_within_two_seconds(page, server, materials, designer,
+                                                                      record_property):
+    errors = console_errors(page)
+    sign_in_with_key(page, server, designer, "/rigs")
+    page.click("header nav a[href='/editor']")
+    page.wait_for_selector("#editor-material-table")
+    link = page.locator("#editor-material-table a[href$='/edit']", has_text="Edit colours").first
+    assert link.count() == 1
+    timings = []
+    for _ in range(3):
+        start = time.perf_counter()
+        page.goto(f"{server.url}/materials/{materials['Editor pearl']}/edit")
+        page.wait_for_selector("#editor-triangle .cross")
+        page.wait_for_function("() => Number(document.querySelector('#preview-canvas')?.dataset.frames) > 0")
+        page.wait_for_selector("#delta-e-table")
+        timings.append(time.perf_counter() - start)
+    record_property("editor_load_s", timings)
+    print(f"colour editor: loaded with triangle, preview and Delta E in {', '.join(f'{t:.2f}' for t in timings)} s")
+    assert min(timings) < 2.0, timings  # the issue's UX requirement, on loopback
+    page.keyboard.press("Tab")
+    assert errors == []
