@@ -170,6 +170,12 @@ def solve_affine(source: np.ndarray, target: np.ndarray) -> AffineFit:
     return AffineFit(matrix, True, f"solved from {n} pairs", float(np.sqrt(np.mean(residual ** 2))), n)
 
 
+def load_colour_library() -> None:
+    """Import colour-science now (1-2 s on a busy machine): the server does so in the background at start, so
+    the editor's first Delta E does not wait for it."""
+    import colour  # noqa: F401
+
+
 def linear_srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
     """CIELAB (..., 3) of linear sRGB (..., 3) relative to a white of 1 (D65) [colour]."""
     import colour  # imported on first use: the package takes about a second to import

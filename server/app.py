@@ -8,6 +8,7 @@ is behind the migrations (:class:`store.db.SchemaError`, saying to run
 from __future__ import annotations
 
 import re
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -15,6 +16,7 @@ from fastapi import FastAPI
 from sqlalchemy import Engine
 from sqlalchemy.exc import SQLAlchemyError
 
+from carpaint import recolour
 from server import __version__, rig_monitor
 from server.admin.routes import router as admin_router
 from server.artifacts.routes import router as artifacts_router
@@ -75,6 +77,8 @@ def create_app(settings: Settings | None = None, *, engine: Engine | None = None
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.openapi()  # built once at start (server.methods reads it), not on the first request's time
+        # colour-science for the variants' Delta E, imported beside the first requests instead of within one
+        threading.Thread(target=recolour.load_colour_library, name="colour-import", daemon=True).start()
         async with rig_monitor.lifespan(app):
             yield
         app.state.engine.dispose()

@@ -21,6 +21,8 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 # run as a script, Python puts this folder (tests/web) first on sys.path: the harness beside it imports
 from browser_harness import (
     CHROMIUM,
@@ -35,7 +37,7 @@ from browser_harness import (
 )
 from playwright.sync_api import sync_playwright
 
-from carpaint import bundle, synth
+from carpaint import bundle, colour_table, recolour, synth
 from carpaint.fit import FitOptions
 from carpaint.virtual_paint import preset
 from paintlab.net import free_port
@@ -97,6 +99,7 @@ class Lab:
     silver: int
     measurement: int
     failed_job: int
+    variant: int
 
 
 def build_lab(server: Server, pearl: Fitted, one_lobe_pearl: Fitted, silver: Fitted) -> Lab:
@@ -119,8 +122,22 @@ def build_lab(server: Server, pearl: Fitted, one_lobe_pearl: Fitted, silver: Fit
                           env=server.env, capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
     records = json.loads(done.stdout)
-    return Lab(rig=rig["id"], pearl=ids["Green-blue pearl, panel 1"], silver=ids["Silver metallic, panel 3"],
-               measurement=records["measurement"], failed_job=records["failed_job"])
+    pearl_id = ids["Green-blue pearl, panel 1"]
+    status, variant = server.api("POST", f"/materials/{pearl_id}/variants", {
+        "name": "Pearl, warmer", "edit": {"chromaticity_map": {"control_points": warmer(one_lobe_pearl)}},
+        "flakes_from": {"material_id": ids["Silver metallic, panel 3"], "version": 1}})
+    assert status == 201, variant
+    return Lab(rig=rig["id"], pearl=pearl_id, silver=ids["Silver metallic, panel 3"],
+               measurement=records["measurement"], failed_job=records["failed_job"], variant=variant["id"])
+
+
+def warmer(fit: Fitted) -> list[dict]:
+    """Three control points around a fit's colour-table entries, their targets moved towards red."""
+    rg = recolour.chromaticity(colour_table.from_json(fit.fit_json["colour_table"]).values.reshape(-1, 3))
+    centre, spread = rg.mean(axis=0), max(float(np.abs(rg - rg.mean(axis=0)).max()), 0.01)
+    sources = centre + spread * np.array([[0.0, 0.6], [-0.5, -0.3], [0.5, -0.3]])
+    targets = sources + spread * np.array([[0.5, -0.2], [0.3, -0.1], [0.2, 0.0]])
+    return [{"source": s.tolist(), "target": t.tolist()} for s, t in zip(sources, targets, strict=True)]
 
 
 # (file name, path, what to wait for, element to scroll to or None): each page once
@@ -135,6 +152,8 @@ def shots(lab: Lab) -> list[tuple[str, str, str, str | None]]:
         ("dashboard-material-plots.png", f"/materials/{lab.silver}", "#plot-triangle", "#diagnostics"),
         ("dashboard-compare.png", f"/compare?a={lab.pearl}:2&b={lab.pearl}:1", "#plot-compare-triangle",
          "#compare-plots"),
+        ("dashboard-editor.png", f"/materials/{lab.pearl}/edit?variant={lab.variant}", "#delta-e-table",
+         "#editor-title"),
     ]
 
 

@@ -11,10 +11,10 @@ carpaint.recolour, the server's, to 1e-6.
 from __future__ import annotations
 
 import base64
-import io
 import json
 import time
 
+import cv2
 import numpy as np
 import pytest
 from browser_harness import Server, console_errors
@@ -55,10 +55,9 @@ def fitted_table(fit) -> colour_table.ColourTable:
 
 def canvas_pixels(page) -> np.ndarray:
     """The preview canvas as an RGB array (it keeps its drawing buffer)."""
-    from PIL import Image
-
     url = page.eval_on_selector("#preview-canvas", "c => c.toDataURL('image/png')")
-    return np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB"), dtype=float)
+    png = np.frombuffer(base64.b64decode(url.split(",", 1)[1]), dtype=np.uint8)
+    return cv2.imdecode(png, cv2.IMREAD_COLOR)[..., ::-1].astype(float)
 
 
 def crosses(page) -> list[str]:

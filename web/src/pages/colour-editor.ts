@@ -51,6 +51,7 @@ function copy(state: Handles): Handles {
 export async function colourEditorPage(root: HTMLElement, params: Params, query: URLSearchParams):
     Promise<() => void> {
   const progress = h("p", { id: "editor-progress", class: "hint", role: "status" }, "Fetching the material...");
+  void import("three").catch(() => {});  // the preview's renderer loads meanwhile (the preview says if it fails)
   root.append(h("h1", { "data-title": "Colour editor" }, "Colour editor"), progress);
   let material: MaterialDetail;
   let model: FittedModel | null;
@@ -220,7 +221,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
   // --- updating --------------------------------------------------------------------------------------------
   let timer: number | undefined;
   let previewTicket = 0;
-  function askServer(): void {
+  function askServer(delayMs = PREVIEW_DELAY_MS): void {
     window.clearTimeout(timer);
     timer = window.setTimeout(() => {
       const ticket = ++previewTicket;
@@ -239,7 +240,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
         if (ticket !== previewTicket) return;
         deltaBody.replaceChildren(notice("error", describe(error, "no colour difference")));
       });
-    }, PREVIEW_DELAY_MS);
+    }, delayMs);
   }
 
   function draw(): void {
@@ -297,6 +298,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
   };
   document.addEventListener("keydown", keys);
   set(state, true);
+  askServer(0);  // the first answer at once
   void searchFlakes().catch(() => {});
   return () => {
     document.removeEventListener("keydown", keys);

@@ -37,7 +37,7 @@ export function editorTriangle({ original, thetaH, onMove }: EditorTriangleOptio
   const view = zoom ? { x0: zoom.x0 - (zoom.x1 - zoom.x0) * 0.25, x1: zoom.x1 + (zoom.x1 - zoom.x0) * 0.25,
                         y0: zoom.y0 - (zoom.y1 - zoom.y0) * 0.25, y1: zoom.y1 + (zoom.y1 - zoom.y0) * 0.25 } : WHOLE;
   const main = mapping(view, AREA);
-  const title = "Colour-table entries (crosses, by theta_h) and control points (source to target)";
+  const title = "Entries (crosses, by theta_h) and control points";
   const el = svg("svg", { id: "editor-triangle", class: "chart triangle editor", viewBox: `0 0 ${WIDTH} ${HEIGHT}`,
                           role: "group", "aria-label": title },
     svg("title", {}, title),

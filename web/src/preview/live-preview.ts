@@ -6,8 +6,9 @@
 //
 // The colour table goes to the GPU as a data texture: resampled on a regular (theta_h, theta_d) grid (bilinear
 // for a half-diff table, the nearest measured point for a scattered one; weights computed once, so a drag only
-// re-sums them). The environment is lit by the sun and 64 sky directions (a Fibonacci sphere, each carrying its
-// solid angle); the camera orbits (drag, wheel), the environment turns (a slider). Frames are drawn on demand
+// re-sums them). The sun lights every term; the sky lights the diffuse term through 64 directions (a Fibonacci
+// sphere, each carrying its solid angle) and each gloss lobe through 32 directions drawn from its Beckmann
+// distribution (a fixed Fibonacci lattice, so the image is smooth and the same frame to frame); the camera orbits (drag, wheel), the environment turns (a slider). Frames are drawn on demand
 // (a change, a camera move), not in a loop.
 
 import type { Brdf, ColourTable } from "../plots/model";
@@ -16,6 +17,7 @@ import { h } from "../dom";
 const GRID_H = 48;  // theta_h samples over [0, pi/2]
 const GRID_D = 24;  // theta_d samples over [0, pi/2]
 const SKY_SAMPLES = 64;
+const LOBE_SAMPLES = 32;  // sky directions per gloss lobe, importance-sampled
 const MAX_LOBES = 3;
 const WIDTH = 480;
 const HEIGHT = 300;
@@ -128,6 +130,14 @@ function entriesOf(table: ColourTable): number[][] {
   return table.kind === "half-diff" ? table.chi.flat() : table.chi;
 }
 
+// skyRadiance above, in GLSL (the sky is the same at every azimuth: only the sun turns)
+const SKY_GLSL = /* glsl */ `
+vec3 skyRadiance(vec3 d) {
+  if (d.y <= 0.0) return vec3(0.072, 0.066, 0.06);
+  float t = pow(1.0 - min(d.y, 1.0), 3.0);
+  return 0.6 * mix(vec3(0.25, 0.45, 1.0), vec3(0.85, 0.9, 1.0), t);
+}`;
+
 const VERTEX = /* glsl */ `
 out vec3 vNormal;
 out vec3 vWorld;
@@ -141,6 +151,7 @@ void main() {
 const FRAGMENT = /* glsl */ `
 precision highp float;
 #define LIGHTS ${SKY_SAMPLES + 1}
+#define LOBE_SAMPLES ${LOBE_SAMPLES}
 #define PI 3.14159265358979
 uniform sampler2D chiTex;
 uniform float kd;
@@ -162,6 +173,26 @@ vec3 chiAt(float thetaH, float thetaD) {
   return mix(a, b, f.y);
 }
 
+${SKY_GLSL}
+
+// One lobe's f_CT term (1/sr) and chi at (wi, wo); 0 below the surface.
+vec3 lobeTerm(vec3 n, vec3 wi, vec3 wo, float cosO, vec3 lobe, bool diffuse, bool specular) {
+  float cosI = dot(n, wi);
+  if (cosI <= 0.0) return vec3(0.0);
+  vec3 hv = normalize(wi + wo);
+  float cosH = clamp(dot(n, hv), 1e-6, 1.0);
+  float oDotH = clamp(dot(wo, hv), 1e-6, 1.0);
+  float f = diffuse ? kd / PI : 0.0;
+  if (specular) {
+    float tan2H = (1.0 - cosH * cosH) / (cosH * cosH);
+    float g = min(1.0, min(2.0 * cosH * cosO / oDotH, 2.0 * cosH * cosI / oDotH));
+    float m = lobe.y;
+    float d = exp(-tan2H / (m * m)) / (m * m * cosH * cosH * cosH * cosH);
+    f += lobe.x * d * (lobe.z + (1.0 - lobe.z) * pow(1.0 - oDotH, 5.0)) * g / (PI * cosI * cosO);
+  }
+  return f * cosI * chiAt(acos(cosH), acos(clamp(dot(wi, hv), -1.0, 1.0)));
+}
+
 vec3 encode(vec3 linear) {
   vec3 c = clamp(linear, 0.0, 1.0);
   return mix(12.92 * c, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(0.0031308, c));
@@ -172,46 +203,54 @@ void main() {
   vec3 wo = normalize(cameraPosition - vWorld);
   float cosO = dot(n, wo);
   if (cosO <= 0.0) { n = -n; cosO = -cosO; }
+  cosO = max(cosO, 1e-4);
   vec3 radiance = vec3(0.0);
-  for (int k = 0; k < LIGHTS; k++) {
-    vec3 wi = lightDir[k];
-    float cosI = dot(n, wi);
-    if (cosI <= 0.0) continue;
-    vec3 hv = normalize(wi + wo);
-    float cosH = clamp(dot(n, hv), 1e-6, 1.0);
-    float oDotH = clamp(dot(wo, hv), 1e-6, 1.0);
-    float tan2H = (1.0 - cosH * cosH) / (cosH * cosH);
-    float g = min(1.0, min(2.0 * cosH * cosO / oDotH, 2.0 * cosH * cosI / oDotH));
-    float schlick = pow(1.0 - oDotH, 5.0);
-    float f = kd / PI;
-    for (int l = 0; l < ${MAX_LOBES}; l++) {
-      if (l >= lobeCount) break;
-      float ks = lobes[l].x;
-      float m = lobes[l].y;
-      float f0 = lobes[l].z;
-      float d = exp(-tan2H / (m * m)) / (m * m * cosH * cosH * cosH * cosH);
-      f += ks * d * (f0 + (1.0 - f0) * schlick) * g / (PI * cosI * cosO);
+  // the sun: every term
+  vec3 sun = lightDir[LIGHTS - 1];
+  radiance += lobeTerm(n, sun, wo, cosO, vec3(0.0, 1.0, 0.0), true, false) * lightWeight[LIGHTS - 1];
+  for (int l = 0; l < ${MAX_LOBES}; l++) {
+    if (l >= lobeCount) break;
+    radiance += lobeTerm(n, sun, wo, cosO, lobes[l], false, true) * lightWeight[LIGHTS - 1];
+  }
+  // the sky, diffuse part: a Fibonacci sphere of directions, each carrying its solid angle
+  for (int k = 0; k < LIGHTS - 1; k++) {
+    radiance += lobeTerm(n, lightDir[k], wo, cosO, vec3(0.0, 1.0, 0.0), true, false) * lightWeight[k];
+  }
+  // the sky, each lobe: directions drawn from its Beckmann distribution of h (a fixed Fibonacci lattice), weighted
+  // by f cos / pdf, pdf(wi) = D cos(theta_h) / (pi 4 wo.h) [PBRT4 9.6]
+  vec3 t = normalize(abs(n.x) < 0.9 ? cross(n, vec3(1.0, 0.0, 0.0)) : cross(n, vec3(0.0, 1.0, 0.0)));
+  vec3 b = cross(n, t);
+  for (int l = 0; l < ${MAX_LOBES}; l++) {
+    if (l >= lobeCount) break;
+    float m = lobes[l].y;
+    for (int s = 0; s < LOBE_SAMPLES; s++) {
+      float u1 = (float(s) + 0.5) / float(LOBE_SAMPLES);
+      float u2 = fract(float(s) * 0.6180339887);  // a Fibonacci lattice with u1
+      float tan2 = -m * m * log(1.0 - u1 * 0.999);
+      float cosH = 1.0 / sqrt(1.0 + tan2);
+      float sinH = sqrt(1.0 - cosH * cosH);
+      float phi = 2.0 * PI * u2;
+      vec3 hv = normalize(sinH * cos(phi) * t + sinH * sin(phi) * b + cosH * n);
+      float oDotH = dot(wo, hv);
+      if (oDotH <= 0.0) continue;
+      vec3 wi = 2.0 * oDotH * hv - wo;
+      if (dot(n, wi) <= 0.0) continue;
+      float d = exp(-tan2 / (m * m)) / (m * m * cosH * cosH * cosH * cosH);
+      float pdf = d * cosH / (PI * 4.0 * oDotH);
+      radiance += lobeTerm(n, wi, wo, cosO, lobes[l], false, true) * skyRadiance(wi) / (pdf * float(LOBE_SAMPLES));
     }
-    vec3 chi = chiAt(acos(cosH), acos(clamp(dot(wi, hv), -1.0, 1.0)));
-    radiance += chi * f * cosI * lightWeight[k];
   }
   outColor = vec4(encode(exposure * radiance), 1.0);
 }`;
 
 const SKY_FRAGMENT = /* glsl */ `
 precision highp float;
-uniform float turn;
 in vec3 vWorld;
 out vec4 outColor;
+${SKY_GLSL}
 void main() {
   vec3 d = normalize(vWorld - cameraPosition);
-  vec3 c;
-  if (d.y <= 0.0) c = vec3(0.072, 0.066, 0.06);
-  else {
-    float t = pow(1.0 - min(d.y, 1.0), 3.0);
-    c = 0.6 * mix(vec3(0.25, 0.45, 1.0), vec3(0.85, 0.9, 1.0), t);
-  }
-  outColor = vec4(pow(clamp(c, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+  outColor = vec4(pow(clamp(skyRadiance(d), 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
 }`;
 
 /** The preview: its element at once (a canvas, or a note where WebGL2 is missing), three.js loaded on demand. */
@@ -265,7 +304,7 @@ export function livePreview({ brdf, onError }: { brdf: Brdf; onError: (text: str
     panel.position.set(1.3, 0, -2.2);
     panel.rotation.set(0.25, 0, 0);
     const sky = new THREE.Mesh(new THREE.SphereGeometry(40, 32, 16), new THREE.ShaderMaterial({
-      glslVersion: THREE.GLSL3, side: THREE.BackSide, uniforms: { turn: { value: 0 } }, vertexShader: VERTEX,
+      glslVersion: THREE.GLSL3, side: THREE.BackSide, vertexShader: VERTEX,
       fragmentShader: SKY_FRAGMENT }));
     scene.add(sky, sphere, panel);
     const controls = new OrbitControls(camera, canvas);
