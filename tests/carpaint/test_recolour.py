@@ -189,3 +189,14 @@ def test_every_recoloured_entry_is_in_the_triangle_with_its_intensity(chi, matri
     assert np.all(done.chi >= 0)
     np.testing.assert_allclose(done.chi.mean(-1), chi.mean(-1), rtol=1e-12, atol=1e-12)
     assert 0 <= done.out_of_gamut <= len(chi)
+
+
+@given(hnp.arrays(float, (3, 2), elements=st.floats(0.0, 1.0)), matrices)
+def test_three_points_not_on_a_line_give_back_any_map(source, matrix):
+    (ax, ay), (bx, by) = source[1] - source[0], source[2] - source[0]
+    area = abs(ax * by - ay * bx)
+    if area < 1e-3:  # near a line: the solve is ill-conditioned (or refused), not the property under test
+        return
+    fit = recolour.solve_affine(source, recolour.apply_affine(matrix, source))
+    assert fit.success
+    np.testing.assert_allclose(fit.matrix, matrix, atol=1e-8)

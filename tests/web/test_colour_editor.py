@@ -198,6 +198,32 @@ def test_typed_matrix_keyboard_moves_undo_and_redo(page, server, materials, desi
     assert errors == []
 
 
+def test_more_points_are_solved_in_least_squares_as_the_server_does(page, server, materials, designer,
+                                                                     one_lobe_pearl):
+    errors = console_errors(page)
+    pearl = materials["Editor pearl"]
+    open_editor(page, server, designer, pearl)
+    for _ in range(2):
+        page.click("#add-point")
+    assert page.locator("#editor-triangle .handle.target").count() == 5
+    drag(page, "#editor-triangle .handle.target[data-index='3']", 50, 10)
+    drag(page, "#editor-triangle .handle.target[data-index='4']", -20, -40)
+    points = json.loads(page.get_attribute("#editor-triangle", "data-points"))
+    edited, matrix = page_state(page)
+    fit = recolour.solve_affine(points["sources"], points["targets"])
+    assert fit.success and fit.residual_rms > 1e-4  # five points no affine map fits exactly
+    np.testing.assert_allclose(matrix, fit.matrix, atol=AGREEMENT, rtol=0)
+    assert "Least squares over 5 points" in page.inner_text("#solve-note")
+    check_against_carpaint(edited, matrix, fitted_table(one_lobe_pearl))
+    page.fill("#variant-name", "Five points")
+    page.click("#save-variant")  # the server solves the points again and refuses a matrix off by over 1e-6
+    page.wait_for_selector("#save-result[data-variant-id]")
+    _, variant = server.api("GET", f"/variants/{page.get_attribute('#save-result', 'data-variant-id')}")
+    assert len(variant["edit"]["chromaticity_map"]["control_points"]) == 5
+    assert variant["flakes_from"] is None
+    assert errors == []
+
+
 def test_a_viewer_can_look_but_not_save(page, server, materials, viewer):
     errors = console_errors(page)
     pearl = materials["Editor pearl"]

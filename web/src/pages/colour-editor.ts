@@ -253,6 +253,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
     triangle.update(done.map((d) => d.rg), outside, state);
     triangle.element.dataset.edited = JSON.stringify(edited);
     triangle.element.dataset.matrix = JSON.stringify(matrix);
+    triangle.element.dataset.points = JSON.stringify(state);
     gamut.hidden = out === 0;
     gamut.textContent = out ? `${entries(out)} brought into gamut: the map took them outside the colour `
       + "triangle, so they were moved towards white onto its edge (shown red)." : "";
