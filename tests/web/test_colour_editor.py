@@ -265,3 +265,53 @@ def test_the_editor_is_in_the_navigation_and_loads_within_two_seconds(page, serv
     assert min(timings) < 2.0, timings  # the issue's UX requirement, on loopback
     page.keyboard.press("Tab")
     assert errors == []
+
+
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    return np.where(encoded <= 0.04045, encoded / 12.92, ((encoded + 0.055) / 1.055) ** 2.4)
+
+
+def test_the_preview_agrees_with_the_offline_renderer_on_its_sphere(page, server, materials, designer,
+                                                                    one_lobe_pearl):
+    """The live preview's "offline preview's sphere" view against carpaint.render.integrator's image of the same
+    scene (the sunny sky, no flakes, 64 samples a pixel), on the sphere's pixels (its edge and the few the
+    preview's 8 bits clip left out): the mean
+    radiance per channel within 5 %, the median pixel's luminance within 5 % (measured: ratios 0.979, 0.982,
+    0.987 for R, G, B; median 1.8 %, 90th percentile 7.7 %). The preview lights the sky's
+    part with 64 fixed directions and 32 per gloss lobe, the sun as a direction (the map's is a 0.5-degree disc
+    spread over a node), and resamples the colour table on a 48 x 24 grid: they are not the same estimator."""
+    from carpaint.fit.result import FitResult
+    from carpaint.render import envmap, integrator
+    from carpaint.render.bsdf import CarPaintBSDF
+    from carpaint.render.scene import scene as scene_named
+
+    errors = console_errors(page)
+    scene = scene_named("sphere").with_resolution((128, 128))
+    offline = integrator.render(scene, CarPaintBSDF.from_fit(FitResult.from_json(one_lobe_pearl.fit_json)),
+                                envmap.environment("sunny"), spp=64, seed=3).image
+    rows, cols = np.mgrid[0:128, 0:128]
+    origin, direction = scene.camera.rays(rows.ravel(), cols.ravel(), np.full((128 * 128, 2), 0.5))
+    inside = scene.shape.intersect(origin, direction).hit.reshape(128, 128)
+    inside = cv2.erode(inside.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    exposure = 0.8 / float(np.percentile(offline[inside].max(axis=-1), 99.5))
+    open_editor(page, server, designer, materials["Editor pearl"])
+    frames = int(page.get_attribute("#preview-canvas", "data-frames"))
+    page.select_option("#preview-view", "offline-sphere")
+    page.fill("#exposure", f"{exposure:.6g}")
+    page.dispatch_event("#exposure", "input")
+    page.wait_for_function(f"() => Number(document.querySelector('#preview-canvas').dataset.frames) > {frames + 1}")
+    pixels = canvas_pixels(page)
+    live = srgb_decode(pixels / 255.0) / exposure
+    assert live.shape == offline.shape
+    clipped = inside & (pixels.max(axis=-1) >= 254)  # the sun's highlight, above the 99.5th percentile
+    assert clipped.sum() < 0.02 * inside.sum()
+    inside &= ~clipped
+    ratio = live[inside].mean(axis=0) / offline[inside].mean(axis=0)
+    luminance = np.array([0.2126, 0.7152, 0.0722])
+    relative = np.abs(live[inside] @ luminance / (offline[inside] @ luminance) - 1)
+    print(f"preview / offline on the sphere: mean radiance ratio {np.round(ratio, 3).tolist()}, median pixel "
+          f"luminance error {np.median(relative):.1%}, 90th percentile {np.percentile(relative, 90):.1%} "
+          f"({inside.sum()} pixels, {clipped.sum()} clipped left out)")
+    np.testing.assert_allclose(ratio, 1.0, atol=0.05)
+    assert np.median(relative) < 0.05
+    assert errors == []

@@ -9,7 +9,9 @@
 // re-sums them). The sun lights every term; the sky lights the diffuse term through 64 directions (a Fibonacci
 // sphere, each carrying its solid angle) and each gloss lobe through 32 directions drawn from its Beckmann
 // distribution (a fixed Fibonacci lattice, so the image is smooth and the same frame to frame); the camera orbits (drag, wheel), the environment turns (a slider). Frames are drawn on demand
-// (a change, a camera move), not in a loop.
+// (a change, a camera move), not in a loop. The view "the offline preview's sphere" puts the camera, sphere and
+// image size of carpaint/render/scene.py's "sphere" scene, so the two can be compared (tests/web/
+// test_colour_editor.py does, against carpaint.render.integrator's image of the same view).
 
 import type { Brdf, ColourTable } from "../plots/model";
 import { h } from "../dom";
@@ -24,6 +26,9 @@ const HEIGHT = 300;
 const SUN_ELEVATION_DEG = 35;
 const SUN_AZIMUTH_DEG = 200;
 const SUN_TO_SKY = 8;
+// The offline renderer's "sphere" scene (carpaint/render/scene.py) in three.js's frame: a 5 cm sphere at the origin
+// seen from (0, -0.3, 0.12) m with a 24-degree field, 128 x 128 pixels; the material page's previews show it.
+const OFFLINE_SPHERE = { radius: 0.05, camera: [0, 0.12, 0.3] as const, fovDeg: 24, size: 128 };
 
 export interface LivePreview {
   element: HTMLElement;
@@ -62,7 +67,8 @@ export function lights(turnRad: number): { directions: Vec3[]; weights: Vec3[] }
   }
   const elevation = SUN_ELEVATION_DEG * Math.PI / 180;
   const azimuth = SUN_AZIMUTH_DEG * Math.PI / 180 + turnRad;
-  directions.push([Math.cos(elevation) * Math.cos(azimuth), Math.sin(elevation), Math.cos(elevation) * Math.sin(azimuth)]);
+  // carpaint's frame (z up) in three.js's (y up): (x, y, z) -> (x, z, -y)
+  directions.push([Math.cos(elevation) * Math.cos(azimuth), Math.sin(elevation), -Math.cos(elevation) * Math.sin(azimuth)]);
   const colour: Vec3 = [1.0, 0.95, 0.88];
   const luminance = 0.2126 * colour[0] + 0.7152 * colour[1] + 0.0722 * colour[2];
   // the sun's irradiance on a surface facing it: SUN_TO_SKY times the sky's on a horizontal one
@@ -259,9 +265,16 @@ export function livePreview({ brdf, onError }: { brdf: Brdf; onError: (text: str
     "aria-label": "live preview: the paint on a sphere and a curved panel under a sunny sky; drag to orbit" });
   const turn = h("input", { id: "env-turn", type: "range", min: 0, max: 360, step: 5, value: 0,
                             "aria-label": "turn the environment (degrees)" });
+  const exposure = h("input", { id: "exposure", type: "number", min: 0.05, max: 50, step: 0.05, value: 1,
+                                "aria-label": "exposure (a factor on the radiance)" });
+  const view = h("select", { id: "preview-view", "aria-label": "view" },
+    h("option", { value: "orbit" }, "sphere and panel (orbit)"),
+    h("option", { value: "offline-sphere" }, "the offline preview's sphere (same camera)"));
   const status = h("p", { id: "preview-status", class: "hint", role: "status" }, "Loading the preview...");
   const element = h("div", { class: "live-preview" }, canvas,
-    h("label", { class: "inline" }, "Turn the environment ", turn), status);
+    h("label", { class: "inline" }, "Turn the environment ", turn),
+    h("div", { class: "filters" }, h("label", { class: "inline" }, "View ", view),
+      h("label", { class: "inline" }, "Exposure ", exposure)), status);
   let pending: ColourTable | null = null;
   let apply: ((table: ColourTable) => void) | null = null;
   let dispose = () => {};
@@ -310,8 +323,46 @@ export function livePreview({ brdf, onError }: { brdf: Brdf; onError: (text: str
     const controls = new OrbitControls(camera, canvas);
     controls.target.set(0, 0, -0.4);
     controls.update();
-    const draw = () => renderer.render(scene, camera);
+    const draw = () => {
+      renderer.render(scene, camera);
+      canvas.dataset.frames = String(Number(canvas.dataset.frames ?? 0) + 1);
+    };
     controls.addEventListener("change", draw);
+    exposure.addEventListener("input", () => {
+      const value = Number(exposure.value);
+      if (Number.isFinite(value) && value > 0) {
+        uniforms.exposure.value = value;
+        draw();
+      }
+    });
+    view.addEventListener("change", () => {
+      const offline = view.value === "offline-sphere";
+      canvas.dataset.view = view.value;
+      panel.visible = !offline;
+      controls.enabled = !offline;
+      if (offline) {
+        sphere.position.set(0, 0, 0);
+        sphere.scale.setScalar(OFFLINE_SPHERE.radius);
+        renderer.setSize(OFFLINE_SPHERE.size, OFFLINE_SPHERE.size, false);
+        camera.aspect = 1;
+        camera.fov = OFFLINE_SPHERE.fovDeg;  // horizontal = vertical for a square image
+        camera.near = 0.01;
+        camera.position.set(...OFFLINE_SPHERE.camera);
+        camera.lookAt(0, 0, 0);
+      } else {
+        sphere.position.set(-1.25, 0, 0);
+        sphere.scale.setScalar(1);
+        renderer.setSize(WIDTH, HEIGHT, false);
+        camera.aspect = WIDTH / HEIGHT;
+        camera.fov = 35;
+        camera.near = 0.1;
+        camera.position.set(0, 1.4, 6.2);
+        controls.target.set(0, 0, -0.4);
+        controls.update();
+      }
+      camera.updateProjectionMatrix();
+      draw();
+    });
     turn.addEventListener("input", () => {
       const next = lights(Number(turn.value) * Math.PI / 180);
       next.directions.forEach((d, i) => uniforms.lightDir.value[i].set(...d));
@@ -328,7 +379,6 @@ export function livePreview({ brdf, onError }: { brdf: Brdf; onError: (text: str
       texture.image.data = sampler.grid(entriesOf(table));
       texture.needsUpdate = true;
       draw();
-      canvas.dataset.frames = String(Number(canvas.dataset.frames ?? 0) + 1);
     };
     dispose = () => {
       controls.dispose();
