@@ -221,6 +221,13 @@ def test_more_points_are_solved_in_least_squares_as_the_server_does(page, server
     _, variant = server.api("GET", f"/variants/{page.get_attribute('#save-result', 'data-variant-id')}")
     assert len(variant["edit"]["chromaticity_map"]["control_points"]) == 5
     assert variant["flakes_from"] is None
+    # deleted from the material page (after a confirmation); the fitted model stays
+    page.on("dialog", lambda dialog: dialog.accept())
+    page.click("#save-result a")
+    page.click(f"#variant-table button[data-variant='{variant['id']}']")
+    page.wait_for_selector(f"#variant-table button[data-variant='{variant['id']}']", state="detached")
+    assert server.api("GET", f"/variants/{variant['id']}")[0] == 404
+    assert server.api("GET", f"/materials/{pearl}/models/1")[0] == 200
     assert errors == []
 
 
