@@ -322,3 +322,30 @@ def test_the_preview_agrees_with_the_offline_renderer_on_its_sphere(page, server
     np.testing.assert_allclose(ratio, 1.0, atol=0.05)
     assert np.median(relative) < 0.05
     assert errors == []
+
+
+def test_a_variant_with_its_own_table_is_recoloured_from_that_table(page, server, materials, designer,
+                                                                    one_lobe_pearl):
+    errors = console_errors(page)
+    pearl = materials["Editor pearl"]
+    own = recolour.recolour_table(fitted_table(one_lobe_pearl), [[0.8, 0.0, 0.08], [0.0, 0.8, 0.05]]).table
+    status, variant = server.api("POST", f"/materials/{pearl}/variants", {
+        "name": "Own table", "edit": {"colour_table": own.to_json()}}, key=designer)
+    assert status == 201, variant
+    sign_in_with_key(page, server, designer, f"/materials/{pearl}/edit?variant={variant['id']}")
+    page.wait_for_selector("#editor-triangle .cross")
+    assert "its own edited colour table" in page.inner_text("main")
+    edited, matrix = page_state(page)
+    np.testing.assert_allclose(matrix, recolour.IDENTITY, atol=1e-12)
+    np.testing.assert_allclose(edited, own.values.reshape(-1, 3), atol=AGREEMENT)
+    drag(page, "#editor-triangle .handle.target[data-index='0']", 30, 0)
+    edited, matrix = page_state(page)
+    check_against_carpaint(edited, matrix, own)
+    page.fill("#variant-name", "Own table, moved")
+    page.click("#save-variant")
+    page.wait_for_selector("#save-result[data-variant-id]")
+    _, saved = server.api("GET", f"/variants/{page.get_attribute('#save-result', 'data-variant-id')}")
+    assert saved["edit"]["colour_table"] == own.to_json()
+    np.testing.assert_allclose(np.asarray(saved["result"]["colour_table"]["chi"]).reshape(-1, 3), edited,
+                               atol=AGREEMENT)
+    assert errors == []

@@ -79,7 +79,10 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
     return () => {};
   }
   const version = model.version;
-  const table = fit.colour_table;
+  // A variant with an edited table of its own is recoloured from that table (the server applies the map to it).
+  const ownTable = variant?.edit.colour_table ?? null;
+  const table: ColourTable = ownTable ?? fit.colour_table;
+  const base = ownTable ? { colour_table: ownTable } : {};
   const brdf = fit.brdf;
   const { chi, thetaH } = chiPoints(table);
   const original = chi.map((rgb) => chromaticity(rgb));
@@ -182,7 +185,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
     const flakes = flakesSelect.value ? flakesSelect.value.split(":").map(Number) : null;
     const body = {
       name: name.value.trim(), fitted_model_version: version,
-      edit: { chromaticity_map: { matrix, control_points: state.sources.map((s, i) => ({ source: s,
+      edit: { ...base, chromaticity_map: { matrix, control_points: state.sources.map((s, i) => ({ source: s,
                                                                                           target: state.targets[i] })) } },
       flakes_from: flakes ? { material_id: flakes[0], version: flakes[1] } : null,
     };
@@ -199,7 +202,8 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
     h("p", {}, link(`/materials/${material.id}`, `${material.name}`), " / colour editor"),
     h("h1", { id: "editor-title", "data-title": `Colour editor: ${material.name}` },
       `Colour editor: ${material.name} v${version}`),
-    variant ? h("p", { class: "hint" }, `Opened from variant ${variant.id}, "${variant.name}".`) : null,
+    variant ? h("p", { class: "hint" }, `Opened from variant ${variant.id}, "${variant.name}"`
+      + (ownTable ? ", recolouring its own edited colour table." : ".")) : null,
     h("div", { class: "editor-layout" },
       h("section", { id: "editor-map", class: "card" }, h("h2", {}, "Colour triangle"),
         h("p", { class: "hint" }, `${entries(chi.length, "colour-table entry", "colour-table entries")} (${table.kind} table). Drag a control `
@@ -227,7 +231,7 @@ export async function colourEditorPage(root: HTMLElement, params: Params, query:
       const ticket = ++previewTicket;
       deltaBody.setAttribute("aria-busy", "true");
       post<VariantResult>(`/materials/${material.id}/variants/preview`, {
-        fitted_model_version: version, edit: { chromaticity_map: { matrix } } }).then((result) => {
+        fitted_model_version: version, edit: { ...base, chromaticity_map: { matrix } } }).then((result) => {
         if (ticket !== previewTicket) return;
         deltaBody.removeAttribute("aria-busy");
         deltaBody.dataset.matrix = JSON.stringify(matrix);
