@@ -142,6 +142,14 @@ def test_drag_a_control_point_see_it_live_and_save_the_variant(page, server, mat
     page.wait_for_selector(f"#variant-table button[data-variant='{variant_id}']")
     row = page.locator("#variant-table tbody tr", has_text="Pearl, shifted")
     assert "Editor silver" in row.inner_text() or f"material {silver}" in row.inner_text()
+    page.select_option("#variant-a", variant_id)
+    page.select_option("#variant-b", "")  # the fitted model
+    page.click("#variant-compare-form button")
+    page.wait_for_selector("#plot-variant-triangle")
+    compared = page.locator("#variant-compare-table tbody tr").all_inner_texts()
+    assert [line.split("\t")[1:] for line in compared] == [[f"{d['delta_e_2000']:.3g}", "0"]
+                                                           for d in variant["result"]["delta_e"]]
+    assert page.locator("#plot-variant-triangle .chi-points").count() == 2
     row.locator("a", has_text="Open").click()
     page.wait_for_selector("#editor-triangle .cross")
     reopened = page_state(page)[1]

@@ -2,10 +2,11 @@
 // flake BTF, versions and artifacts.
 
 import { type Artifact, authHeaders, del, describe, type FittedModel, get, type MaterialDetail, type MaterialPage,
-  type VariantPage } from "../api";
+  type Variant, type VariantPage, type VariantSummary } from "../api";
 import { fmtBytes, fmtDate, fmtNumber, fmtPercent, h, link, notice, rich, table } from "../dom";
 import { diagnosticPlots } from "../plots/diagnostics";
-import { type Fit, fitOf } from "../plots/model";
+import { type ColourTable, type Fit, fitOf } from "../plots/model";
+import { colourTriangle } from "../plots/triangle";
 import { navigate, type Params } from "../router";
 import { can } from "../session";
 import { materialMeasurements } from "./material-measurements";
@@ -196,9 +197,43 @@ function variantList(material: MaterialDetail, model: FittedModel): HTMLElement 
           v.created_by ?? "-", fmtDate(v.created_at),
           h("span", { class: "buttons" }, link(`/materials/${material.id}/edit?variant=${v.id}`, "Open"), remove)];
       }), { id: "variant-table" }));
+    if (page.items.length) body.append(variantCompare(model, page.items));
   }).catch((error) => body.replaceChildren(notice("error", describe(error, "cannot list variants"))));
   void load();
   return section;
+}
+
+/** Two of the variants (or one and the fitted model) side by side: their colour tables on one triangle, their
+ * Delta E 2000 to the fitted model at aspecular 15, 45 and 110 degrees. */
+function variantCompare(model: FittedModel, items: VariantSummary[]): HTMLElement {
+  const options = () => [h("option", { value: "" }, `the fitted model (v${model.version})`),
+    ...items.map((v) => h("option", { value: String(v.id) }, `${v.name} (variant ${v.id})`))];
+  const a = h("select", { id: "variant-a", "aria-label": "first" }, ...options());
+  const b = h("select", { id: "variant-b", "aria-label": "second" }, ...options());
+  a.value = String(items[0].id);
+  const out = h("div", { id: "variant-comparison" });
+  const form = h("form", { id: "variant-compare-form", class: "filters" }, "Compare ", a, " with ", b,
+    h("button", { type: "submit" }, "Compare"));
+  const fitted = fitOf(model.parameters, model.diagnostics).colour_table;
+  const side = async (id: string): Promise<{ name: string; table: ColourTable | null | undefined;
+                                              delta: string[] }> => {
+    if (!id) return { name: `fitted v${model.version}`, table: fitted, delta: ["0", "0", "0"] };
+    const v = await get<Variant>(`/variants/${id}`);
+    return { name: v.name, table: v.result?.colour_table ?? (v.edit.colour_table ?? fitted),
+             delta: (v.result?.delta_e ?? []).map((d) => fmtNumber(d.delta_e_2000, 3)) };
+  };
+  form.addEventListener("submit", (event) => {
+    event.preventDefault();
+    out.replaceChildren(h("p", { class: "hint" }, "Loading..."));
+    void Promise.all([side(a.value), side(b.value)]).then(([x, y]) => {
+      const series = [x, y].filter((s) => s.table).map((s) => ({ name: s.name, table: s.table as ColourTable }));
+      out.replaceChildren(
+        table(["", x.name, y.name], ["15", "45", "110"].map((angle, i) =>
+          [`Delta E 2000 at ${angle} deg`, x.delta[i] ?? "-", y.delta[i] ?? "-"]), { id: "variant-compare-table" }),
+        colourTriangle(series, { id: "plot-variant-triangle", title: "Both colour tables (circles, squares)" }));
+    }).catch((error) => out.replaceChildren(notice("error", describe(error, "cannot compare"))));
+  });
+  return h("div", { class: "variant-compare" }, form, out);
 }
 
 export async function materialPage(root: HTMLElement, params: Params, query: URLSearchParams): Promise<void> {
