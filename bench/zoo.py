@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/zoo.py [--count 32] [--seed 11] [--workdir DIR] [--cases 0,5,9] [--quick]
     .venv/bin/python bench/zoo.py --render-only     # rewrite docs/zoo.md and the chart from zoo.json
+    .venv/bin/python bench/zoo.py --workdir DIR --refit  # fit the cached cases again (oracle, naive kept)
 
 Draws ``--count`` virtual paints from fixed seeds over wide ranges (1-3 Beckmann lobes,
 some lobes GGX, outside the model family; kd 0-0.1; colour shift none to a strong flip;
@@ -263,7 +264,8 @@ def evaluation(case: Case):
     return wi, wo, case.paint.mean_brdf(wi, wo)
 
 
-def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool) -> dict:
+def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool, previous: dict | None = None) -> dict:
+    """Render, extract, fit and judge one case; ``previous`` (a cached result) lends its oracle and naive fit."""
     wi, wo, truth = evaluation(case)
     root = workdir / case.name
     t0 = time.perf_counter()
@@ -282,12 +284,15 @@ def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool) -> dict:
            "confidence": result.confidence, "quality": result.quality,
            "samples": {"S_d": samples.diffuse.size, "S_s": samples.gloss.size, "edge": samples.edge_gloss.size},
            "error": relative_rms(result.f_hom(wi, wo), truth) if result.brdf is not None else None}
-    out["oracle"], out["oracle_fit"] = oracle(case.paint, wi, wo, truth)
-    t4 = time.perf_counter()
-    model, k_naive = naive_fit(b)
-    out["naive"] = relative_rms(model(wi, wo), truth) if model is not None else None
-    out["naive_K"] = k_naive
-    out["oracle_s"], out["naive_s"] = t4 - t3, time.perf_counter() - t4
+    if previous is not None and previous.get("oracle_fit", {}).get("version") == ORACLE_VERSION:
+        out.update({k: previous[k] for k in ("oracle", "oracle_fit", "naive", "naive_K", "oracle_s", "naive_s")})
+    else:
+        out["oracle"], out["oracle_fit"] = oracle(case.paint, wi, wo, truth)
+        t4 = time.perf_counter()
+        model, k_naive = naive_fit(b)
+        out["naive"] = relative_rms(model(wi, wo), truth) if model is not None else None
+        out["naive_K"] = k_naive
+        out["oracle_s"], out["naive_s"] = t4 - t3, time.perf_counter() - t4
     if not quick:
         out["candidates"] = {}
         for label, (options, rule) in CANDIDATES.items():
@@ -427,6 +432,8 @@ def main() -> int:
     parser.add_argument("--keep", action="store_true", help="keep the rendered bundles")
     parser.add_argument("--workdir", default=None, help="bundles and per-case results (default: a temp dir)")
     parser.add_argument("--fresh", action="store_true", help="ignore cached per-case results")
+    parser.add_argument("--refit", action="store_true",
+                        help="fit cached cases again, keeping their oracle and naive baseline (independent of the fit)")
     parser.add_argument("--out", default="bench/results")
     parser.add_argument("--doc", default="docs/zoo.md")
     parser.add_argument("--render-only", action="store_true", help="rewrite the doc and chart from zoo.json")
@@ -454,7 +461,12 @@ def main() -> int:
         cached = workdir / "results" / f"{case.name}.json"
         if args.cached_only and not cached.exists():
             continue
-        if cached.exists() and not args.fresh:
+        if cached.exists() and args.refit:
+            loads.append(os.getloadavg()[0])
+            result = run_case(case, workdir, quick=args.quick, keep=args.keep,
+                              previous=json.loads(cached.read_text()))
+            cached.write_text(json.dumps(result, indent=1, default=float))
+        elif cached.exists() and not args.fresh:
             result = json.loads(cached.read_text())
             if result.get("oracle_fit", {}).get("version") != ORACLE_VERSION:
                 result["oracle"], result["oracle_fit"] = oracle(case.paint, *evaluation(case))

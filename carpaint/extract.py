@@ -29,9 +29,13 @@ import numpy as np
 from scipy import ndimage
 
 from carpaint.bundle import Bundle, ImageRef
-from carpaint.frame import directions_from_points, half_diff
+from carpaint.frame import directions_from_points, half_diff, normalize
 
 log = logging.getLogger(__name__)
+
+FOOTPRINT_FIELDS = 5  # SampleSet.footprint: light and camera distance, half sides x and y, grid points per side
+FOOTPRINT_GRID = 2  # quadrature points per side of a patch at most (exact up to 2 x 2 pixels, the midpoint rule beyond)
+FOOTPRINT_MAX_THETA_H_RAD = np.deg2rad(30.0)  # beyond this the BRDF is smooth across any patch: centres
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,14 @@ class SampleSet:
     ``weight`` is the number of pixels a sample averages: weighting the fit error by it
     makes every measured pixel count the same, however finely the adaptive patches cut
     the image near the specular peak.
+
+    ``footprint`` (N, 5) says what a sample averages, so that a model can be averaged the
+    same way (:meth:`quadrature`): the distances from the patch centre to the light and
+    to the camera (m), the patch's half sides in x and y on the sample plane (m), and the
+    quadrature points per side. A patch mean is the mean of the BRDF over the patch's
+    pixels, not its value at the centre: across a 2-pixel patch at 16 px a side a narrow
+    gloss lobe's flank changes fivefold, so centre values would read the flank 1.5 x too
+    bright and pull the fitted lobe wide. Zeros: a point sample (its centre is exact).
     """
 
     wi: np.ndarray
@@ -49,10 +61,13 @@ class SampleSet:
     camera: np.ndarray  # (N,) camera index in the bundle
     image: np.ndarray  # (N,) image index in the bundle
     weight: np.ndarray | None = None
+    footprint: np.ndarray | None = None
 
     def __post_init__(self):
         if self.weight is None:
             object.__setattr__(self, "weight", np.ones(len(self.rgb)))
+        if self.footprint is None:
+            object.__setattr__(self, "footprint", np.zeros((len(self.rgb), FOOTPRINT_FIELDS)))
 
     @property
     def size(self) -> int:
@@ -71,7 +86,39 @@ class SampleSet:
         return SampleSet(*(a[mask_or_index] for a in self._arrays()))
 
     def _arrays(self):
-        return self.wi, self.wo, self.rgb, self.camera, self.image, self.weight
+        return self.wi, self.wo, self.rgb, self.camera, self.image, self.weight, self.footprint
+
+    def quadrature(self, max_theta_h_rad: float = FOOTPRINT_MAX_THETA_H_RAD):
+        """Directions that average a model over each sample's patch, and the matrix that averages them.
+
+        Returns (wi (M, 3), wo (M, 3), average: sparse (N, M) or None when every sample is a
+        point). Samples with a footprint and theta_h below ``max_theta_h_rad`` (where the
+        BRDF bends fast: the gloss lobe and its flanks) get a g x g grid of points at the
+        centres of g x g equal parts of the patch (g = the pixels per side, at most
+        ``FOOTPRINT_GRID``: exact for patches of up to that many pixels a side, the midpoint
+        rule beyond; 4 x 4 points cost the fit twice the time of 2 x 2 for little more); the
+        others keep their centre.
+        """
+        grid = self.footprint[:, 4].astype(int)
+        spread = (grid > 1) & (self.theta_h < max_theta_h_rad)
+        if not spread.any():
+            return self.wi, self.wo, None
+        from scipy import sparse
+
+        counts = np.where(spread, grid**2, 1)
+        rows = np.repeat(np.arange(self.size), counts)
+        # Each sample's points: its own index k in 0..g^2-1 gives (k // g, k % g) on its grid.
+        k = np.arange(rows.size) - np.repeat(np.cumsum(counts) - counts, counts)
+        g = np.where(spread, grid, 1)[rows]
+        u = ((k % g) + 0.5) / g * 2 - 1
+        v = ((k // g) + 0.5) / g * 2 - 1
+        f = self.footprint[rows]
+        offset = np.stack([u * f[:, 2], v * f[:, 3], np.zeros(rows.size)], axis=-1)
+        lit = np.where(spread[rows, None], self.wi[rows] * f[:, :1] - offset, self.wi[rows])
+        seen = np.where(spread[rows, None], self.wo[rows] * f[:, 1:2] - offset, self.wo[rows])
+        wi, wo = normalize(lit), normalize(seen)
+        average = sparse.csr_matrix((1.0 / counts[rows], (rows, np.arange(rows.size))), shape=(self.size, rows.size))
+        return wi, wo, average
 
     @staticmethod
     def concatenate(sets: list[SampleSet]) -> SampleSet:
@@ -84,7 +131,16 @@ class SampleSet:
     def empty() -> SampleSet:
         z3 = np.zeros((0, 3))
         zi = np.zeros(0, dtype=int)
-        return SampleSet(z3, z3, z3, zi, zi, np.zeros(0))
+        return SampleSet(z3, z3, z3, zi, zi, np.zeros(0), np.zeros((0, FOOTPRINT_FIELDS)))
+
+
+def footprints(light_m: np.ndarray, camera_m: np.ndarray, points_m: np.ndarray, patch_px,
+               size_m, resolution) -> np.ndarray:
+    """``SampleSet.footprint`` of square patches of ``patch_px`` pixels centred at ``points_m``."""
+    (sx, sy), (width, height) = size_m, resolution
+    patch = np.broadcast_to(np.asarray(patch_px, float), points_m.shape[:-1])
+    return np.stack([np.linalg.norm(light_m - points_m, axis=-1), np.linalg.norm(camera_m - points_m, axis=-1),
+                     patch * sx / width / 2, patch * sy / height / 2, np.minimum(patch, FOOTPRINT_GRID)], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -309,7 +365,8 @@ def diffuse_samples(bundle: Bundle, refs: list[ImageRef], indices: np.ndarray, i
     b, rgb, weight, points = (np.concatenate(p) for p in zip(*parts, strict=True))
     wi, wo = directions_from_points(lights_m[b], cameras_m[b], points)
     camera = np.array([r.camera_index for r in refs])[b]
-    return SampleSet(wi, wo, rgb, camera, np.asarray(indices)[b], weight)
+    footprint = footprints(lights_m[b], cameras_m[b], points, np.sqrt(weight), bundle.size_m, bundle.resolution)
+    return SampleSet(wi, wo, rgb, camera, np.asarray(indices)[b], weight, footprint)
 
 
 def find_highlight(intensity: np.ndarray, rule: HighlightRule) -> tuple[np.ndarray, str] | tuple[None, str]:
@@ -399,7 +456,8 @@ def edge_gloss_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: n
     wi, wo = directions_from_points(light_m, camera_m, points)
     n = rows.size
     return SampleSet(wi, wo, means[rows, cols], np.full(n, ref.camera_index), np.full(n, image_index),
-                     np.full(n, float(p * p)))
+                     np.full(n, float(p * p)),
+                     footprints(light_m, camera_m, points, p, bundle.size_m, bundle.resolution))
 
 
 def _highlight_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: np.ndarray, rule: HighlightRule,
@@ -438,7 +496,8 @@ def _highlight_samples(bundle: Bundle, ref: ImageRef, image_index: int, image: n
     wi, wo = directions_from_points(light_m, camera_m, points)
     n = len(rows)
     samples = SampleSet(wi, wo, means[rows, cols], np.full(n, ref.camera_index), np.full(n, image_index),
-                        np.full(n, float(p * p)))
+                        np.full(n, float(p * p)), footprints(light_m, camera_m, points, p, bundle.size_m,
+                                                            bundle.resolution))
     return samples, check(found, offset, True, "")
 
 

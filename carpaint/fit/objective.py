@@ -195,8 +195,10 @@ def unscale(x: np.ndarray, intensity_scale: float) -> np.ndarray:
 class RelativeError:
     """Eq. 5 on one sample set, over the free entries of a full parameter vector.
 
-    ``error`` names the residual form (``ERRORS``). For a pooled form ``pool`` averages
-    the model over each direction cell and ``target`` holds the cells' means; for
+    ``error`` names the residual form (``ERRORS``). ``pool`` maps the model at the
+    geometry's points to the residuals' rows: it averages each sample's quadrature points
+    (its patch), and for a pooled form then each direction cell, whose means ``target``
+    then holds; for
     ``cell-variance`` ``reference`` holds each sample's scale.
     """
 
@@ -213,11 +215,13 @@ class RelativeError:
     @classmethod
     def build(cls, samples, *, scale: float, template: np.ndarray,
               free: np.ndarray | None = None, error: str = DEFAULT_ERROR,
-              reference_x: np.ndarray | None = None) -> RelativeError:
+              reference_x: np.ndarray | None = None, footprint: bool = True) -> RelativeError:
         """The error of ``samples`` (a SampleSet) for intensities divided by ``scale``.
 
         ``reference_x`` (scaled parameters; default ``template``) is the model that stands
         in for the data reference of ``data-reference`` where a coarse cell has too few samples.
+        ``footprint``: average the model over each sample's patch (``SampleSet.quadrature``)
+        rather than take it at the patch centre.
         """
         form = error_form(error)
         target = samples.intensity / scale
@@ -241,7 +245,12 @@ class RelativeError:
             stats = cell_statistics(samples.wi, samples.wo, target, weight)
             reference = (stats.mean + epsilon) * np.sqrt(1.0 + stats.relative_variance / CELL_VARIANCE_FLOOR)
         weight = weight / weight.mean() if weight.size else weight
-        return cls(brdf.Geometry.of(samples.wi, samples.wo), target, epsilon,
+        # The model of a patch is its mean over the patch (SampleSet.quadrature): the
+        # geometry holds the quadrature points, and ``pool`` averages them first.
+        wi, wo, average = samples.quadrature() if footprint else (samples.wi, samples.wo, None)
+        if average is not None:
+            pool = average if pool is None else (pool @ average).tocsr()
+        return cls(brdf.Geometry.of(wi, wo), target, epsilon,
                    np.array(template, float), free, np.sqrt(weight), error, pool, reference)
 
     @property

@@ -15,7 +15,7 @@
 (E_d + E_s) / 2: the baseline the paper reports as unstable (``docs/stability.md``).
 
 The number of lobes is chosen with ``lobes="auto"``: every K in 1..3 is fitted and the
-smallest whose held-out error is within ``LOBE_TOLERANCE`` of the best is kept (model
+smallest whose held-out error is within one standard error of the best is kept (model
 no more than the data need). The held-out error of K is
 sqrt((E_d + E_s) / 2) over held-out samples of S_d and S_s, with E as in eq. 5 without
 the penalty, so the gloss set weighs as much as the far larger diffuse set.
@@ -36,9 +36,8 @@ from threadpoolctl import threadpool_limits
 from carpaint import colour_table
 from carpaint.brdf import CookTorrance
 from carpaint.extract import Samples, SampleSet
-from carpaint.fit.cells import cell_statistics, data_floor
+from carpaint.fit.cells import cell_statistics, data_floor, direction_weights
 from carpaint.fit.objective import (
-    CELL_VARIANCE_FLOOR,
     DEFAULT_ERROR,
     RelativeError,
     error_form,
@@ -53,8 +52,9 @@ from carpaint.fit.result import FitResult
 log = logging.getLogger(__name__)
 
 LOBE_CHOICES = (1, 2, 3)
-# K is kept when err_K <= min_K' err_K' * (1 + relative) + absolute.
-LOBE_TOLERANCE = {"relative": 0.05, "absolute": 0.002}
+# A lobe is worth its three parameters only if it cuts the held-out RMS error by more than
+# this (relative, and absolute in relative-error units) as well as by more than its standard error.
+LOBE_MATERIAL = {"relative": 0.02, "absolute": 0.001}
 MIN_GLOSS_SAMPLES = 50  # interior highlight samples for a gloss lobe of confidence "high"
 MIN_GLOSS_FIT_SAMPLES = 12  # below this the gloss set takes the next source (edge, near-specular)
 NEAR_SPECULAR_RAD = np.deg2rad(10.0)  # S_d samples this close to the mirror direction stand in for S_s
@@ -64,7 +64,10 @@ GLOSS_PEAK_RAD = np.deg2rad(5.0)  # a gloss set reaching this close to the peak 
 # answer), above MAX_EXCESS_ERROR the data contradict any smooth BRDF (refused: poor-fit).
 WARN_EXCESS_ERROR = 0.3
 MAX_EXCESS_ERROR = 1.0
-NOISE_MAX_EXPLAINED = 0.5  # noise: the model explains less than this of the spread about a constant...
+# noise: the model explains less than this of the held-out spread about a constant... (pure noise:
+# -0.3% and -0.2% in test_fit_degradation; zoo z14, a near-black paint with fine glitter on 20
+# cameras at 8 px, whose samples at one direction spread by 100%: 21%. It was 0.5, which refused z14.)
+NOISE_MAX_EXPLAINED = 0.05
 NOISE_MIN_FLOOR = 0.05  # ...and samples at one direction spread by more than this
 # The data-reference polish (``_polish``) only where samples at one direction spread by
 # less than this: under heavy sparkle it made the fit worse against the truth (zoo:
@@ -85,6 +88,8 @@ MAX_CLIPPED_FRACTION = 0.25
 GLOSS_SHARE = {"highlights": 0.25, "edge-highlights": 0.25, "near-specular": 0.5}
 STATISTICS_SAMPLES = 150_000  # S_d samples for the floor and the camera check (of ~700k on a full dome)
 MIN_LIT_FRACTION = 0.01  # black: fewer S_d samples than this above 1e-9 1/sr
+WEIGHTINGS = ("auto", "directions", "pixels")
+AUTO_WEIGHTINGS = ("directions", "pixels")  # "auto" fits both and keeps the better held out (target-weighted)
 
 
 @dataclass(frozen=True)
@@ -102,6 +107,7 @@ class FitOptions:
     max_samples: int = 6000  # S_d is subsampled (stratified in theta_h) above this
     colour: str = "auto"
     error: str = DEFAULT_ERROR
+    weighting: str = "auto"  # sample weights: "directions" (cells.direction_weights), "pixels", or the better
     seed: int = 0
 
     def validate(self) -> FitOptions:
@@ -109,6 +115,8 @@ class FitOptions:
         error_form(self.error)
         if self.lobes != "auto" and self.lobes not in LOBE_CHOICES:
             raise ValueError(f"lobes must be 'auto' or one of {LOBE_CHOICES}, got {self.lobes!r}")
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"unknown weighting {self.weighting!r}; valid: {', '.join(WEIGHTINGS)}")
         if self.strategy not in STRATEGIES:
             raise ValueError(f"unknown strategy {self.strategy!r}; valid: {', '.join(STRATEGIES)}")
         for name in ("starts_diffuse", "starts_gloss", "rounds", "max_iterations", "max_samples"):
@@ -343,43 +351,50 @@ def fit_intensity(s_d: SampleSet, s_s: SampleSet, lobe_count: int, options: FitO
 
 def balanced(s_d: SampleSet, s_s: SampleSet, gloss_share: float = 0.5) -> SampleSet:
     """S_d and S_s as one set whose weights give S_s ``gloss_share`` of the total: (1 - share) E_d + share E_s."""
-    parts = [SampleSet(s.wi, s.wo, s.rgb, s.camera, s.image, share * s.weight / s.weight.sum())
+    parts = [replace(s, weight=share * s.weight / s.weight.sum())
              for s, share in ((s_d, 1.0 - gloss_share), (s_s, gloss_share)) if s.size]
     return SampleSet.concatenate(parts)
 
 
 def held_out_error(x: np.ndarray, s_d: SampleSet, s_s: SampleSet, *, error: str = DEFAULT_ERROR) -> float:
     """sqrt((E_d + E_s) / 2) of the physical parameters x on held-out samples."""
-    parts = []
+    return float(np.sqrt(np.mean([t.mean() for t in _held_out_terms(x, s_d, s_s, error)])))
+
+
+def _held_out_terms(x: np.ndarray, s_d: SampleSet, s_s: SampleSet, error: str) -> list[np.ndarray]:
+    """Each held-out sample's share of E (its weighted squared residual), per non-empty set."""
+    terms = []
     for s in (s_d, s_s):
         if s.size:
             scale = typical_intensity(s.intensity)
             obj = RelativeError.build(s, scale=scale, template=scale_vector(x, scale), error=error)
-            parts.append(float(np.mean(obj.residuals(obj.template) ** 2)))
-    return float(np.sqrt(np.mean(parts)))
+            terms.append(obj.residuals(obj.template) ** 2)
+    return terms
 
 
-def error_floor(s: SampleSet, error: str) -> float:
-    """The fit error of a model that reproduced every direction cell's mean: the data's floor.
+def _fewest_lobes(fits: dict, test_d: SampleSet, test_s: SampleSet, error: str) -> tuple[int, dict]:
+    """The smallest K whose held-out error is within one standard error of the best K's, or immaterially above it.
 
-    sqrt of the weighted mean square of ``error``'s residuals about the cell means (cells
-    of one sample left out, each cell's share corrected by n / (n - 1)); 0 for a pooled
-    error, which compares cell means themselves.
+    The one-standard-error rule (Breiman et al. 1984; Hastie, Tibshirani, Friedman,
+    section 7.10): a lobe is kept only if it buys more than the held-out estimate's own
+    uncertainty, which is that of the paired per-sample differences (the same held-out
+    samples judge both K), so it adapts to the data: on clean data a lobe that cuts a
+    0.8% error to 0.7% is real (zoo z29, a 2-lobe paint on 12 cameras: the gloss lobe);
+    under heavy sparkle a smaller gain is noise. It must also be material
+    (``LOBE_MATERIAL``): on noise-free data a spare lobe that takes 0.0175% to 0.0157%
+    is beyond its standard error but buys nothing. The held-out E is (E_d + E_s) / 2,
+    as :func:`held_out_error`. Returns (K, {K: standard error of E_K - E_best}).
     """
-    if error_form(error).pooled or s.size == 0:
-        return 0.0
-    s = _every_kth(s, STATISTICS_SAMPLES)
-    scale = typical_intensity(s.intensity)
-    stats = cell_statistics(s.wi, s.wo, s.intensity / scale, s.weight)
-    keep = stats.count > 1
-    if not keep.any():
-        return 0.0
-    epsilon = 1e-2 * typical_intensity(s.intensity / scale)
-    reference = (stats.mean + epsilon) * np.sqrt(1.0 + stats.relative_variance / CELL_VARIANCE_FLOOR)
-    r = error_form(error).residual(stats.mean, s.intensity / scale, epsilon, reference)[0]
-    correction = stats.count / np.maximum(stats.count - 1, 1)
-    w = s.weight * keep
-    return float(np.sqrt(np.sum(w * correction * r**2) / np.sum(w)))
+    terms = {k: _held_out_terms(f.x, test_d, test_s, error) for k, f in fits.items()}
+    total = {k: float(np.mean([t.mean() for t in ts])) for k, ts in terms.items()}
+    best = min(total, key=total.get)
+    spread = {}
+    for k in sorted(fits):
+        pairs = [a - b for a, b in zip(terms[k], terms[best], strict=True)]
+        spread[k] = float(np.sqrt(sum(d.var(ddof=1) / d.size for d in pairs if d.size > 1)) / len(pairs))
+    tolerance = np.sqrt(total[best]) * (1 + LOBE_MATERIAL["relative"]) + LOBE_MATERIAL["absolute"]
+    chosen = min(k for k in fits if total[k] - total[best] <= spread[k] or np.sqrt(total[k]) <= tolerance)
+    return chosen, spread
 
 
 def _split(size: int, fraction: float, rng) -> np.ndarray:
@@ -497,6 +512,18 @@ def _every_kth(s: SampleSet, limit: int) -> SampleSet:
     return s if s.size <= limit else s.subset(np.linspace(0, s.size - 1, limit).astype(int))
 
 
+def _towards_target(s: SampleSet) -> SampleSet:
+    """``s`` weighted as the target measure weighs directions (:func:`carpaint.fit.cells.direction_weights`)."""
+    return replace(s, weight=direction_weights(s.wi, s.wo, s.weight)) if s.size else s
+
+
+def patch_model(x: np.ndarray, s: SampleSet) -> np.ndarray:
+    """f_CT of physical parameters x for each sample, averaged over its patch as the sample is (N,)."""
+    wi, wo, average = s.quadrature()
+    model = CookTorrance.from_vector(x)(wi, wo)
+    return model if average is None else average @ model
+
+
 def _relative_rms(model: np.ndarray, s: SampleSet) -> float:
     """Weighted RMS of (M - s) / M: the spread of the data about the model."""
     if s.size == 0:
@@ -514,8 +541,7 @@ def fit_quality(x: np.ndarray, train: SampleSet, test: SampleSet, everything: Sa
     floor^2), what the model misses beyond the floor; ``explained``: 1 - held_out^2 /
     constant^2, with ``constant`` the held-out error of the best constant BRDF.
     """
-    model = CookTorrance.from_vector(x)(test.wi, test.wo)
-    held = _relative_rms(model, test)
+    held = _relative_rms(patch_model(x, test), test)
     everything = _every_kth(everything, STATISTICS_SAMPLES)
     stats = cell_statistics(everything.wi, everything.wo, everything.intensity, everything.weight)
     floor = data_floor(stats, everything.weight)
@@ -559,8 +585,19 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
     The fit's small dense matrices (P <= 10 columns) run on one BLAS thread: on a shared
     machine OpenBLAS's thread pool made each SVD ten times slower (``docs/fitting.md``).
     """
+    options = options.validate()
     with threadpool_limits(limits=1, user_api="blas"):
-        return _fit_samples(samples, options.validate(), progress)
+        if options.weighting != "auto":
+            return _fit_samples(samples, options, progress)
+        # Both weightings on the same split; the one that predicts the held-out samples
+        # better in the measure the model is judged by (the target directions) is kept.
+        results = {w: _fit_samples(samples, replace(options, weighting=w), progress) for w in AUTO_WEIGHTINGS}
+    scores = {w: r.details.get("target_held_out") for w, r in results.items()}
+    fitted = [w for w, r in results.items() if r.success and scores[w] is not None]
+    chosen = min(fitted, key=scores.get) if fitted else AUTO_WEIGHTINGS[0]
+    result = results[chosen]
+    return replace(result, iterations=sum(r.iterations for r in results.values()),
+                   details={**result.details, "weighting": chosen, "weighting_held_out": scores})
 
 
 def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
@@ -582,6 +619,8 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                                     f"re-measure with shorter exposures or merge HDR first", options, samples)
     chosen_gloss = gloss_set(samples)
     s_d_all, s_s_all = chosen_gloss.diffuse, chosen_gloss.gloss
+    if options.weighting == "directions":
+        s_d_all, s_s_all = (_towards_target(s) for s in (s_d_all, s_s_all))
     warnings = [chosen_gloss.warning] if chosen_gloss.warning else []
     gloss_fields = {"gloss_source": chosen_gloss.source, "gloss_samples": chosen_gloss.counts,
                     "confidence": chosen_gloss.confidence}
@@ -601,13 +640,7 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                                 gloss_share=GLOSS_SHARE[chosen_gloss.source])
         errors[k] = held_out_error(fits[k].x, test_d, test_s, error=options.error)
         log.info("K=%d held-out error %.4f", k, errors[k])
-    # A lobe is judged by what it buys beyond the data's own floor: where sparkle spreads
-    # the samples by 50%, the held-out errors of all K are dominated by it, and 5% of the
-    # total would hide a lobe that halves the model's own error.
-    floor = error_floor(test_d, options.error)
-    excess = {k: float(np.sqrt(max(e**2 - floor**2 / 2, 0.0))) for k, e in errors.items()}
-    limit = min(excess.values()) * (1 + LOBE_TOLERANCE["relative"]) + LOBE_TOLERANCE["absolute"]
-    chosen = min(k for k in choices if excess[k] <= limit)
+    chosen, spread = _fewest_lobes(fits, test_d, test_s, options.error)
     fit = fits[chosen]
     if samples.cameras_m is not None and not samples.details.get("outliers_removed"):
         outliers = _camera_outliers(fit.x, replace(samples, diffuse=s_d_all), options.error)
@@ -654,6 +687,10 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                    f"saturation, noise or calibration")
     elif quality["excess"] > WARN_EXCESS_ERROR:
         warnings.append(f"the model misses the data: {missed}): the paint is outside the model family there")
+    if options.weighting == "directions":
+        target_held_out = held_out_error(fit.x, test_d, test_s, error=options.error)
+    else:
+        target_held_out = held_out_error(fit.x, _towards_target(test_d), _towards_target(test_s), error=options.error)
     return FitResult(
         success=success, status=status, message=message,
         brdf=CookTorrance.from_vector(fit.x), lobe_count=chosen, lobe_errors=errors,
@@ -662,7 +699,8 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
         method=options.method, seed=options.seed,
         warnings=tuple(samples.warnings) + tuple(warnings),
         details={"strategy": options.strategy, "error": options.error, "colour_choice": colour.reason,
-                 "lobe_excess": excess, "error_floor": floor, "polish": polish,
+                 "lobe_standard_errors": spread, "polish": polish,
+                 "weighting": options.weighting, "target_held_out": target_held_out,
                  "excluded_cameras": list(samples.excluded_cameras)},
         quality=quality, **gloss_fields,
     )

@@ -11,6 +11,8 @@ import numpy as np
 from carpaint import bundle as bundle_io
 from carpaint import difference, extract, frame, synth
 from carpaint.fit import FIT_METHODS, FitOptions, FitResult, fit_samples
+from carpaint.fit.objective import ERRORS
+from carpaint.fit.staged import WEIGHTINGS
 from carpaint.virtual_paint import PRESETS, preset
 from paintlab.cli.common import CommandError, Progress, resolution
 from store.fit_file import load_fit, save_fit
@@ -72,6 +74,9 @@ def report(result: FitResult, seconds: dict[str, float]) -> list[str]:
         counts = ", ".join(f"{k} {v}" for k, v in result.gloss_samples.items() if v)
         lines.append(f"gloss: from {result.gloss_source} ({counts}), confidence {result.confidence}; held-out "
                      f"error {result.quality['held_out']:.2%} against the data's floor {result.quality['floor']:.2%}")
+        if "weighting_held_out" in result.details:
+            scores = ", ".join(f"{k} {v:.2%}" for k, v in result.details["weighting_held_out"].items() if v is not None)
+            lines.append(f"weighting: {result.details['weighting']} (held-out error weighted by directions: {scores})")
         colour = ", ".join(f"{k} {v:.4f}" for k, v in result.colour_errors.items())
         lines.append(f"colour table: {result.colour.kind} (held-out colour error {colour})")
     lines.append("time: " + ", ".join(f"{k} {v:.2f} s" for k, v in seconds.items()))
@@ -83,7 +88,7 @@ def cmd_fit(args) -> int:
     lobes = args.lobes if args.lobes == "auto" else int(args.lobes)
     options = FitOptions(lobes=lobes, method=args.method, strategy=args.strategy,
                          starts_diffuse=args.starts, starts_gloss=args.starts, seed=args.seed,
-                         colour=args.colour).validate()
+                         colour=args.colour, error=args.error, weighting=args.weighting).validate()
     t0 = time.perf_counter()
     bundle = bundle_io.open_bundle(args.bundle)
     samples = extract.extract(bundle, progress=Progress("extract"))
@@ -156,6 +161,11 @@ def add_commands(sub) -> None:
     p.add_argument("--strategy", default="staged", choices=["staged", "joint"])
     p.add_argument("--starts", type=int, default=FitOptions.starts_diffuse, help="starts per stage")
     p.add_argument("--colour", default="auto", choices=["auto", "half-diff", "scattered"])
+    p.add_argument("--error", default=FitOptions.error, choices=list(ERRORS),
+                   help="the fit error (docs/fitting.md, section 2; gamma: unbiased under sparkle)")
+    p.add_argument("--weighting", default=FitOptions.weighting, choices=list(WEIGHTINGS),
+                   help="sample weights: by pixels, by directions (the dome's density compensated), or auto: "
+                        "both, the better held out")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=cmd_fit)
 

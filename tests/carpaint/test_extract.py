@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 from carpaint import extract, synth
 from carpaint.bundle import BundleWriter, open_bundle
 from carpaint.frame import directions_from_points, half_vector, pixel_centres_m
+from carpaint.virtual_paint import preset
 
 SIZE_M = (0.1, 0.1)
 GEOMETRY_ATOL_M = 1e-9  # float64 ray intersection over ~1 m
@@ -130,6 +131,41 @@ class TestDiffuseSamples:
             th, w = theta_h[mine], s_d.weight[mine]
             assert w[np.argmin(th)] == 4 and w[np.argmax(th)] == 64
             assert np.median(th[w == 4]) < np.median(th[w == 16]) < np.median(th[w == 64])
+
+    def test_footprint_quadrature_is_the_patch_mean(self, solid):
+        """A patch mean is the BRDF averaged over the patch's pixels, which SampleSet.quadrature reproduces.
+
+        Up to FOOTPRINT_GRID pixels a side the quadrature points are the pixel centres, so on
+        an ideal bundle the quadrature average equals the sample to half-float precision;
+        beyond, the midpoint rule is closer than the centre. The value at the patch centre
+        is off near the peak, where the lobe bends across a patch.
+        """
+        _, samples = solid
+        paint = preset("solid-1-lobe")
+        s = samples.diffuse
+        near = s.subset(s.theta_h < extract.FOOTPRINT_MAX_THETA_H_RAD)
+        wi, wo, average = near.quadrature()
+        patch = average @ paint.mean_brdf(wi, wo).mean(axis=-1)
+        centre = paint.mean_brdf(near.wi, near.wo).mean(axis=-1)
+        patch_error, centre_error = np.abs(patch / near.intensity - 1), np.abs(centre / near.intensity - 1)
+        exact = near.weight <= extract.FOOTPRINT_GRID**2
+        assert exact.sum() > 100 and (~exact).sum() > 100
+        np.testing.assert_allclose(patch[exact], near.intensity[exact], rtol=2e-3, atol=1e-4)
+        # solid-1-lobe's gloss lobe is broad (m = 0.12): the centre is off by about 1%, 5 x more.
+        assert 5 * patch_error[exact].max() < centre_error[exact].max()
+        assert patch_error[~exact].max() < 0.5 * centre_error[~exact].max()
+
+    def test_quadrature_leaves_point_samples_and_smooth_regions_alone(self, solid):
+        _, samples = solid
+        s = samples.diffuse
+        wi, wo, average = s.quadrature()
+        far = (s.theta_h >= extract.FOOTPRINT_MAX_THETA_H_RAD) | (s.weight == 1)
+        assert average.shape == (s.size, wi.shape[0])
+        np.testing.assert_allclose(average @ wi[:, 2], s.wi[:, 2], atol=0.02)  # points around each centre
+        single = np.diff(average.indptr) == 1
+        np.testing.assert_array_equal(single, far)
+        point = extract.SampleSet(s.wi, s.wo, s.rgb, s.camera, s.image, s.weight)  # no footprint
+        assert point.quadrature()[2] is None
 
     @pytest.mark.parametrize("resolution", [32, 20])
     def test_samples_sit_at_their_patch_centres(self, make_samples, resolution):
