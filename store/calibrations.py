@@ -17,6 +17,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from store.blobs import BlobStore
+from store.calibration_runs import note_calibration
 from store.db import NoFreeVersion, insert_next_version
 from store.errors import Conflict, Invalid
 from store.models import Calibration, Rig
@@ -111,7 +112,7 @@ def add_calibration(session: Session, *, blobs: BlobStore, rig: Rig, kind: Calib
     blob = blobs.put(content)
     rig_id = rig.id
     try:
-        return insert_next_version(
+        row = insert_next_version(
             session, lambda: session.scalar(select(func.max(Calibration.version))
                                             .where(Calibration.rig_id == rig_id, Calibration.kind == kind.value)),
             lambda version: Calibration(rig_id=rig_id, kind=kind.value, version=version, valid_from=valid_from,
@@ -119,6 +120,8 @@ def add_calibration(session: Session, *, blobs: BlobStore, rig: Rig, kind: Calib
     except NoFreeVersion:
         raise Conflict(f"could not allocate the next {kind.value} calibration version of rig {rig_id}: too "
                        f"many concurrent uploads; try again") from None
+    note_calibration(session, row)  # the calibration under way that announced this kind has it
+    return row
 
 
 

@@ -49,6 +49,17 @@ ENDED_MEASUREMENT_STATES = frozenset({MeasurementState.completed, MeasurementSta
                                       MeasurementState.aborted})  # nothing changes it after
 
 
+class CalibrationRunState(StrEnum):
+    """A rig calibration under way (``calibration_runs.state``), as the client computing it reports it:
+    running -> completed (every kind it announced was stored), or failed / cancelled / timed_out."""
+
+    running = "running"
+    completed = "completed"
+    failed = "failed"  # the client said so, with a message
+    cancelled = "cancelled"  # the client stopped it
+    timed_out = "timed_out"  # no word from the client within its timeout_s
+
+
 class ScheduleRunState(StrEnum):
     """A scheduled reprocessing run's state (``schedule_runs.state``)."""
 

@@ -15,7 +15,7 @@ from sqlalchemy import Integer as sa_Integer
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from store.db import Base, UTCDateTime, utcnow
-from store.enums import JobState, MeasurementState, ScheduleRunState
+from store.enums import CalibrationRunState, JobState, MeasurementState, ScheduleRunState
 
 JsonObject = dict[str, Any]
 
@@ -182,6 +182,30 @@ class Calibration(Base):
     rig: Mapped[Rig] = relationship(back_populates="calibrations")
 
     __table_args__ = (UniqueConstraint("rig_id", "kind", "version"),)
+
+
+class CalibrationRun(Base):
+    """A calibration of a rig under way outside the pipeline, as the client computing it reports it (the demo
+    renders and fits its calibration in processes of its own): its stage and progress, until the kinds it
+    announced are uploaded (``calibrations`` then maps each kind to its version's id), it fails, or nothing was
+    heard from it before ``expires_at`` (``updated_at`` + ``timeout_s``)."""
+
+    __tablename__ = "calibration_runs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    rig_id: Mapped[int] = mapped_column(ForeignKey("rigs.id", ondelete="CASCADE"), index=True)
+    kinds: Mapped[list[str]] = mapped_column(JSON, default=list)  # the kinds it will upload
+    state: Mapped[str] = mapped_column(String(16), default=CalibrationRunState.running, index=True)
+    stage: Mapped[str] = mapped_column(String(200), default="")
+    progress: Mapped[float] = mapped_column(default=0.0)
+    message: Mapped[str | None] = mapped_column(Text)
+    calibrations: Mapped[JsonObject] = mapped_column(JSON, default=dict)  # kind -> calibration id, as uploaded
+    operator_id: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    timeout_s: Mapped[int] = mapped_column(default=600)
+    started_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
 
 
 class Measurement(Base):

@@ -5,21 +5,32 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, Header, Path, Query, Request, Response
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
+from server.auth import Principal
 from server.calibrations import service
-from server.calibrations.schemas import CalibrationKind, CalibrationPage, CalibrationPublic
-from server.deps import MAX_ID, BlobsDep, Limit, Offset, SessionDep, requires, utc_query
+from server.calibrations.schemas import (
+    CalibrationKind,
+    CalibrationPage,
+    CalibrationPublic,
+    CalibrationRunCreate,
+    CalibrationRunPage,
+    CalibrationRunPublic,
+    CalibrationRunUpdate,
+)
+from server.deps import MAX_ID, BlobsDep, Limit, Offset, SessionDep, guard, requires, utc_query
 from server.errors import ApiError, error_responses
 from server.rigs.routes import RigDep
 from store.db import utcnow
+from store.enums import CalibrationRunState
 
 router = APIRouter(tags=["calibrations"])
 
 READ = requires("materials:read")
 CONTROL = requires("rig:control")
+Controller = Annotated[Principal, Depends(guard("rig:control"))]
 MAX_CALIBRATION_BYTES = 256 * 2**20  # 151 response curves of 3 x 4096 numbers are ~20 MB
 UPLOAD_BODY = {"requestBody": {"required": True, "description": "the calibration file itself: geometry.json "
                                                                 "(geometric) or response.json (radiometric)",
@@ -108,3 +119,52 @@ def download_calibration(calibration_id: CalibrationId, session: SessionDep, blo
     name = "geometry.json" if row.kind == "geometric" else "response.json"
     return FileResponse(path, media_type="application/json", filename=f"rig{row.rig_id}-v{row.version}-{name}",
                         headers={"ETag": f'"{row.sha256}"'})
+
+
+# ------------------------------------------------------------------ calibrations under way outside the pipeline
+
+RUN_DESCRIPTION = ("A client that renders or fits a calibration in processes of its own (`paintlab demo`, a lab's "
+                   "script) says so here, so that the rig's page shows it in progress. Its uploads complete it (each "
+                   "kind it announced, through `POST /rigs/{id}/calibrations`); it fails or is cancelled by a "
+                   "`PATCH`; with no word from the client for `timeout_s` it is `timed_out`. One runs per rig at a "
+                   "time: 409 while another does.")
+
+
+@router.post("/rigs/{rig_id}/calibration-runs", status_code=201,
+             summary="Announce a calibration of the rig under way (its stage and progress)",
+             description=RUN_DESCRIPTION, responses=error_responses(401, 403, 404, 409, 422), **CONTROL)
+def start_calibration_run(rig: RigDep, data: CalibrationRunCreate, session: SessionDep, principal: Controller,
+                          response: Response) -> CalibrationRunPublic:
+    run = service.start_run(session, rig_id=rig.id, data=data, operator_id=principal.user_id)
+    response.headers["Location"] = f"/api/v1/calibration-runs/{run.id}"
+    return service.run_public(session, run)
+
+
+@router.get("/rigs/{rig_id}/calibration-runs", summary="A rig's calibrations under way and past, newest first",
+            responses=error_responses(401, 403, 404, 422), **READ)
+def list_calibration_runs(rig: RigDep, session: SessionDep,
+                          state: Annotated[CalibrationRunState | None, Query(description="only runs in this state "
+                                                                                         "(running: under way)")
+                                           ] = None,
+                          limit: Limit = 50, offset: Offset = 0) -> CalibrationRunPage:
+    rows, total = service.list_runs(session, rig_id=rig.id, state=state, limit=limit, offset=offset)
+    return CalibrationRunPage(items=[service.run_public(session, r) for r in rows], total=total, limit=limit,
+                              offset=offset)
+
+
+CalibrationRunId = Annotated[int, Path(ge=1, le=MAX_ID, description="calibration run id")]
+
+
+@router.get("/calibration-runs/{run_id}", summary="One calibration run", responses=error_responses(401, 403, 404),
+            **READ)
+def get_calibration_run(run_id: CalibrationRunId, session: SessionDep) -> CalibrationRunPublic:
+    return service.run_public(session, service.get_run(session, run_id=run_id))
+
+
+@router.patch("/calibration-runs/{run_id}", summary="Report a calibration run's stage and progress, or its failure",
+              description="Any report counts as word from the client: its timeout starts again. 409 once it has "
+                          "ended.", responses=error_responses(401, 403, 404, 409, 422), **CONTROL)
+def update_calibration_run(run_id: CalibrationRunId, data: CalibrationRunUpdate, session: SessionDep
+                           ) -> CalibrationRunPublic:
+    run = service.update_run(session, run=service.get_run(session, run_id=run_id), data=data)
+    return service.run_public(session, run)

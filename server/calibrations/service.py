@@ -3,12 +3,18 @@ store's (:mod:`store.calibrations`)."""
 
 from __future__ import annotations
 
+import datetime as dt
+
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from server.calibrations.schemas import CalibrationRunCreate, CalibrationRunPublic, CalibrationRunUpdate
 from server.errors import ApiError
+from store.calibration_runs import announce, expire_stale
 from store.calibrations import CalibrationKind, add_calibration, in_force, parse_file
-from store.models import Calibration
+from store.db import utcnow
+from store.enums import CalibrationRunState
+from store.models import Calibration, CalibrationRun, User
 
 __all__ = ["add_calibration", "in_force", "parse_file"]  # the store's, used through this module too
 
@@ -28,3 +34,74 @@ def get_calibration(session: Session, *, calibration_id: int) -> Calibration:
     if row is None:
         raise ApiError(404, f"no calibration with id {calibration_id}")
     return row
+
+
+# ------------------------------------------------------------------ calibrations under way (store.calibration_runs)
+
+
+def run_public(session: Session, row: CalibrationRun) -> CalibrationRunPublic:
+    operator = session.get(User, row.operator_id) if row.operator_id is not None else None
+    return CalibrationRunPublic.from_row(row, operator.name if operator is not None else None)
+
+
+def start_run(session: Session, *, rig_id: int, data: CalibrationRunCreate, operator_id: int | None
+              ) -> CalibrationRun:
+    """Record a calibration of the rig under way; 409 while another one runs there (one at a time per rig)."""
+    expire_stale(session, rig_id=rig_id)
+    running = session.scalar(select(CalibrationRun).where(CalibrationRun.rig_id == rig_id,
+                                                          CalibrationRun.state == CalibrationRunState.running)
+                             .limit(1))
+    if running is not None:
+        raise ApiError(409, f"rig {rig_id} is being calibrated already (calibration run {running.id}, "
+                            f"{running.stage or 'no stage yet'}); it ends when its files are uploaded, or cancel it "
+                            f"(PATCH /api/v1/calibration-runs/{running.id} with state cancelled), or it times out "
+                            f"at {running.expires_at.isoformat()}")
+    now = utcnow()
+    run = CalibrationRun(rig_id=rig_id, kinds=sorted({kind.value for kind in data.kinds}), stage=data.stage,
+                         progress=data.progress, operator_id=operator_id, timeout_s=data.timeout_s, started_at=now,
+                         updated_at=now, expires_at=now + dt.timedelta(seconds=data.timeout_s), calibrations={})
+    session.add(run)
+    session.flush()
+    announce(session, run)
+    session.commit()
+    return run
+
+
+def get_run(session: Session, *, run_id: int) -> CalibrationRun:
+    row = session.get(CalibrationRun, run_id)
+    if row is None:
+        raise ApiError(404, f"no calibration run with id {run_id}")
+    expire_stale(session, rig_id=row.rig_id)
+    return row
+
+
+def update_run(session: Session, *, run: CalibrationRun, data: CalibrationRunUpdate) -> CalibrationRun:
+    """The client's report: stage, progress, or how it ended; 409 once it has ended (completed, failed, ...)."""
+    if run.state != CalibrationRunState.running:
+        raise ApiError(409, f"calibration run {run.id} has ended ({run.state}"
+                            f"{': ' + run.message if run.message else ''}); start another one")
+    changes = data.model_dump(exclude_unset=True)
+    for field, value in changes.items():
+        if value is None:
+            raise ApiError(422, f"{field} cannot be null", code="validation_error")
+    now = utcnow()
+    for field in ("stage", "progress", "message", "timeout_s"):
+        if field in changes:
+            setattr(run, field, changes[field])
+    if "state" in changes:
+        run.state, run.finished_at = changes["state"], now
+    run.updated_at, run.expires_at = now, now + dt.timedelta(seconds=run.timeout_s)
+    announce(session, run)
+    session.commit()
+    return run
+
+
+def list_runs(session: Session, *, rig_id: int, state: CalibrationRunState | None, limit: int = 50,
+              offset: int = 0) -> tuple[list[CalibrationRun], int]:
+    """A page of a rig's calibration runs (in one state if given), newest first, and how many."""
+    expire_stale(session, rig_id=rig_id)
+    where = [CalibrationRun.rig_id == rig_id] + ([CalibrationRun.state == state.value] if state is not None else [])
+    total = session.scalar(select(func.count(CalibrationRun.id)).where(*where)) or 0
+    rows = session.scalars(select(CalibrationRun).where(*where).order_by(CalibrationRun.id.desc())
+                           .limit(limit).offset(offset))
+    return list(rows), total

@@ -73,11 +73,15 @@ def list_measurements(
     state: Annotated[MeasurementState | None, Query(description="only measurements in this state")] = None,
     material_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
     rig_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    calibration_id: Annotated[int | None, Query(ge=1, le=MAX_ID, description="only measurements whose processing "
+                                                                              "used this calibration version (in "
+                                                                              "force, or computed from their "
+                                                                              "session)")] = None,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_ID)] = 0,
 ) -> MeasurementPage:
     rows, total = service.list_measurements(session, state=state, material_id=material_id, rig_id=rig_id,
-                                            limit=limit, offset=offset)
+                                            calibration_id=calibration_id, limit=limit, offset=offset)
     names = service.operator_names(session, rows)
     return MeasurementPage(items=[_for(principal, MeasurementPublic.from_row(r, names.get(r.operator_id)))
                                   for r in rows], total=total, limit=limit, offset=offset)

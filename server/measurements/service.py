@@ -18,15 +18,16 @@ import logging
 from pathlib import Path
 
 from pydantic import JsonValue
-from sqlalchemy import Select, func, select, update
+from sqlalchemy import Select, func, or_, select, update
 from sqlalchemy.orm import Session, selectinload
 
 from rig_driver.states import RUN_ENDS, RigState
 from server import rig_client
 from server.errors import ApiError
 from server.measurements.schemas import MeasurementCreate
+from store.calibrations import CalibrationKind
 from store.db import utcnow
-from store.enums import MeasurementState
+from store.enums import JobState, MeasurementState
 from store.events import publish
 from store.models import Job, Material, Measurement, Rig, User
 from workers import queue
@@ -178,18 +179,32 @@ def _resume_failed_capture(session: Session, measurement: Measurement, rig: Rig,
     return RigState.running
 
 
-def _filtered(query: Select, *, state: str | None, material_id: int | None, rig_id: int | None) -> Select:
+def used_calibration(calibration_id: int):
+    """Measurements whose processing used the calibration: its id is in the result of their succeeded
+    ``pipeline.calibrate`` job (``{"calibrations": {kind: {"calibration_id": ...}}}``, workers/stages.py),
+    whether it was in force or computed from their session."""
+    ids = [Job.result[("calibrations", kind.value, "calibration_id")].as_integer() == calibration_id
+           for kind in CalibrationKind]
+    return Measurement.id.in_(select(Job.measurement_id).where(Job.kind == "pipeline.calibrate",
+                                                               Job.state == JobState.succeeded, or_(*ids)))
+
+
+def _filtered(query: Select, *, state: str | None, material_id: int | None, rig_id: int | None,
+              calibration_id: int | None) -> Select:
     for column, value in ((Measurement.state, state), (Measurement.material_id, material_id),
                           (Measurement.rig_id, rig_id)):
         if value is not None:
             query = query.where(column == value)
+    if calibration_id is not None:
+        query = query.where(used_calibration(calibration_id))
     return query
 
 
 def list_measurements(session: Session, *, state: str | None = None, material_id: int | None = None,
-                      rig_id: int | None = None, limit: int = 50, offset: int = 0) -> tuple[list[Measurement], int]:
+                      rig_id: int | None = None, calibration_id: int | None = None, limit: int = 50,
+                      offset: int = 0) -> tuple[list[Measurement], int]:
     """Measurements matching every filter, newest first, and their total count."""
-    filters = dict(state=state, material_id=material_id, rig_id=rig_id)
+    filters = dict(state=state, material_id=material_id, rig_id=rig_id, calibration_id=calibration_id)
     total = session.scalar(_filtered(select(func.count(Measurement.id)), **filters)) or 0
     rows = session.scalars(_filtered(select(Measurement), **filters)
                            .options(selectinload(Measurement.material), selectinload(Measurement.rig))  # their names
