@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +35,10 @@ from store.settings import default_data_dir, get_settings
 DEMO_MARKER = ".paintlab-demo"  # only a directory holding this is ever emptied
 DEMO_USER = "demo"
 SEED = 7
+# The demo tells the server its calibration is under way (a calibration run, docs/api.md): it is timed out
+# after CALIBRATION_TIMEOUT_S without word, and the demo gives word at least every CALIBRATION_HEARTBEAT_S.
+CALIBRATION_TIMEOUT_S = 300
+CALIBRATION_HEARTBEAT_S = 30
 
 
 @dataclass
@@ -94,12 +99,16 @@ def prepare_data_dir(path: Path) -> Path:
 
 
 def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Children, env: dict, say,
-                             stop: threading.Event) -> tuple[Path, Path]:
+                             stop: threading.Event, *, report: Callable[[str, float], None] | None = None
+                             ) -> tuple[Path, Path]:
     """What a technician does before measuring, with the lab's own commands, each a process of
     its own (a minute of CPU, away from the server's event loop): the LED board in eight poses
     and an exposure series on the same (simulated) dome (``paintlab rig simulate-session
     --calibration-only``), calibrated into geometry.json (``paintlab calibrate-geometry``) and
-    response.json (``paintlab calibrate-response``)."""
+    response.json (``paintlab calibrate-response``).
+
+    ``report(stage, progress)`` is told each step as it starts, and again every
+    ``CALIBRATION_HEARTBEAT_S`` while it runs (the server's calibration run would time out without word)."""
     session = root / "calibration-session"
     log = root / "logs" / "calibration.log"
     geometry_path, response_path = session / "geometry.json", session / "response.json"
@@ -113,13 +122,20 @@ def calibrate_simulated_dome(options: DemoOptions, root: Path, children: Childre
         ("the radiometric calibration", ["calibrate-response", "-o", str(response_path),
                                          str(session / "exposure-series")]),
     ]
-    for what, args in steps:
+    for n, (what, args) in enumerate(steps):
         if stop.is_set():  # the demo is stopping (the caller checks): no further step
             return geometry_path, response_path
+        stage, progress = f"{what} (step {n + 1} of {len(steps)})", n / len(steps)
+        if report:
+            report(stage, progress)
         process = children.start("calibration", args, env=env, log=log)
+        heard = time.monotonic()
         while process.poll() is None:
             if stop.wait(0.2):
                 return geometry_path, response_path  # children.stop() ends this one
+            if report and time.monotonic() - heard > CALIBRATION_HEARTBEAT_S:
+                report(stage, progress)
+                heard = time.monotonic()
         children.processes.pop("calibration", None)  # done: not one of the demo's services that must live
         if process.returncode != 0:
             raise DemoError(f"{what} failed (exit {process.returncode}); see {log}")
@@ -194,15 +210,8 @@ class Driver(threading.Thread):
                 "name": "simulated dome", "daemon_host": "127.0.0.1", "daemon_port": self.rig_port,
                 "simulated": True, "notes": f"paintlab demo: {self.options.cameras} cameras at {self.options.frame}"}),
                 "registering the rig")
-            geometry, response = calibrate_simulated_dome(self.options, self.data, self.children, self.env,
-                                                          self.say, self.stop)
-            if self.stop.is_set():
-                return
-            for kind, path in (("geometric", geometry), ("radiometric", response)):
-                self._check(api.post(f"/rigs/{rig['id']}/calibrations", params={"kind": kind},
-                                     content=path.read_bytes(), headers={"Content-Type": "application/json"}),
-                            f"uploading the {kind} calibration")
-            if not self.options.measure:
+            self._calibrate(api, rig["id"])
+            if self.stop.is_set() or not self.options.measure:
                 return
             material = self._check(api.post("/materials", json={
                 "name": "Demo silver metallic", "paint_code": "DEMO-SILVER", "manufacturer": "paintlab virtual paint",
@@ -216,6 +225,36 @@ class Driver(threading.Thread):
             self.say(f"measurement {measurement['id']}: started on the simulated dome "
                      f"(watch it at {self.base}/measurements/{measurement['id']})")
             self._follow(api, measurement["id"], material["id"], started)
+
+    def _calibrate(self, api, rig_id: int) -> None:
+        """Calibrate the dome and upload both files, with the server told all along (a calibration run: the
+        rig's page shows it in progress; the uploads complete it; an error fails it, a stop cancels it)."""
+        run = self._check(api.post(f"/rigs/{rig_id}/calibration-runs", json={
+            "kinds": ["geometric", "radiometric"], "stage": "starting", "timeout_s": CALIBRATION_TIMEOUT_S}),
+            "announcing the calibration")
+        path = f"/calibration-runs/{run['id']}"
+
+        def report(stage: str, progress: float) -> None:
+            self._check(api.patch(path, json={"stage": stage, "progress": progress}), "reporting the calibration")
+
+        def end(state: str, message: str) -> None:
+            with contextlib.suppress(httpx.HTTPError):  # the server may be stopping too: then it times out
+                api.patch(path, json={"state": state, "message": message[:20000]})
+
+        try:
+            geometry, response = calibrate_simulated_dome(self.options, self.data, self.children, self.env,
+                                                          self.say, self.stop, report=report)
+            if self.stop.is_set():
+                end("cancelled", "paintlab demo stopped")
+                return
+            report("uploading the calibration files", 0.95)
+            for kind, file in (("geometric", geometry), ("radiometric", response)):
+                self._check(api.post(f"/rigs/{rig_id}/calibrations", params={"kind": kind},
+                                     content=file.read_bytes(), headers={"Content-Type": "application/json"}),
+                            f"uploading the {kind} calibration")
+        except Exception as error:
+            end("failed", str(error))
+            raise
 
     def _wait_healthy(self, api) -> None:
         deadline = time.monotonic() + 60

@@ -66,6 +66,18 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
                              seen)
         assert control.group(1) == control.group(3)
         trip_door = control.group(2)
+        with httpx.Client(base_url=url) as client:  # while it calibrates, the server knows (a calibration run)
+            deadline, running, signed_in = time.monotonic() + 60, [], False
+            while time.monotonic() < deadline and not running:
+                time.sleep(0.2)
+                with contextlib.suppress(httpx.TransportError):  # the server comes up after the banner
+                    signed_in = signed_in or client.post("/api/v1/login", json={
+                        "name": user, "password": password}).status_code == 200
+                    rigs = client.get("/api/v1/rigs").json()["items"] if signed_in else []
+                    running = rigs and client.get(f"/api/v1/rigs/{rigs[0]['id']}/calibration-runs",
+                                                  params={"state": "running"}).json()["items"]
+            assert running, "no calibration run while the demo calibrates"
+            assert running[0]["kinds"] == ["geometric", "radiometric"] and running[0]["operator"] == "demo"
         read_until(demo, r"calibration: 40 cameras placed, response curves for 40 cameras", 300, seen)
         children = children_of(demo.pid)
         assert len(children) >= 4  # the simulated dome, the rig daemon, the workers, the scheduler
@@ -86,6 +98,10 @@ def test_the_demo_serves_logs_in_calibrates_the_rig_and_stops_on_ctrl_c(tmp_path
                     break
                 time.sleep(0.5)
             assert [r.status_code for r in forced] == [200, 200], [r.text for r in forced]
+            run = client.get(f"/api/v1/calibration-runs/{running[0]['id']}").json()  # the uploads completed it
+            assert run["state"] == "completed" and run["progress"] == 1.0, run
+            assert run["calibrations"] == {kind: r.json()["id"] for kind, r in zip(("geometric", "radiometric"),
+                                                                                  forced, strict=True)}
             assert client.get(f"/api/v1/rigs/{rig['id']}/status").json()["state"] == "idle"
             env = {k: v for k, v in os.environ.items() if not k.startswith("PAINTLAB_")}
             tripped = subprocess.run(trip_door, shell=True, capture_output=True, text=True, timeout=60, env=env)

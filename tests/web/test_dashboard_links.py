@@ -15,6 +15,7 @@ import sys
 import pytest
 from browser_harness import ROOT, Server, console_errors
 from test_dashboard import sign_in_with_key
+from test_server_calibrations import geometry_json, response_json
 
 from paintlab.net import free_port
 
@@ -225,4 +226,84 @@ def test_measurement_calibration_job_rig_and_material_link_both_ways(page, serve
     view.locator("a").click()
     page.wait_for_selector("#job-related")
     assert f"Fanned out by job #{lab['prepare_job']}" in page.inner_text("#job-related")
+    assert not console, console
+
+
+def test_a_calibration_its_client_announces_is_in_progress_until_uploaded(page, server: Server, technician,
+                                                                        console, tmp_path):
+    """As ``paintlab demo`` does: the calibration is rendered and fitted in processes of the client's own, which
+    tells the server (a calibration run) and uploads the files at the end."""
+    status, rig = server.api("POST", "/rigs", {"name": "dome-announced", "daemon_host": "127.0.0.1",
+                                               "daemon_port": free_port(), "simulated": True})
+    assert status == 201, rig
+    status, run = server.api("POST", f"/rigs/{rig['id']}/calibration-runs",
+                             {"stage": "rendering the calibration captures (step 1 of 3)"}, key=technician)
+    assert status == 201, run
+    sign_in_with_key(page, server, technician, f"/rigs/{rig['id']}")
+    page.wait_for_selector(f"#calibration-run-{run['id']}")
+    progress = page.inner_text("#calibration-progress")
+    assert ("The geometric and radiometric calibration, computed outside the pipeline by theo since" in progress
+            and "rendering the calibration captures (step 1 of 3), 0% done." in progress), progress
+    assert "It is in force once its files are uploaded." in progress
+    main = page.inner_text("main")
+    assert "No calibration yet" not in main and "the one in progress (above) is the first" in main
+    # Start is held meanwhile, and says what it would use and why it waits
+    assert page.locator("#start-form button[type=submit]").is_disabled()
+    assert page.inner_text("#start-calibration").startswith("Start would use no geometric calibration")
+    assert ("The rig is being calibrated (the geometric and radiometric calibration: rendering the calibration "
+            "captures (step 1 of 3), 0% done). Start is held until it is stored") in page.inner_text("#start-uses")
+
+    # the client's next stage reaches the page live (an event on the rig's channel)
+    status, _ = server.api("PATCH", f"/calibration-runs/{run['id']}",
+                           {"stage": "the geometric calibration (step 2 of 3)", "progress": 0.33}, key=technician)
+    assert status == 200
+    page.wait_for_function("([selector, text]) => document.querySelector(selector)?.textContent === text",
+                           arg=[f"#calibration-run-{run['id']} .calibration-stage",
+                                "the geometric calibration (step 2 of 3)"])
+    assert page.locator(f"#calibration-run-{run['id']} progress").get_attribute("value") == "0.33"
+    assert "33% done" in page.inner_text("#calibration-progress")
+
+    # the uploads complete it: the calibrations are listed, in force, and Start uses them
+    ids = {}
+    for kind, content in (("geometric", geometry_json(tmp_path)), ("radiometric", response_json(tmp_path))):
+        status, body = server.api("POST", f"/rigs/{rig['id']}/calibrations?kind={kind}", json.loads(content),
+                                  key=technician)
+        assert status == 201, body
+        ids[kind] = body["id"]
+    page.wait_for_selector(f"#rig-calibrations tr#calibration-{ids['radiometric']}")
+    page.wait_for_selector("#calibration-progress", state="detached")
+    assert page.inner_text(f"#calibration-{ids['geometric']}").endswith("none yet")  # no measurement used it yet
+    assert page.locator("#start-form button[type=submit]").is_enabled()
+    assert page.inner_text("#start-calibration").startswith("Start would use the geometric calibration v1")
+    assert "being calibrated" not in page.inner_text("#start-uses")
+    status, ended = server.api("GET", f"/calibration-runs/{run['id']}")
+    assert ended["state"] == "completed" and ended["calibrations"] == ids
+    assert not console, console
+
+
+def test_a_calibration_lists_the_measurements_that_used_it(page, server: Server, technician, lab, console):
+    rig, geometric = lab["dome-processing"], lab["geometric_calibration"]
+    sign_in_with_key(page, server, technician, f"/rigs/{rig}")
+    row = page.locator(f"#rig-calibrations tr#calibration-{geometric}")
+    row.locator(f"a[href='/calibrations/{geometric}']", has_text="1 measurement").wait_for()
+    row.locator(f"a[href='/calibrations/{geometric}']", has_text="v1").click()
+    page.wait_for_selector("#calibration-measurements")
+    assert page.title() == "Calibration geometric v1 of dome-processing - paintlab"
+    links = page.inner_text("#calibration-links")
+    assert links.startswith("Of rig dome-processing, in force from") and f"computed by job #{lab['calibrate_job']}" \
+        in links
+    assert "cameras\t4" in page.inner_text("#calibration-summary")
+    assert page.inner_text("#calibration-used-count") == "1 measurement; showing 1-1, newest first"
+    used = page.locator("#calibration-measurements tbody tr")
+    assert used.count() == 1 and "Processing panel" in used.inner_text() and "processing" in used.inner_text()
+    # calibration -> the measurement -> its calibration on the rig -> back
+    used.locator(f"a[href='/measurements/{lab['processing']}']").click()
+    page.wait_for_selector("#measurement-calibration:not([hidden])")
+    page.click(f"#measurement-calibration a[href='/rigs/{rig}#calibration-{geometric}']")
+    page.wait_for_selector(f"#rig-calibrations tr#calibration-{geometric}")
+    # the radiometric one, opened directly, lists the same measurement
+    page.goto(f"{server.url}/calibrations/{lab['radiometric_calibration']}")
+    page.wait_for_selector("#calibration-measurements")
+    assert page.inner_text("main h1") == "Radiometric calibration v1"
+    assert page.locator(f"#calibration-measurements a[href='/measurements/{lab['processing']}']").count() == 1
     assert not console, console

@@ -3,6 +3,7 @@
 import "./style.css";
 import { describe } from "./api";
 import { h, link, notice } from "./dom";
+import { calibrationPage } from "./pages/calibration";
 import { comparePage } from "./pages/compare";
 import { jobPage, jobsPage } from "./pages/jobs";
 import { loginPage } from "./pages/login";
@@ -57,6 +58,7 @@ route("/login", loginPage);
 route("/", signedIn(rigsPage));
 route("/rigs", signedIn(rigsPage));
 route("/rigs/:id", signedIn(rigPage));
+route("/calibrations/:id", signedIn(calibrationPage));
 route("/measurements/:id", signedIn(measurementPage));
 route("/jobs", signedIn(jobsPage));
 route("/jobs/:id", signedIn(jobPage));

@@ -1,10 +1,12 @@
 // Rigs: each one's state and interlocks (GET /api/v1/rigs, /rigs/{id}/status); a rig's page starts a measurement.
 
 import {
-  ApiError, type Calibration, type CalibrationPage, describe, get, type Job, type Material, type MaterialPage,
-  type Measurement, type MeasurementDetail, type MeasurementPage, post, type Rig, type RigPage, type RigStatus,
+  ApiError, type Calibration, type CalibrationPage, type CalibrationRun, type CalibrationRunPage, describe, get,
+  type Job, type Material, type MaterialPage, type Measurement, type MeasurementDetail, type MeasurementPage, post,
+  type Rig, type RigPage, type RigStatus,
 } from "../api";
-import { fill, fmtDate, fmtPercent, h, link, notice, rich, table } from "../dom";
+import { fill, fmtDate, fmtPercent, fmtTime, h, link, notice, rich, table } from "../dom";
+import { usedByCell } from "./calibration";
 import { progressCell } from "../progress";
 import { navigate, type Cleanup, type Params } from "../router";
 import { can } from "../session";
@@ -187,6 +189,10 @@ interface RigRecords {
   recent: Measurement[];
   /** pipeline.calibrate jobs computing a calibration from a measurement's session (none is in force). */
   computing: Job[];
+  /** Calibrations under way outside the pipeline, as their clients report them (paintlab demo's). */
+  runs: CalibrationRun[];
+  /** Who used each calibration in `latest` ("3 measurements", linked). */
+  usedBy: HTMLElement[];
 }
 
 const MAX_PROCESSING_LOOKED_AT = 3;  // a rig processes one or two measurements at a time
@@ -200,37 +206,66 @@ async function computingJobs(open: Measurement[], missing: boolean): Promise<Job
                                                    (j.state === "running" || j.state === "queued")));
 }
 
+/** The rig's calibrations under way outside the pipeline (none on a server without calibration runs). */
+async function runningCalibrations(rigId: number): Promise<CalibrationRun[]> {
+  try {
+    return (await get<CalibrationRunPage>(`/rigs/${rigId}/calibration-runs`, { state: "running", limit: 5 })).items;
+  } catch (error) {
+    if (error instanceof ApiError && error.unavailable) return [];
+    throw error;
+  }
+}
+
 async function records(rigId: number): Promise<RigRecords> {
-  const [latest, recent] = await Promise.all([
+  const [latest, recent, runs] = await Promise.all([
     Promise.all(CALIBRATION_KINDS.map((kind) => newestCalibration(rigId, kind))),
-    get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 })]);
+    get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 }), runningCalibrations(rigId)]);
   // a kind without any version has none in force: no call (and no 404 in the browser's console)
   const forced = await Promise.all(CALIBRATION_KINDS.map((kind, i) => latest[i] ? inForce(rigId, kind) : null));
   const open = recent.items.filter((m) => OPEN.has(m.state));
-  return { latest: latest.filter((c): c is Calibration => c !== undefined),
-           inForce: { geometric: forced[0], radiometric: forced[1] }, open, recent: recent.items.slice(0, 10),
-           computing: await computingJobs(open, forced.some((c) => c === null)) };
+  const stored = latest.filter((c): c is Calibration => c !== undefined);
+  const [computing, usedBy] = await Promise.all([computingJobs(open, forced.some((c) => c === null)),
+                                                 Promise.all(stored.map(usedByCell))]);
+  return { latest: stored, inForce: { geometric: forced[0], radiometric: forced[1] }, open,
+           recent: recent.items.slice(0, 10), computing, runs, usedBy };
 }
 
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
 function calibrationTable(r: RigRecords): HTMLElement {
-  const running = r.open.some((m) => calibrationPlanName(m)) || r.computing.length > 0;
+  const running = r.open.some((m) => calibrationPlanName(m)) || r.computing.length > 0 || r.runs.length > 0;
   if (!r.latest.length) {
     return notice("info", running ? "No calibration is stored yet: the one in progress (above) is the first."
                                   : "No calibration yet: processing needs a geometric and a radiometric one.");
   }
-  const el = table(["Kind", "Version", "Valid from", "Cameras", "Computed by"], r.latest.map((c) => [c.kind,
-    `v${c.version}`, fmtDate(c.valid_from), String(c.summary?.cameras ?? "-"),
-    c.job_id ? link(`/jobs/${c.job_id}`, `job #${c.job_id}`) : "uploaded"]), { id: "rig-calibrations" });
+  const el = table(["Kind", "Version", "Valid from", "Cameras", "Computed by", "Used by"], r.latest.map((c, i) =>
+    [c.kind, link(`/calibrations/${c.id}`, `v${c.version}`), fmtDate(c.valid_from), String(c.summary?.cameras ?? "-"),
+     c.job_id ? link(`/jobs/${c.job_id}`, `job #${c.job_id}`) : "uploaded", r.usedBy[i]]), { id: "rig-calibrations" });
   el.querySelectorAll("tbody tr").forEach((row, i) => (row.id = `calibration-${r.latest[i].id}`));
   return el;
 }
 
-/** A calibration under way: a calibration plan's capture on the rig, or its processing. */
+/** "the geometric and radiometric calibration" a run computes. */
+function runKinds(run: CalibrationRun): string {
+  return `the ${run.kinds.join(" and ")} calibration`;
+}
+
+/** A calibration run as its client reports it: what, who, the stage and its share done, when last heard from. */
+function runView(run: CalibrationRun): HTMLElement {
+  return h("div", { class: "calibration-run", id: `calibration-run-${run.id}` },
+    h("p", {}, `${capitalised(runKinds(run))}, computed outside the pipeline${run.operator ? ` by ${run.operator}` : ""}`
+      + ` since ${fmtTime(run.started_at)}: `, h("strong", { class: "calibration-stage" }, run.stage),
+      `, ${fmtPercent(run.progress, 0)} done.`),
+    h("progress", { max: 1, value: run.progress, "aria-label": `calibration run ${run.id}` }),
+    h("p", { class: "hint" }, `Last heard from ${fmtTime(run.updated_at)}; without word it is given up at `
+      + `${fmtTime(run.expires_at)}. It is in force once its files are uploaded.`));
+}
+
+/** A calibration under way: a calibration plan's capture on the rig, its processing, or a client's run. */
 function calibrationProgress(r: RigRecords): HTMLElement | null {
   const running = r.open.filter((m) => calibrationPlanName(m));
-  if (!running.length && !r.computing.length) return null;
+  if (!running.length && !r.computing.length && !r.runs.length) return null;
   return h("section", { id: "calibration-progress", class: "card" }, h("h2", {}, "Calibration in progress"),
+    ...r.runs.map(runView),
     ...running.map((m) => h("div", { class: "calibration-run" },
       h("p", {}, `${capitalised(calibrationPlanName(m)!)}: `,
         link(`/measurements/${m.id}`, `measurement #${m.id}`),
@@ -254,9 +289,11 @@ function drawStart(form: StartForm, r: RigRecords): void {
   const computing = r.open.find((m) => m.state === "processing" && calibrationPlanName(m))?.id ??
     r.computing[0]?.measurement_id;
   const missing = CALIBRATION_KINDS.filter((k) => !r.inForce[k]);
+  const run = r.runs[0];
+  const held = capture !== undefined || run !== undefined;
   const formEl = form.button.form!;
-  formEl.dataset.busy = String(capture !== undefined);
-  form.button.disabled = capture !== undefined;
+  formEl.dataset.busy = String(held);
+  form.button.disabled = held;
   fill(form.uses,
     h("p", { id: "start-calibration" }, `Start would use ${calibrationWords("geometric", r.inForce.geometric)} and `
       + `${calibrationWords("radiometric", r.inForce.radiometric)}.`),
@@ -268,7 +305,10 @@ function drawStart(form: StartForm, r: RigRecords): void {
       " is not in force yet: a measurement started now uses what is in force now.") : null,
     capture ? notice("info", `The rig is busy with measurement #${capture.id}, ${capture.state}${
       calibrationPlanName(capture) ? `: ${calibrationPlanName(capture)}` : ""}. Start is possible when it has ended.`)
-      : null);
+      : null,
+    run ? notice("info", `The rig is being calibrated (${runKinds(run)}: ${run.stage}, ${fmtPercent(run.progress, 0)}`
+      + " done). Start is held until it is stored, so that the measurement uses the new calibration rather than "
+      + "the one above.") : null);
 }
 
 function recentMeasurements(r: RigRecords): HTMLElement {
