@@ -11,7 +11,8 @@ What runs (each a real process, as in production, on loopback):
 
 Then, as a technician would, it calibrates the dome (the LED board in eight poses and an
 exposure series, rendered by the same simulator, calibrated and uploaded as the rig's
-calibration in force) and starts one measurement through the API; progress is printed
+calibration in force; the server is told all along through a calibration run, so the rig's
+page shows it in progress) and starts one measurement through the API; progress is printed
 here and shown live on the dashboard. At the end it prints the material's URL, the fit's
 error and where the logs are; a failure prints its cause, the log to read and what to do
 next. Ctrl-C stops everything; ``--exit-after`` stops once the measurement has ended

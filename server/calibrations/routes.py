@@ -123,6 +123,7 @@ def download_calibration(calibration_id: CalibrationId, session: SessionDep, blo
 
 # ------------------------------------------------------------------ calibrations under way outside the pipeline
 
+RunState = Annotated[CalibrationRunState | None, Query(description="only runs in this state (running: under way)")]
 RUN_DESCRIPTION = ("A client that renders or fits a calibration in processes of its own (`paintlab demo`, a lab's "
                    "script) says so here, so that the rig's page shows it in progress. Its uploads complete it (each "
                    "kind it announced, through `POST /rigs/{id}/calibrations`); it fails or is cancelled by a "
@@ -142,12 +143,20 @@ def start_calibration_run(rig: RigDep, data: CalibrationRunCreate, session: Sess
 
 @router.get("/rigs/{rig_id}/calibration-runs", summary="A rig's calibrations under way and past, newest first",
             responses=error_responses(401, 403, 404, 422), **READ)
-def list_calibration_runs(rig: RigDep, session: SessionDep,
-                          state: Annotated[CalibrationRunState | None, Query(description="only runs in this state "
-                                                                                         "(running: under way)")
-                                           ] = None,
-                          limit: Limit = 50, offset: Offset = 0) -> CalibrationRunPage:
+def list_calibration_runs(rig: RigDep, session: SessionDep, state: RunState = None, limit: Limit = 50,
+                          offset: Offset = 0) -> CalibrationRunPage:
     rows, total = service.list_runs(session, rig_id=rig.id, state=state, limit=limit, offset=offset)
+    return CalibrationRunPage(items=[service.run_public(session, r) for r in rows], total=total, limit=limit,
+                              offset=offset)
+
+
+@router.get("/calibration-runs", summary="Every rig's calibrations under way and past, newest first",
+            description="`?state=running`: what is being calibrated now, on any rig (the dashboard's rig list).",
+            responses=error_responses(401, 403, 422), **READ)
+def list_all_calibration_runs(session: SessionDep, state: RunState = None,
+                              rig_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+                              limit: Limit = 50, offset: Offset = 0) -> CalibrationRunPage:
+    rows, total = service.list_runs(session, rig_id=rig_id, state=state, limit=limit, offset=offset)
     return CalibrationRunPage(items=[service.run_public(session, r) for r in rows], total=total, limit=limit,
                               offset=offset)
 

@@ -96,11 +96,12 @@ def update_run(session: Session, *, run: CalibrationRun, data: CalibrationRunUpd
     return run
 
 
-def list_runs(session: Session, *, rig_id: int, state: CalibrationRunState | None, limit: int = 50,
+def list_runs(session: Session, *, rig_id: int | None, state: CalibrationRunState | None, limit: int = 50,
               offset: int = 0) -> tuple[list[CalibrationRun], int]:
-    """A page of a rig's calibration runs (in one state if given), newest first, and how many."""
+    """A page of the calibration runs (of one rig, in one state, if given), newest first, and how many."""
     expire_stale(session, rig_id=rig_id)
-    where = [CalibrationRun.rig_id == rig_id] + ([CalibrationRun.state == state.value] if state is not None else [])
+    where = ([CalibrationRun.rig_id == rig_id] if rig_id is not None else []) + \
+        ([CalibrationRun.state == state.value] if state is not None else [])
     total = session.scalar(select(func.count(CalibrationRun.id)).where(*where)) or 0
     rows = session.scalars(select(CalibrationRun).where(*where).order_by(CalibrationRun.id.desc())
                            .limit(limit).offset(offset))

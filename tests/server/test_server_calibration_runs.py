@@ -154,3 +154,22 @@ def test_the_measurements_that_used_a_calibration(api, rig_id, engine, tmp_path)
     assert (second["total"], [m["id"] for m in second["items"]]) == (3, [ids[0]])
     assert used(geometric, state="failed")["total"] == 0  # with the other filters
     assert used(9999)["total"] == 0
+
+
+def test_every_rig_s_runs_in_one_list(api, rig_id):
+    other = api.client.post("/api/v1/rigs", json={"name": "dome-2", "daemon_host": "127.0.0.1", "daemon_port": 7021},
+                            headers=api.as_admin()).json()["id"]
+    first = announce(api, rig_id).json()
+    report(api, first["id"], state="cancelled")
+    second = announce(api, other).json()
+    third = announce(api, rig_id).json()
+
+    def listed(**params):
+        response = api.client.get("/api/v1/calibration-runs", params=params, headers=api.headers("viewer"))
+        assert response.status_code == 200, response.text
+        return [(r["id"], r["rig_id"]) for r in response.json()["items"]]
+
+    assert listed(state="running") == [(third["id"], rig_id), (second["id"], other)]
+    assert listed() == [(third["id"], rig_id), (second["id"], other), (first["id"], rig_id)]
+    assert listed(rig_id=other) == [(second["id"], other)]
+    assert listed(state="running", limit=1, offset=1) == [(second["id"], other)]

@@ -6,7 +6,8 @@ It starts the server on a temporary data directory (``browser_harness.start_serv
 renders and fits two paints (green-blue pearl, twice: automatic K and one lobe; silver
 metallic) and stores them through the API, writes a rig, a measurement half-way through
 its processing with its events, and a failed job to the database as the rig monitor and
-the workers leave them, then signs in with a key and photographs each page at 1000 x 720
+the workers leave them, announces a calibration under way on a second rig (as ``paintlab
+demo`` does), then signs in with a key and photographs each page at 1000 x 720
 CSS pixels. About 30 s. ``tests/web/test_dashboard_screenshots.py`` runs the same into a
 temporary folder and checks every image is there, small, and named in the doc.
 """
@@ -97,6 +98,7 @@ class Lab:
     silver: int
     measurement: int
     failed_job: int
+    calibrating_rig: int
 
 
 def build_lab(server: Server, pearl: Fitted, one_lobe_pearl: Fitted, silver: Fitted) -> Lab:
@@ -119,14 +121,23 @@ def build_lab(server: Server, pearl: Fitted, one_lobe_pearl: Fitted, silver: Fit
                           env=server.env, capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert done.returncode == 0, done.stderr[-2000:]
     records = json.loads(done.stdout)
+    # a second dome calibrated by a client of its own (as paintlab demo does), at its second step
+    status, calibrating = server.api("POST", "/rigs", {"name": "dome-2", "daemon_host": "127.0.0.1",
+                                                       "daemon_port": free_port(), "simulated": True})
+    assert status == 201, calibrating
+    status, run = server.api("POST", f"/rigs/{calibrating['id']}/calibration-runs",
+                             {"stage": "the geometric calibration (step 2 of 3)", "progress": 0.33})
+    assert status == 201, run
     return Lab(rig=rig["id"], pearl=ids["Green-blue pearl, panel 1"], silver=ids["Silver metallic, panel 3"],
-               measurement=records["measurement"], failed_job=records["failed_job"])
+               measurement=records["measurement"], failed_job=records["failed_job"],
+               calibrating_rig=calibrating["id"])
 
 
 # (file name, path, what to wait for, element to scroll to or None): each page once
 def shots(lab: Lab) -> list[tuple[str, str, str, str | None]]:
     return [
         ("dashboard-rigs.png", "/rigs", "#rig-table", None),
+        ("dashboard-rig-calibrating.png", f"/rigs/{lab.calibrating_rig}", "#calibration-progress", None),
         ("dashboard-measurement.png", f"/measurements/{lab.measurement}", "#measurement-log li", None),
         ("dashboard-jobs.png", "/jobs", "#job-table", None),
         ("dashboard-job.png", f"/jobs/{lab.failed_job}", "#job-status", None),

@@ -262,6 +262,14 @@ def test_a_calibration_its_client_announces_is_in_progress_until_uploaded(page, 
                                 "the geometric calibration (step 2 of 3)"])
     assert page.locator(f"#calibration-run-{run['id']} progress").get_attribute("value") == "0.33"
     assert "33% done" in page.inner_text("#calibration-progress")
+    # the rig list says it too, linked to it on the rig's page
+    page.click("a[href='/rigs']:not(nav a)")
+    now = page.locator("#rig-table tbody tr", has_text="dome-announced").locator(".rig-now")
+    now.locator("a").wait_for()
+    assert now.inner_text() == ("The geometric and radiometric calibration, the geometric calibration (step 2 of 3), "
+                                "33% done")
+    now.locator("a").click()
+    page.wait_for_selector(f"#calibration-run-{run['id']}")
 
     # the uploads complete it: the calibrations are listed, in force, and Start uses them
     ids = {}

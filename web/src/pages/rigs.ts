@@ -60,12 +60,16 @@ export async function rigsPage(root: HTMLElement): Promise<Cleanup | void> {
             `${rig.daemon_host}:${rig.daemon_port}`, cell, busy.get(rig.id)];
   }), { id: "rig-table" }));
   const refreshOpen = async () => {
-    const open = await openMeasurements().catch(() => null);
+    const [open, runs] = await Promise.all([openMeasurements().catch(() => null), runningCalibrations()]);
     if (!open) return;  // the state column still says what the daemons do
     for (const [rigId, cell] of busy) {
       const here = open.filter((m) => m.rig_id === rigId);
-      fill(cell, ...(here.length ? here.flatMap((m, i) => [i ? "; " : "", link(`/measurements/${m.id}`, `#${m.id}`),
-        ` ${calibrationPlanName(m) ?? String(m.plan.name ?? "measurement")}, ${m.state}, ${progressCell(m)}`])
+      const calibrating = runs.filter((r) => r.rig_id === rigId);
+      fill(cell, ...(here.length || calibrating.length ? [
+        ...calibrating.flatMap((r, i) => [i ? "; " : "", link(`/rigs/${rigId}#calibration-run-${r.id}`,
+          capitalised(runKinds(r))), `, ${r.stage}, ${fmtPercent(r.progress, 0)} done`]),
+        ...here.flatMap((m, i) => [i || calibrating.length ? "; " : "", link(`/measurements/${m.id}`, `#${m.id}`),
+          ` ${calibrationPlanName(m) ?? String(m.plan.name ?? "measurement")}, ${m.state}, ${progressCell(m)}`])]
         : ["-"]));
     }
   };
@@ -206,13 +210,15 @@ async function computingJobs(open: Measurement[], missing: boolean): Promise<Job
                                                    (j.state === "running" || j.state === "queued")));
 }
 
-/** The rig's calibrations under way outside the pipeline (none on a server without calibration runs). */
-async function runningCalibrations(rigId: number): Promise<CalibrationRun[]> {
+/** The calibrations under way outside the pipeline, of one rig or of all (none where the server has none). */
+async function runningCalibrations(rigId?: number): Promise<CalibrationRun[]> {
   try {
-    return (await get<CalibrationRunPage>(`/rigs/${rigId}/calibration-runs`, { state: "running", limit: 5 })).items;
+    return (await get<CalibrationRunPage>(rigId ? `/rigs/${rigId}/calibration-runs` : "/calibration-runs",
+                                          { state: "running", limit: rigId ? 5 : 200 })).items;
   } catch (error) {
     if (error instanceof ApiError && error.unavailable) return [];
-    throw error;
+    if (rigId) throw error;
+    return [];  // the rig list still says what each rig measures
   }
 }
 
