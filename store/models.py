@@ -10,7 +10,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, BigInteger, Float, ForeignKey, Index, String, Text, UniqueConstraint
+from sqlalchemy import JSON, BigInteger, Float, ForeignKey, Index, String, Text, UniqueConstraint, text
 from sqlalchemy import Integer as sa_Integer
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
@@ -206,6 +206,10 @@ class CalibrationRun(Base):
     updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime, default=utcnow)
     expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime)
+
+    # one running per rig, even when two clients announce at once (a partial unique index)
+    __table_args__ = (Index("uq_calibration_runs_running_rig_id", "rig_id", unique=True,
+                            sqlite_where=text("state = 'running'"), postgresql_where=text("state = 'running'")),)
 
 
 class Measurement(Base):

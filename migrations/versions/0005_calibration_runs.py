@@ -47,10 +47,13 @@ def upgrade() -> None:
     with op.batch_alter_table("calibration_runs", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_calibration_runs_rig_id"), ["rig_id"], unique=False)
         batch_op.create_index(batch_op.f("ix_calibration_runs_state"), ["state"], unique=False)
+        batch_op.create_index("uq_calibration_runs_running_rig_id", ["rig_id"], unique=True,
+                              sqlite_where=sa.text("state = 'running'"), postgresql_where=sa.text("state = 'running'"))
 
 
 def downgrade() -> None:
     with op.batch_alter_table("calibration_runs", schema=None) as batch_op:
+        batch_op.drop_index("uq_calibration_runs_running_rig_id")
         batch_op.drop_index(batch_op.f("ix_calibration_runs_state"))
         batch_op.drop_index(batch_op.f("ix_calibration_runs_rig_id"))
     op.drop_table("calibration_runs")

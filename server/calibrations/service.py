@@ -6,11 +6,12 @@ from __future__ import annotations
 import datetime as dt
 
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.calibrations.schemas import CalibrationRunCreate, CalibrationRunPublic, CalibrationRunUpdate
 from server.errors import ApiError
-from store.calibration_runs import announce, expire_stale
+from store.calibration_runs import announce, expire_stale, set_if
 from store.calibrations import CalibrationKind, add_calibration, in_force, parse_file
 from store.db import utcnow
 from store.enums import CalibrationRunState
@@ -61,7 +62,12 @@ def start_run(session: Session, *, rig_id: int, data: CalibrationRunCreate, oper
                          progress=data.progress, operator_id=operator_id, timeout_s=data.timeout_s, started_at=now,
                          updated_at=now, expires_at=now + dt.timedelta(seconds=data.timeout_s), calibrations={})
     session.add(run)
-    session.flush()
+    try:
+        session.flush()
+    except IntegrityError:  # another client announced one in the meantime (the partial unique index)
+        session.rollback()
+        raise ApiError(409, f"rig {rig_id} is being calibrated already (announced just now by another client)") \
+            from None
     announce(session, run)
     session.commit()
     return run
@@ -85,12 +91,14 @@ def update_run(session: Session, *, run: CalibrationRun, data: CalibrationRunUpd
         if value is None:
             raise ApiError(422, f"{field} cannot be null", code="validation_error")
     now = utcnow()
-    for field in ("stage", "progress", "message", "timeout_s"):
-        if field in changes:
-            setattr(run, field, changes[field])
+    values = {field: changes[field] for field in ("stage", "progress", "message", "timeout_s") if field in changes}
     if "state" in changes:
-        run.state, run.finished_at = changes["state"], now
-    run.updated_at, run.expires_at = now, now + dt.timedelta(seconds=run.timeout_s)
+        values.update(state=changes["state"], finished_at=now)
+    values.update(updated_at=now, expires_at=now + dt.timedelta(seconds=changes.get("timeout_s", run.timeout_s)))
+    # one conditional UPDATE: a report racing the upload that completes the run (or its time-out) loses
+    if not set_if(session, run, CalibrationRun.state == CalibrationRunState.running, **values):
+        session.rollback()
+        raise ApiError(409, f"calibration run {run.id} has ended ({run.state}); start another one")
     announce(session, run)
     session.commit()
     return run

@@ -112,3 +112,30 @@ def test_ten_simultaneous_deletes_of_one_rig_give_one_204(api, live_url):
     with httpx.Client(base_url=live_url, headers=api.as_admin(), timeout=30) as client:
         responses = _at_once([lambda: client.delete(f"/api/v1/rigs/{rig.json()['id']}") for _ in range(10)])
     assert sorted(r.status_code for r in responses) == [204] + [404] * 9, [r.text for r in responses]
+
+
+def test_ten_simultaneous_announcements_of_a_calibration_give_one_201(api, live_url):
+    rig = httpx.post(f"{live_url}/api/v1/rigs", json={"name": "dome calibrated twice", "daemon_host": "127.0.0.1",
+                                                        "daemon_port": 7998}, headers=api.as_admin()).json()["id"]
+    with httpx.Client(base_url=live_url, headers=api.headers("technician"), timeout=30) as client:
+        responses = _at_once([lambda: client.post(f"/api/v1/rigs/{rig}/calibration-runs", json={})
+                              for _ in range(10)])
+    assert sorted(r.status_code for r in responses) == [201] + [409] * 9, [r.text for r in responses]
+
+
+def test_both_kinds_uploaded_at_once_complete_the_calibration_run(api, live_url, tmp_path):
+    from test_server_calibrations import geometry_json, response_json
+
+    files = {"geometric": geometry_json(tmp_path), "radiometric": response_json(tmp_path)}
+    for round_ in range(5):
+        rig = httpx.post(f"{live_url}/api/v1/rigs", json={"name": f"dome {round_}", "daemon_host": "127.0.0.1",
+                                                            "daemon_port": 7997}, headers=api.as_admin()).json()["id"]
+        with httpx.Client(base_url=live_url, headers=api.headers("technician"), timeout=30) as client:
+            run = client.post(f"/api/v1/rigs/{rig}/calibration-runs", json={}).json()
+            uploads = _at_once([lambda kind=kind, rig=rig: client.post(
+                f"/api/v1/rigs/{rig}/calibrations", params={"kind": kind}, content=files[kind],
+                headers={"Content-Type": "application/json"}) for kind in files])
+            assert [r.status_code for r in uploads] == [201, 201], [r.text for r in uploads]
+            ended = client.get(f"/api/v1/calibration-runs/{run['id']}").json()
+        assert ended["state"] == "completed", ended  # neither kind lost to the other
+        assert ended["calibrations"] == {kind: r.json()["id"] for kind, r in zip(files, uploads, strict=True)}
