@@ -315,3 +315,28 @@ def test_a_calibration_lists_the_measurements_that_used_it(page, server: Server,
     assert page.inner_text("main h1") == "Radiometric calibration v1"
     assert page.locator(f"#calibration-measurements a[href='/measurements/{lab['processing']}']").count() == 1
     assert not console, console
+
+
+def test_a_calibration_that_failed_says_why_and_frees_start(page, server: Server, technician, console):
+    status, rig = server.api("POST", "/rigs", {"name": "dome-failed-calibration", "daemon_host": "127.0.0.1",
+                                               "daemon_port": free_port(), "simulated": True})
+    assert status == 201, rig
+    status, run = server.api("POST", f"/rigs/{rig['id']}/calibration-runs", {"stage": "the geometric calibration"},
+                             key=technician)
+    assert status == 201, run
+    status, _ = server.api("PATCH", f"/calibration-runs/{run['id']}", {
+        "state": "failed", "message": "`paintlab calibrate-geometry` exited with 1; see logs/calibration.log"},
+        key=technician)
+    assert status == 200
+    sign_in_with_key(page, server, technician, f"/rigs/{rig['id']}")
+    page.wait_for_selector("#calibration-run-ended")
+    ended = page.inner_text("#calibration-run-ended")
+    assert ended.startswith("The last calibration of this rig (the geometric and radiometric calibration, by theo, "
+                            "started "), ended
+    assert ('failed at' in ended and 'at "the geometric calibration": paintlab calibrate-geometry exited with 1; see '
+            'logs/calibration.log. Nothing of it was stored; calibrate again.') in ended, ended
+    assert page.locator("#calibration-run-ended code").inner_text() == "paintlab calibrate-geometry"
+    assert page.locator("#calibration-progress").count() == 0
+    assert "No calibration yet" in page.inner_text("main")
+    assert page.locator("#start-form button[type=submit]").is_enabled()
+    assert not console, console

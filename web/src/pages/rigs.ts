@@ -195,6 +195,8 @@ interface RigRecords {
   computing: Job[];
   /** Calibrations under way outside the pipeline, as their clients report them (paintlab demo's). */
   runs: CalibrationRun[];
+  /** The newest calibration run, when it ended without its files (failed, cancelled, timed out). */
+  ended: CalibrationRun | null;
   /** Who used each calibration in `latest` ("3 measurements", linked). */
   usedBy: HTMLElement[];
 }
@@ -210,22 +212,29 @@ async function computingJobs(open: Measurement[], missing: boolean): Promise<Job
                                                    (j.state === "running" || j.state === "queued")));
 }
 
-/** The calibrations under way outside the pipeline, of one rig or of all (none where the server has none). */
-async function runningCalibrations(rigId?: number): Promise<CalibrationRun[]> {
+/** Every rig's calibrations under way outside the pipeline (none where the server has none). */
+async function runningCalibrations(): Promise<CalibrationRun[]> {
   try {
-    return (await get<CalibrationRunPage>(rigId ? `/rigs/${rigId}/calibration-runs` : "/calibration-runs",
-                                          { state: "running", limit: rigId ? 5 : 200 })).items;
-  } catch (error) {
-    if (error instanceof ApiError && error.unavailable) return [];
-    if (rigId) throw error;
+    return (await get<CalibrationRunPage>("/calibration-runs", { state: "running", limit: 200 })).items;
+  } catch {
     return [];  // the rig list still says what each rig measures
   }
 }
 
+/** The rig's newest calibration run, under way or ended (one runs at a time), or null. */
+async function newestRun(rigId: number): Promise<CalibrationRun | null> {
+  try {
+    return (await get<CalibrationRunPage>(`/rigs/${rigId}/calibration-runs`, { limit: 1 })).items[0] ?? null;
+  } catch (error) {
+    if (error instanceof ApiError && error.unavailable) return null;
+    throw error;
+  }
+}
+
 async function records(rigId: number): Promise<RigRecords> {
-  const [latest, recent, runs] = await Promise.all([
+  const [latest, recent, run] = await Promise.all([
     Promise.all(CALIBRATION_KINDS.map((kind) => newestCalibration(rigId, kind))),
-    get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 }), runningCalibrations(rigId)]);
+    get<MeasurementPage>("/measurements", { rig_id: rigId, limit: 20 }), newestRun(rigId)]);
   // a kind without any version has none in force: no call (and no 404 in the browser's console)
   const forced = await Promise.all(CALIBRATION_KINDS.map((kind, i) => latest[i] ? inForce(rigId, kind) : null));
   const open = recent.items.filter((m) => OPEN.has(m.state));
@@ -233,7 +242,8 @@ async function records(rigId: number): Promise<RigRecords> {
   const [computing, usedBy] = await Promise.all([computingJobs(open, forced.some((c) => c === null)),
                                                  Promise.all(stored.map(usedByCell))]);
   return { latest: stored, inForce: { geometric: forced[0], radiometric: forced[1] }, open,
-           recent: recent.items.slice(0, 10), computing, runs, usedBy };
+           recent: recent.items.slice(0, 10), computing, runs: run?.state === "running" ? [run] : [],
+           ended: run && ENDED_BADLY.has(run.state) ? run : null, usedBy };
 }
 
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
@@ -248,6 +258,18 @@ function calibrationTable(r: RigRecords): HTMLElement {
      c.job_id ? link(`/jobs/${c.job_id}`, `job #${c.job_id}`) : "uploaded", r.usedBy[i]]), { id: "rig-calibrations" });
   el.querySelectorAll("tbody tr").forEach((row, i) => (row.id = `calibration-${r.latest[i].id}`));
   return el;
+}
+
+const ENDED_BADLY = new Set(["failed", "cancelled", "timed_out"]);
+const ENDED_WORDS: Record<string, string> = { failed: "failed", cancelled: "was cancelled", timed_out: "was given up" };
+
+/** A calibration run that ended without storing its files: when, and why (the client's or the server's words). */
+function endedRunView(run: CalibrationRun): HTMLElement {
+  return h("div", { id: "calibration-run-ended", class: "notice error", role: "status" },
+    h("p", {}, `The last calibration of this rig (${runKinds(run)}${run.operator ? `, by ${run.operator}` : ""}, `
+      + `started ${fmtDate(run.started_at)}) ${ENDED_WORDS[run.state] ?? run.state} at ${fmtDate(run.finished_at)}, `
+      + `at "${run.stage}"`, run.message ? ": " : "", run.message ? rich(run.message) : "",
+      ". Nothing of it was stored; calibrate again."));
 }
 
 /** "the geometric and radiometric calibration" a run computes. */
@@ -344,7 +366,7 @@ export async function rigPage(root: HTMLElement, params: Params): Promise<Cleanu
     try {
       const r = await records(rig.id);
       progress.replaceChildren(calibrationProgress(r) ?? "");
-      calibrationsEl.replaceChildren(calibrationTable(r));
+      calibrationsEl.replaceChildren(r.ended ? endedRunView(r.ended) : "", calibrationTable(r));
       recent.replaceChildren(recentMeasurements(r));
       if (form) drawStart(form, r);
     } catch (error) {
