@@ -234,8 +234,15 @@ class Driver(threading.Thread):
             "announcing the calibration")
         path = f"/calibration-runs/{run['id']}"
 
+        unheard: list[str] = []
+
         def report(stage: str, progress: float) -> None:
-            self._check(api.patch(path, json={"stage": stage, "progress": progress}), "reporting the calibration")
+            try:
+                self._check(api.patch(path, json={"stage": stage, "progress": progress}), "reporting the calibration")
+            except (DemoError, httpx.HTTPError) as error:  # the calibration goes on; its upload still counts
+                if not unheard:
+                    self.say(f"calibration: the server was not told of its stage ({error})")
+                unheard.append(stage)
 
         def end(state: str, message: str) -> None:
             with contextlib.suppress(httpx.HTTPError):  # the server may be stopping too: then it times out
