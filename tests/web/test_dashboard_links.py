@@ -317,7 +317,7 @@ def test_a_calibration_lists_the_measurements_that_used_it(page, server: Server,
     assert not console, console
 
 
-def test_a_calibration_that_failed_says_why_and_frees_start(page, server: Server, technician, console):
+def test_a_calibration_that_failed_says_why_and_frees_start(page, server: Server, technician, console, tmp_path):
     status, rig = server.api("POST", "/rigs", {"name": "dome-failed-calibration", "daemon_host": "127.0.0.1",
                                                "daemon_port": free_port(), "simulated": True})
     assert status == 201, rig
@@ -339,4 +339,11 @@ def test_a_calibration_that_failed_says_why_and_frees_start(page, server: Server
     assert page.locator("#calibration-progress").count() == 0
     assert "No calibration yet" in page.inner_text("main")
     assert page.locator("#start-form button[type=submit]").is_enabled()
+    # a calibration stored after it (uploaded by hand, say) ends the notice
+    status, body = server.api("POST", f"/rigs/{rig['id']}/calibrations?kind=geometric",
+                              json.loads(geometry_json(tmp_path)), key=technician)
+    assert status == 201, body
+    page.reload()
+    page.wait_for_selector(f"#rig-calibrations tr#calibration-{body['id']}")
+    assert page.locator("#calibration-run-ended").count() == 0
     assert not console, console

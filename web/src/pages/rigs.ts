@@ -195,7 +195,8 @@ interface RigRecords {
   computing: Job[];
   /** Calibrations under way outside the pipeline, as their clients report them (paintlab demo's). */
   runs: CalibrationRun[];
-  /** The newest calibration run, when it ended without its files (failed, cancelled, timed out). */
+  /** The newest calibration run, when it ended without its files (failed, cancelled, timed out) and no
+   * calibration was stored since. */
   ended: CalibrationRun | null;
   /** Who used each calibration in `latest` ("3 measurements", linked). */
   usedBy: HTMLElement[];
@@ -243,7 +244,8 @@ async function records(rigId: number): Promise<RigRecords> {
                                                  Promise.all(stored.map(usedByCell))]);
   return { latest: stored, inForce: { geometric: forced[0], radiometric: forced[1] }, open,
            recent: recent.items.slice(0, 10), computing, runs: run?.state === "running" ? [run] : [],
-           ended: run && ENDED_BADLY.has(run.state) ? run : null, usedBy };
+           ended: run && ENDED_BADLY.has(run.state) && !stored.some((c) => Date.parse(c.created_at) > Date.parse(run.finished_at ?? ""))
+             ? run : null, usedBy };  // until a calibration is stored after it
 }
 
 /** The newest calibration of each kind (the one in force unless a later valid_from is still to come). */
@@ -336,7 +338,7 @@ function drawStart(form: StartForm, r: RigRecords): void {
       : null,
     run ? notice("info", `The rig is being calibrated (${runKinds(run)}: ${run.stage}, ${fmtPercent(run.progress, 0)}`
       + " done). Start is held until it is stored, so that the measurement uses the new calibration rather than "
-      + "the one above.") : null);
+      + "what is in force now.") : null);
 }
 
 function recentMeasurements(r: RigRecords): HTMLElement {
