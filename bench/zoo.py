@@ -210,6 +210,7 @@ def naive_fit(b: bundle.Bundle, *, seed: int = 0):
     return (lambda wi, wo: table(wi, wo) * model(wi, wo)[..., None]), best[2]
 
 
+ORACLE_EXACT = 1e-3  # an oracle below this fits the truth exactly (an in-family paint)
 ORACLE_VERSION = 2  # cached cases with another version get their oracle recomputed
 ORACLE_ERRORS = ("sample-floor",)
 ORACLE_STARTS = 4
@@ -279,9 +280,11 @@ def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool, previous: di
     result = fit_samples(samples)
     t3 = time.perf_counter()
     out = {**case.describe(), "render_s": t1 - t0, "extract_s": t2 - t1, "fit_s": t3 - t2,
+           "load_1min": os.getloadavg()[0],
            "status": result.status, "success": result.success, "message": result.message,
            "K": result.lobe_count, "gloss_source": result.gloss_source, "gloss_samples": result.gloss_samples,
            "confidence": result.confidence, "quality": result.quality,
+           "weighting": result.details.get("weighting"),
            "samples": {"S_d": samples.diffuse.size, "S_s": samples.gloss.size, "edge": samples.edge_gloss.size},
            "error": relative_rms(result.f_hom(wi, wo), truth) if result.brdf is not None else None}
     if previous is not None and previous.get("oracle_fit", {}).get("version") == ORACLE_VERSION:
@@ -306,7 +309,8 @@ def run_case(case: Case, workdir: Path, *, quick: bool, keep: bool, previous: di
 
 def judge(out: dict) -> dict:
     oracle_e, error, naive = out["oracle"], out["error"], out["naive"]
-    out["ratio"] = error / oracle_e if error is not None else None
+    # An in-family paint's oracle is exact (0): a ratio to it says nothing, the bar's offset judges.
+    out["ratio"] = error / oracle_e if error is not None and oracle_e >= ORACLE_EXACT else None
     out["bar"] = BAR["oracle_factor"] * oracle_e + BAR["oracle_offset"]
     out["within_bar"] = error is not None and error <= out["bar"]
     out["loses_to_naive"] = error is None or (naive is not None and error > naive)
@@ -335,7 +339,7 @@ def _candidate_summary(results: list[dict]) -> dict:
     out = {}
     for label in CANDIDATES:
         ratios = [r["candidates"][label] / r["oracle"] for r in with_candidates
-                  if r["candidates"].get(label) is not None]
+                  if r["candidates"].get(label) is not None and r["oracle"] >= ORACLE_EXACT]
         bars = [r["candidates"][label] is not None and r["candidates"][label] <= r["bar"] for r in with_candidates]
         if ratios:
             out[label] = {"median_ratio": float(np.median(ratios)), "worst_ratio": float(max(ratios)),
@@ -346,22 +350,23 @@ def _candidate_summary(results: list[dict]) -> dict:
 def chart(results: list[dict], path: Path) -> None:
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(12, 8.5), sharex=True)
     x = np.arange(len(results))
-    ratio = np.array([r["ratio"] if r["ratio"] is not None else np.nan for r in results])
-    naive = np.array([r["naive"] / r["oracle"] if r["naive"] is not None else np.nan for r in results])
-    bar = np.array([r["bar"] / r["oracle"] for r in results])
+    scale = np.array([max(r["oracle"], ORACLE_EXACT) for r in results])  # in-family paints: against 0.001
+    naive = np.array([r["naive"] if r["naive"] is not None else np.nan for r in results]) / scale
+    bar = np.array([r["bar"] for r in results]) / scale
+    ratio = np.array([r["error"] if r["error"] is not None else np.nan for r in results]) / scale
     top.bar(x, ratio, color=["tab:blue" if r["within_bar"] and not r["loses_to_naive"] else "tab:red"
                              for r in results], label="fit / oracle")
     top.scatter(x, naive, marker="_", s=160, color="black", label="naive baseline / oracle")
     top.scatter(x, bar, marker="v", s=30, color="tab:green", label="bar: (1.3 oracle + 0.02) / oracle")
     top.axhline(1.0, color="grey", linewidth=0.8)
-    top.set_ylabel("relative RMS error / oracle's")
+    top.set_ylabel("relative RMS error / oracle's\n(in-family paints, oracle 0: / 0.001)")
     top.set_yscale("log")
     top.set_title("The paint zoo: fit against the model family's best (oracle) and a naive pipeline")
     top.legend(fontsize=8, loc="upper left")
     markers = dict(zip(CANDIDATES, "os^Dvx", strict=True))
     for label, marker in markers.items():
         values = [r.get("candidates", {}).get(label) for r in results]
-        y = np.array([v / r["oracle"] if v is not None else np.nan for v, r in zip(values, results, strict=True)])
+        y = np.array([v if v is not None else np.nan for v in values]) / scale
         bottom.scatter(x, y, marker=marker, s=28, alpha=0.8, label=label)
     bottom.plot(x, bar, "g:", linewidth=1, label="bar")
     bottom.set_yscale("log")
@@ -389,7 +394,11 @@ def render_doc(data: dict) -> str:
         "best fit to the exact mean BRDF at dense directions (refined on the compared metric); the **naive**",
         "baseline boxes every whole image 4 x 4, fits log intensity by TRF and has no gloss set. The bar: fit <=",
         "1.3 x oracle + 0.02 and fit <= naive. Regenerate with `.venv/bin/python bench/zoo.py` "
-        f"({data['seconds'] / 60:.0f} min on this 2-core machine, load {data['load']}).",
+        f"({data['seconds'] / 60:.0f} min on this 2-core machine, load {data['load']}"
+        + ("; this run refitted cached bundles, keeping their oracles and naive fits (`--refit`): a fresh run "
+           "renders and computes everything, about 80 min" if data.get("mode") == "refit" else
+           "; assembled from the cases cached in the work directory (`--cached-only`), the fits from `--refit`, "
+           "their oracles and naive fits from the first full run" if data.get("mode") == "cached" else "") + ").",
         "",
         (f"**A partial run: {s['cases']} of the {data['count']} cases finished** (the rest were still running); "
          if data.get("partial") else "")
@@ -444,6 +453,9 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.render_only:
         data = json.loads((out / "zoo.json").read_text())
+        data["results"] = [judge(r) for r in data["results"]]
+        data["summary"] = summary(data["results"])
+        (out / "zoo.json").write_text(json.dumps(data, indent=1, default=float))
         chart(data["results"], out / "zoo.png")
         Path(args.doc).write_text(render_doc(data))
         print(f"wrote {out / 'zoo.png'} and {args.doc}")
@@ -470,8 +482,8 @@ def main() -> int:
             result = json.loads(cached.read_text())
             if result.get("oracle_fit", {}).get("version") != ORACLE_VERSION:
                 result["oracle"], result["oracle_fit"] = oracle(case.paint, *evaluation(case))
-                result = judge(result)
-                cached.write_text(json.dumps(result, indent=1, default=float))
+                cached.write_text(json.dumps(judge(result), indent=1, default=float))
+            result = judge(result)  # the bar as this version of the bench judges it
         else:
             loads.append(os.getloadavg()[0])
             result = run_case(case, workdir, quick=args.quick, keep=args.keep)
@@ -486,13 +498,16 @@ def main() -> int:
               flush=True)
     data = {"seed": args.seed, "count": args.count, "seconds": time.perf_counter() - start,
             "load": f"{np.mean(loads):.1f} (1-min average, mean over cases)" if loads else "n/a",
-            "machine": {"cpus": os.cpu_count()}, "bar": BAR, "results": results}
+            "machine": {"cpus": os.cpu_count()}, "bar": BAR, "results": results,
+            "mode": "refit" if args.refit else "cached" if args.cached_only else "fresh"}
     data["summary"] = summary(results)
     data["partial"] = len(results) < len(cases)
     if args.cached_only:  # the time the cases took when they ran (candidate fits not included)
         data["seconds"] = sum(r.get(k, 0.0) for r in results
                               for k in ("render_s", "extract_s", "fit_s", "oracle_s", "naive_s"))
-        data["load"] = "10-16 (1-min average while it ran; other engineers share the machine)"
+        case_loads = [r["load_1min"] for r in results if "load_1min" in r]
+        data["load"] = (f"{np.mean(case_loads):.1f} (1-min average, mean over cases; other engineers share "
+                        f"the machine)") if case_loads else "n/a"
     if args.cases is None:
         (out / "zoo.json").write_text(json.dumps(data, indent=1, default=float))
         chart(results, out / "zoo.png")

@@ -99,6 +99,12 @@ class SampleSet:
         rule beyond; 4 x 4 points cost the fit twice the time of 2 x 2 for little more); the
         others keep their centre.
         """
+        cache = self.__dict__.setdefault("_quadrature_cache", {})  # the fit builds many errors on one set
+        if max_theta_h_rad not in cache:
+            cache[max_theta_h_rad] = self._quadrature(max_theta_h_rad)
+        return cache[max_theta_h_rad]
+
+    def _quadrature(self, max_theta_h_rad: float):
         grid = self.footprint[:, 4].astype(int)
         spread = (grid > 1) & (self.theta_h < max_theta_h_rad)
         if not spread.any():

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -591,7 +592,13 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
             return _fit_samples(samples, options, progress)
         # Both weightings on the same split; the one that predicts the held-out samples
         # better in the measure the model is judged by (the target directions) is kept.
-        results = {w: _fit_samples(samples, replace(options, weighting=w), progress) for w in AUTO_WEIGHTINGS}
+        colours = {}  # the colour table does not depend on the weights: chosen once for both
+        # Two threads: the fits' array work releases the GIL (on an idle 2-core machine the
+        # pair takes ~1.3 x one fit's time, not 2 x; docs/fitting.md).
+        with ThreadPoolExecutor(max_workers=len(AUTO_WEIGHTINGS)) as pool:
+            futures = {w: pool.submit(_fit_samples, samples, replace(options, weighting=w), progress, colours)
+                       for w in AUTO_WEIGHTINGS}
+            results = {w: f.result() for w, f in futures.items()}
     scores = {w: r.details.get("target_held_out") for w, r in results.items()}
     fitted = [w for w, r in results.items() if r.success and scores[w] is not None]
     chosen = min(fitted, key=scores.get) if fitted else AUTO_WEIGHTINGS[0]
@@ -600,7 +607,8 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
                    details={**result.details, "weighting": chosen, "weighting_held_out": scores})
 
 
-def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
+def _fit_samples(samples: Samples, options: FitOptions, progress, colours: dict | None = None) -> FitResult:
+    """One fit; ``colours`` keeps colour tables across calls on the same samples and split."""
     s_d_all = samples.diffuse
     if s_d_all.size == 0:
         return _failed("no-data", "no usable S_d samples: every image is empty or invalid", options, samples)
@@ -659,7 +667,7 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                               warnings=tuple(samples.warnings) + tuple(notes),
                               excluded_cameras=tuple(samples.excluded_cameras) + tuple(c for c, _, _ in outliers),
                               details={**samples.details, "outliers_removed": True})
-            return _fit_samples(cleaned, options, progress)
+            return _fit_samples(cleaned, options, progress, colours)
     polish = None
     data_spread = fit_quality(fit.x, train_d, test_d, s_d_all)["floor"]
     if options.error == DEFAULT_ERROR and data_spread <= POLISH_MAX_FLOOR:
@@ -677,7 +685,11 @@ def _fit_samples(samples: Samples, options: FitOptions, progress) -> FitResult:
                        quality=quality, **gloss_fields)
     both = SampleSet.concatenate([s_d_all, s_s_all])
     holdout = np.concatenate([hold_d, hold_s])
-    colour = colour_table.choose(both.wi, both.wo, both.rgb, holdout=holdout, prefer=options.colour)
+    key = (both.size, int(holdout.sum()), float(both.rgb.sum()), options.colour, options.seed)
+    colours = {} if colours is None else colours
+    if key not in colours:
+        colours[key] = colour_table.choose(both.wi, both.wo, both.rgb, holdout=holdout, prefer=options.colour)
+    colour = colours[key]
     success, status, message = True, "ok", f"fitted K = {chosen}: {fit.message}"
     missed = (f"held-out error {quality['held_out']:.0%} against a floor of {quality['floor']:.0%} from noise "
               f"and sparkle ({quality['excess']:.0%} beyond it")

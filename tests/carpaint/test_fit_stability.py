@@ -62,7 +62,8 @@ def test_staged_fit_recovers_the_gloss_lobe_over_20_seeds(make_samples):
     """
     b, samples = make_samples("dark-blue-metallic", noise=0.02)
     true_m = preset("dark-blue-metallic").base.gloss_lobe[1]
-    options = FitOptions(lobes=3, max_samples=2000, starts_diffuse=2, starts_gloss=2)
+    # One weighting: the study is of the optimisers and strategies on one objective.
+    options = FitOptions(lobes=3, max_samples=2000, starts_diffuse=2, starts_gloss=2, weighting="pixels")
     rates = recovery_rates(
         gloss_recovery(samples, true_m, seeds=range(20), methods=(FitOptions.method,), strategies=("staged",),
                        options=options)
