@@ -1,8 +1,8 @@
 """Variants: a ``result`` JSON column, what the edit makes (the edited colour table, how many entries were brought
 into the colour triangle, Delta E 2000 at the aspecular angles), computed once when a variant is saved.
 
-Revision ID: 0005
-Revises: 0004
+Revision ID: 0006
+Revises: 0005
 Create Date: 2026-12-22
 """
 
@@ -13,8 +13,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0005"
-down_revision: str | None = "0004"
+revision: str = "0006"
+down_revision: str | None = "0005"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
