@@ -90,8 +90,10 @@ def test_comparison_of_two_versions_renders_both(page, server: Server, viewer, m
     assert len(a["brdf"]["lobes"]) == 1 and len(b["brdf"]["lobes"]) == 2
     parameters = rows(page, "compare-parameters")
     assert parameters["Lobes (K)"] == ["1", "2"]
-    assert parameters["kd"] == [f"{a['brdf']['kd']:.4g}", f"{b['brdf']['kd']:.4g}"]
-    assert parameters["lobe 2 m"] == ["-", f"{b['brdf']['lobes'][1]['m']:.4g}"]
+    # Four significant digits (the page keeps a trailing zero: 0.05020)
+    assert [float(v) for v in parameters["kd"]] == [float(f"{a['brdf']['kd']:.4g}"), float(f"{b['brdf']['kd']:.4g}")]
+    assert parameters["lobe 2 m"][0] == "-"
+    assert float(parameters["lobe 2 m"][1]) == float(f"{b['brdf']['lobes'][1]['m']:.4g}")
     errors = rows(page, "compare-errors")
     for k, value in b["lobe_errors"].items():
         assert errors[f"held-out error, K = {k}"][1] == f"{100 * value:.2f}%"
