@@ -89,7 +89,7 @@ def extraction_memory(root: Path, workdir: Path) -> dict:
 FULL_DOME_CODE = """
 import json, os, resource, sys, time
 from carpaint import bundle, extract
-from carpaint.fit import fit_samples
+from carpaint.fit import FitOptions, fit_samples
 root = sys.argv[1]
 load = os.getloadavg()[0]
 b = bundle.open_bundle(root)
@@ -107,11 +107,17 @@ extract_s = time.perf_counter() - t
 t = time.perf_counter()
 result = fit_samples(samples)
 fit_s = time.perf_counter() - t
+peak_rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+load_after = os.getloadavg()[0]
+# The default weighting "auto" fits two weightings (in two threads): the chosen one alone, for its cost.
+t = time.perf_counter()
+fit_samples(samples, FitOptions(weighting=result.details["weighting"]))
+one_s = time.perf_counter() - t
 print(json.dumps({"read_s": read_s, "read_threaded_s": read_threaded_s, "extract_s": extract_s, "fit_s": fit_s,
                   "total_s": extract_s + fit_s, "status": result.status, "K": result.lobe_count,
+                  "weighting": result.details["weighting"], "fit_one_weighting_s": one_s,
                   "samples": {"S_d": samples.diffuse.size, "S_s": samples.gloss.size},
-                  "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  "load_1min": [load, os.getloadavg()[0]]}))
+                  "peak_rss_mb": peak_rss_mb, "load_1min": [load, load_after]}))
 """
 
 
@@ -136,7 +142,8 @@ def full_dome(root: Path, workdir: Path, repeats: int) -> dict:
         run["ratio_to_read"] = run["total_s"] / min(run["read_s"], run["read_threaded_s"])
         runs.append(run)
         print(f"full dome: read {run['read_s']:.2f} s (ahead: {run['read_threaded_s']:.2f} s), extract "
-              f"{run['extract_s']:.2f} s, fit {run['fit_s']:.2f} s, total {run['total_s']:.2f} s = "
+              f"{run['extract_s']:.2f} s, fit {run['fit_s']:.2f} s (one weighting, {run['weighting']}, alone: "
+              f"{run['fit_one_weighting_s']:.2f} s), total {run['total_s']:.2f} s = "
               f"{run['ratio_to_read']:.2f} x read; peak RSS {run['peak_rss_mb']:.0f} MB; load {run['load_1min']}",
               flush=True)
     best = min(runs, key=lambda r: r["ratio_to_read"])

@@ -593,8 +593,8 @@ def fit_samples(samples: Samples, options: FitOptions = FitOptions(), *,
         # Both weightings on the same split; the one that predicts the held-out samples
         # better in the measure the model is judged by (the target directions) is kept.
         colours = {}  # the colour table does not depend on the weights: chosen once for both
-        # Two threads: the fits' array work releases the GIL (on an idle 2-core machine the
-        # pair takes ~1.3 x one fit's time, not 2 x; docs/fitting.md).
+        # Two threads: the fits' array work releases the GIL (full dome: the pair 1.1-1.2 x one
+        # fit's time, not 2 x; bench/fit.py --full-dome-only, docs/fitting.md).
         with ThreadPoolExecutor(max_workers=len(AUTO_WEIGHTINGS)) as pool:
             futures = {w: pool.submit(_fit_samples, samples, replace(options, weighting=w), progress, colours)
                        for w in AUTO_WEIGHTINGS}

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from accuracy import relative_rms
+from accuracy import held_out_pairs, relative_rms
 
 from carpaint import bundle as bundle_io
 from carpaint import extract, synth
@@ -21,13 +21,6 @@ from carpaint.frame import rusinkiewicz, uniform_cap_directions
 from carpaint.virtual_paint import ColourShift, FlakeLayer, VirtualPaint
 
 CAP = np.deg2rad(70.0)
-
-
-def _cap_pairs(count: int, seed: int = 12345):
-    """The zoo's evaluation: wi and wo uniform in solid angle over the 70-degree cap."""
-    rng = np.random.default_rng(seed)
-    return (uniform_cap_directions(rng, count, max_theta_rad=CAP),
-            uniform_cap_directions(rng, count, max_theta_rad=CAP))
 
 
 def _ring(rng, count: int, lo_deg: float, hi_deg: float) -> np.ndarray:
@@ -61,7 +54,7 @@ def test_direction_weights_make_a_crowded_horizon_weigh_as_the_cap_does():
     grazing = np.arccos(wo[:, 2]) > CAP
     assert pixels[grazing].sum() / pixels.sum() == pytest.approx(0.5, abs=0.02)
     assert w[grazing].sum() / w.sum() < 0.15
-    target = rusinkiewicz(*_cap_pairs(200_000, seed=9))
+    target = rusinkiewicz(*held_out_pairs(200_000, seed=9))
     mine = rusinkiewicz(wi, wo)
     for axis, top in ((0, np.pi / 2), (1, np.pi / 2)):
         bins = np.linspace(0, top, 19)
@@ -91,7 +84,7 @@ def test_a_ring_dome_crowded_at_the_horizon_fits_the_cap(tmp_path):
                         lobe_width=0.094, flakes_per_mm2=44.5)
     paint = VirtualPaint("z17", CookTorrance(0.063, ((0.77, 0.036, 0.033),)), ColourShift(), flakes)
     samples = _bundle(tmp_path, paint, 36, "rings", 16, 0.01, 1017)
-    wi, wo = _cap_pairs(20_000)
+    wi, wo = held_out_pairs()
     truth = paint.mean_brdf(wi, wo)
     result = fit_samples(samples)
     assert result.success, result.message
@@ -113,7 +106,7 @@ def test_a_real_gloss_lobe_is_kept_on_clean_sparse_data(tmp_path):
     result = fit_samples(samples)
     assert result.success, result.message
     assert result.lobe_count == 2, (result.lobe_errors, result.details["lobe_standard_errors"])
-    wi, wo = _cap_pairs(20_000)
+    wi, wo = held_out_pairs()
     assert relative_rms(result.f_hom(wi, wo), paint.mean_brdf(wi, wo)) < 0.02
 
 
@@ -131,5 +124,5 @@ def test_a_near_black_glittering_paint_is_not_refused_as_noise(tmp_path):
     result = fit_samples(samples)
     assert result.success, result.message
     assert 0.05 < result.quality["explained"] < 0.5
-    wi, wo = _cap_pairs(20_000)
+    wi, wo = held_out_pairs()
     assert relative_rms(result.f_hom(wi, wo), paint.mean_brdf(wi, wo)) < 1.3 * 0.194 + 0.02

@@ -4,7 +4,7 @@
 // keys (Shift: ten times further). The view is the triangle module's zoom to the original data.
 
 import { svg } from "./svg";
-import { AREA, HEIGHT, mapping, type Point, pointRg, rgPoint, thetaColour, triangle, WHOLE, WIDTH, zoomTo }
+import { AREA, HEIGHT, mapping, scaleBar, type Point, pointRg, rgPoint, thetaColour, triangle, WHOLE, WIDTH, zoomTo }
   from "./triangle";
 import type { RG } from "../recolour";
 
@@ -61,13 +61,7 @@ export function editorTriangle({ original, thetaH, onMove }: EditorTriangleOptio
   const handles = svg("g", { class: "control-points" });
   body.append(originals, crosses, handles);
   el.append(body);
-  if (zoom) {
-    const bar = 0.01 * main.k;
-    const y = AREA.bottom - 6;
-    el.append(svg("line", { x1: AREA.left + 4, x2: AREA.left + 4 + bar, y1: y, y2: y, stroke: "#000",
-                            "stroke-width": 2, class: "scale-bar" }),
-      svg("text", { x: AREA.left + 4, y: y - 5 }, "0.01 in r, g"));
-  }
+  if (zoom) scaleBar(el, main.k, "0.01 in r, g");
 
   let current: Handles = { sources: [], targets: [] };
   const links: SVGLineElement[] = [];

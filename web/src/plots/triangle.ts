@@ -86,6 +86,14 @@ export const WHOLE: View = { x0: -0.06, x1: 1.06, y0: -0.06, y1: SQRT3_2 + 0.06 
 
 export const CORNERS: [string, Point][] = [["R", [0, 0]], ["G", [0.5, SQRT3_2]], ["B", [1, 0]]];
 
+/** A scale bar of 0.01 in r, g (a hundredth of the triangle's side) at the plot's bottom left; ``k``: px per unit. */
+export function scaleBar(el: SVGElement, k: number, label: string): void {
+  const y = AREA.bottom - 6;
+  el.append(svg("line", { x1: AREA.left + 4, x2: AREA.left + 4 + 0.01 * k, y1: y, y2: y, stroke: "#000",
+                          "stroke-width": 2, class: "scale-bar" }),
+    svg("text", { x: AREA.left + 4, y: y - 5 }, label));
+}
+
 export function triangle(at: (p: Point) => Point, cls = "frame"): SVGPolygonElement {
   return svg("polygon", { points: CORNERS.map(([, p]) => at(p).map((v) => v.toFixed(1)).join(",")).join(" "), class: cls });
 }
@@ -143,12 +151,7 @@ export function colourTriangle(series: TriangleSeries[], { id = "plot-triangle",
     body.append(dots);
   });
   if (zoom) {
-    // a scale bar: 0.01 in r, g (a hundredth of the triangle's side) at the bottom left
-    const bar = 0.01 * main.k;
-    const y = AREA.bottom - 6;
-    el.append(svg("line", { x1: AREA.left + 4, x2: AREA.left + 4 + bar, y1: y, y2: y, stroke: "#000",
-                            "stroke-width": 2, class: "scale-bar" }),
-      svg("text", { x: AREA.left + 4, y: y - 5 }, `0.01 (zoomed x${factor.toFixed(0)}; inset: the whole triangle)`));
+    scaleBar(el, main.k, `0.01 (zoomed x${factor.toFixed(0)}; inset: the whole triangle)`);
     const box = { left: INSET.right - INSET.side, right: INSET.right, top: INSET.top,
                   bottom: INSET.top + INSET.side * SQRT3_2 + 12 };
     const small = mapping(whole, box);
